@@ -1,0 +1,228 @@
+"""Reflectance maps: the in-memory layout, the prior's channel scaling, and the files.
+
+Array conventions
+- A map is a torch tensor `[C, N, N]` (float32) over the UV tile [0,1]x[0,1];
+  row 0 is the top row of the image file, so texel (row i, col j) has its
+  centre at u = (j + 0.5) / N, v = 1 - (i + 0.5) / N (v = 0 is the bottom row).
+- `Maps.diffuse` [3, N, N] linear albedo c in [0, 1]; `Maps.specular` [1, N, N]
+  specular albedo s in [0, 1] (F0 = 0.08 s); `Maps.normal` [3, N, N] unit
+  tangent-space normals (MikkTSpace, OpenGL: +X along increasing u, +Y along
+  increasing v, +Z out); `Maps.roughness` [1, N, N] in [0, 1].
+- The prior works on 7 "model" channels in [-1, 1] (LAYOUT): diffuse sRGB
+  encoded then scaled, specular linear then scaled, normal xyz as is.
+
+Files follow the table in CAPTURE_FORMAT.md ("Reflectance maps").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .errors import DoraError
+from .fileio import (linear_to_srgb, read_image, srgb_to_linear, write_exr, write_png)
+
+# The prior's channel layout; checkpoints record it, and the sampler refuses a
+# prior whose layout differs.
+LAYOUT = {
+    "id": "dora-7ch-v1",
+    "channels": ["diffuse_r", "diffuse_g", "diffuse_b", "specular", "normal_x", "normal_y", "normal_z"],
+    "scaling": {
+        "diffuse": "srgb_encoded * 2 - 1",
+        "specular": "linear * 2 - 1",
+        "normal": "tangent-space unit xyz (MikkTSpace, OpenGL)",
+    },
+}
+N_CHANNELS = 7
+
+DEFAULT_ROUGHNESS = 0.4
+
+
+@dataclass
+class Maps:
+    diffuse: torch.Tensor
+    specular: torch.Tensor
+    normal: torch.Tensor
+    roughness: torch.Tensor
+
+    @property
+    def resolution(self) -> int:
+        return int(self.diffuse.shape[-1])
+
+    def to(self, *args, **kwargs) -> "Maps":
+        return Maps(*(t.to(*args, **kwargs) for t in (self.diffuse, self.specular, self.normal, self.roughness)))
+
+    @staticmethod
+    def constant(resolution: int, diffuse=(0.5, 0.5, 0.5), specular=0.5, roughness=DEFAULT_ROUGHNESS,
+                 normal=(0.0, 0.0, 1.0), dtype=torch.float32) -> "Maps":
+        n = resolution
+
+        def full(vals):
+            v = torch.as_tensor(vals, dtype=dtype).reshape(-1, 1, 1)
+            return v.expand(v.shape[0], n, n).clone()
+
+        nrm = torch.as_tensor(normal, dtype=dtype)
+        return Maps(full(diffuse), full([specular]), full(nrm / nrm.norm()), full([roughness]))
+
+
+# ----------------------------------------------------------------------------- model space
+
+
+def maps_to_model(maps: Maps) -> torch.Tensor:
+    """[7, N, N] in [-1, 1]: the prior's data channels (LAYOUT)."""
+    d = linear_to_srgb(maps.diffuse) * 2 - 1
+    s = maps.specular.clamp(0, 1) * 2 - 1
+    return torch.cat([d, s, maps.normal], dim=0)
+
+
+def model_to_maps(x: torch.Tensor, roughness: torch.Tensor | float = DEFAULT_ROUGHNESS) -> Maps:
+    """Inverse of maps_to_model, differentiable; works on `[7, H, W]` or `[B, 7, H, W]`.
+
+    Values outside [-1, 1] are clamped and normals renormalized, so any model
+    output renders to a physically valid material.
+    """
+    d = srgb_to_linear(((x[..., 0:3, :, :] + 1) * 0.5).clamp(0, 1))
+    s = ((x[..., 3:4, :, :] + 1) * 0.5).clamp(0, 1)
+    n = F.normalize(x[..., 4:7, :, :], dim=-3, eps=1e-6)
+    if not torch.is_tensor(roughness):
+        roughness = torch.full_like(s, float(roughness))
+    return Maps(d, s, n, roughness)
+
+
+# ----------------------------------------------------------------------------- UV grid
+
+
+def uv_grid(resolution: int, row0: int = 0, col0: int = 0, size: int | tuple[int, int] | None = None,
+            dtype=torch.float32) -> torch.Tensor:
+    """[2, h, w] (u, v) texel centres of a window of an N x N map starting at (row0, col0)."""
+    if size is None:
+        size = resolution
+    h, w = (size, size) if isinstance(size, int) else size
+    j = torch.arange(col0, col0 + w, dtype=torch.float64)
+    i = torch.arange(row0, row0 + h, dtype=torch.float64)
+    u = ((j + 0.5) / resolution).expand(h, w)
+    v = (1.0 - (i + 0.5) / resolution)[:, None].expand(h, w)
+    return torch.stack([u, v]).to(dtype)
+
+
+def resample(x: torch.Tensor, resolution: int) -> torch.Tensor:
+    """Resize `[C, H, W]` to `[C, N, N]` (area-averaging down, bilinear up)."""
+    if x.shape[-1] == resolution and x.shape[-2] == resolution:
+        return x
+    mode = "area" if x.shape[-1] > resolution else "bilinear"
+    kw = {} if mode == "area" else {"align_corners": False}
+    return F.interpolate(x[None], size=(resolution, resolution), mode=mode, **kw)[0]
+
+
+# ----------------------------------------------------------------------------- files
+
+MAP_FILES = {
+    "diffuse": ("diffuse_albedo", 3),
+    "specular": ("specular_albedo", 1),
+    "normal": ("normal", 3),
+    "roughness": ("roughness", 1),
+}
+_READ_ORDER = (".exr", ".png", ".tif", ".tiff", ".jpg", ".jpeg")
+
+
+def find_map_file(folder: Path, stem: str) -> Path | None:
+    for ext in _READ_ORDER:
+        p = folder / f"{stem}{ext}"
+        if p.is_file():
+            return p
+    return None
+
+
+def _hwc_to_chw(a: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(a.transpose(2, 0, 1))).float()
+
+
+def read_map(folder: str | Path, name: str, resolution: int | None = None, required: bool = True) -> torch.Tensor | None:
+    """Read one map by its contract name ('diffuse', 'specular', 'normal', 'roughness') as `[C, N, N]`.
+
+    Decoding: EXR diffuse is linear, PNG/TIFF/JPEG diffuse is sRGB; normals in
+    EXR are unit vectors, in integer files (n + 1) / 2; specular and roughness
+    are linear. Grey files for RGB maps and RGB files for grey maps are
+    accepted where unambiguous (grey -> repeated; RGB specular -> mean).
+    """
+    folder = Path(folder)
+    stem, channels = MAP_FILES[name]
+    path = find_map_file(folder, stem)
+    if path is None:
+        if not required:
+            return None
+        raise DoraError(f"{folder}: no {stem}.png/.exr/.tif found. Fix: add the {name} map "
+                        f"(file names as in CAPTURE_FORMAT.md, 'Reflectance maps').")
+    a = read_image(path)
+    if a.shape[0] != a.shape[1]:
+        raise DoraError(f"{path}: the map is {a.shape[1]}x{a.shape[0]}; maps must be square (the UV tile). "
+                        "Fix: export the map at N x N.")
+    c = a.shape[2]
+    if c == 4:
+        a = a[..., :3]
+        c = 3
+    if channels == 3 and c == 1:
+        if name == "normal":
+            raise DoraError(f"{path}: a normal map needs 3 channels, found 1. Fix: export the RGB tangent-space normal map.")
+        a = np.repeat(a, 3, axis=2)
+    elif channels == 1 and c == 3:
+        a = a.mean(axis=2, keepdims=True)
+    elif c not in (1, 3) or (channels == 3 and c != 3):
+        raise DoraError(f"{path}: expected {channels} channel(s), found {c}. Fix: re-export the {name} map.")
+    t = _hwc_to_chw(a)
+    is_float = path.suffix.lower() == ".exr"
+    if name == "diffuse" and not is_float:
+        t = srgb_to_linear(t)
+    if name == "normal":
+        if not is_float:
+            t = t * 2 - 1
+        t = F.normalize(t, dim=0, eps=1e-6)
+    if resolution is not None and t.shape[-1] != resolution:
+        t = resample(t, resolution)
+        if name == "normal":
+            t = F.normalize(t, dim=0, eps=1e-6)
+    return t
+
+
+def read_maps(folder: str | Path, resolution: int | None = None,
+              default_roughness: float = DEFAULT_ROUGHNESS) -> Maps:
+    """Read diffuse, specular, normal (required) and roughness (optional) from a folder."""
+    d = read_map(folder, "diffuse", resolution)
+    n = resolution or d.shape[-1]
+    s = read_map(folder, "specular", n)
+    nm = read_map(folder, "normal", n)
+    sizes = {k: v.shape[-1] for k, v in (("diffuse", d), ("specular", s), ("normal", nm))}
+    if resolution is None and len(set(sizes.values())) > 1:
+        raise DoraError(f"{folder}: the maps have different sizes {sizes}. Fix: export them at one resolution "
+                        "(or pass a resolution to resample them).")
+    r = read_map(folder, "roughness", n, required=False)
+    if r is None:
+        r = torch.full_like(s, default_roughness)
+    return Maps(d, s, nm, r)
+
+
+def write_maps(folder: str | Path, maps: Maps) -> list[Path]:
+    """Write the contract's map files (each atomically); returns the paths written."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+
+    def hwc(t: torch.Tensor) -> np.ndarray:
+        return t.detach().float().cpu().numpy().transpose(1, 2, 0)
+
+    d = maps.diffuse.clamp(0, 1)
+    nrm = F.normalize(maps.normal, dim=0, eps=1e-6)
+    out = [
+        (folder / "diffuse_albedo.png", lambda p: write_png(p, hwc(linear_to_srgb(d)))),
+        (folder / "diffuse_albedo.exr", lambda p: write_exr(p, hwc(d))),
+        (folder / "specular_albedo.png", lambda p: write_png(p, hwc(maps.specular.clamp(0, 1)))),
+        (folder / "normal.png", lambda p: write_png(p, hwc((nrm + 1) * 0.5))),
+        (folder / "normal.exr", lambda p: write_exr(p, hwc(nrm))),
+        (folder / "roughness.png", lambda p: write_png(p, hwc(maps.roughness.clamp(0, 1)))),
+    ]
+    for path, fn in out:
+        fn(path)
+    return [p for p, _ in out]
