@@ -205,8 +205,11 @@ def read_maps(folder: str | Path, resolution: int | None = None,
     return Maps(d, s, nm, r)
 
 
-def write_maps(folder: str | Path, maps: Maps) -> list[Path]:
-    """Write the contract's map files (each atomically); returns the paths written."""
+def write_maps(folder: str | Path, maps: Maps, exr: bool = True) -> list[Path]:
+    """Write the contract's map files (each atomically); returns the paths written.
+
+    exr=False skips the two float EXRs (training datasets only need the PNGs).
+    """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
 
@@ -223,6 +226,8 @@ def write_maps(folder: str | Path, maps: Maps) -> list[Path]:
         (folder / "normal.exr", lambda p: write_exr(p, hwc(nrm))),
         (folder / "roughness.png", lambda p: write_png(p, hwc(maps.roughness.clamp(0, 1)))),
     ]
+    if not exr:
+        out = [o for o in out if o[0].suffix != ".exr"]
     for path, fn in out:
         fn(path)
     return [p for p, _ in out]
