@@ -491,4 +491,9 @@ def check_ict_topology(mesh: Mesh, template: Template, path: str | Path) -> Mesh
                            "(e.g. Blender's OBJ export with 'Keep Vertex Order').")
     if not face.has_uvs:
         raise CaptureError(path, "the mesh has no UVs (vt).", "export the mesh with UV coordinates.")
+    err = np.abs(face.corner_uv_coords - template.mesh.corner_uv_coords).max()
+    if err > 1e-3:
+        raise CaptureError(path, f"the mesh's UVs differ from the ICT UV layout (by up to {err:.3g}); the prior "
+                           "only knows that layout.", "keep the template's UVs when registering (Wrap keeps them), "
+                           "or use --method optimize, which works with any UVs.")
     return face

@@ -131,3 +131,185 @@ def uv_coverage(mesh: Mesh, resolution: int) -> np.ndarray:
     mask = np.zeros(resolution * resolution, dtype=bool)
     mask[pix] = True
     return mask.reshape(resolution, resolution)
+
+
+# ============================================================================ camera G-buffers
+
+GBUFFER_VERSION = "gbuffer-v1"
+
+
+@dataclass
+class GBuffer:
+    """Per-view rasterization: one row per covered pixel (K rows), float32 unless noted.
+
+    pix     int64 [K]  pixel index y * width + x
+    uv      [K, 2]     texture coordinates (u, v), v = 0 at the bottom of a map
+    duv_dx  [K, 2]     d(u, v) / dx for one pixel step right (for mipmapping)
+    duv_dy  [K, 2]     d(u, v) / dy for one pixel step down
+    dist    [K]        |x - o|, distance from the surface point to the camera centre
+    view    [K, 3]     unit vector from the surface point to the camera (= l for the flash)
+    normal  [K, 3]     interpolated vertex normal N, normalized (world space)
+    tangent [K, 3]     interpolated MikkTSpace tangent T, normalized (world space)
+    sign    [K]        bitangent sign (B = sign * cross(N, T)), +-1
+    face    int64 [K]  polygon index in the mesh file
+    front   bool [K]   the polygon faces the camera
+    """
+
+    height: int
+    width: int
+    pix: np.ndarray
+    uv: np.ndarray
+    duv_dx: np.ndarray
+    duv_dy: np.ndarray
+    dist: np.ndarray
+    view: np.ndarray
+    normal: np.ndarray
+    tangent: np.ndarray
+    sign: np.ndarray
+    face: np.ndarray
+    front: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.pix)
+
+    def coverage(self) -> np.ndarray:
+        m = np.zeros(self.height * self.width, dtype=bool)
+        m[self.pix] = True
+        return m.reshape(self.height, self.width)
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        d = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in ("height", "width")}
+        d["size"] = np.array([self.height, self.width])
+        return d
+
+    @staticmethod
+    def from_arrays(d) -> "GBuffer":
+        h, w = (int(v) for v in d["size"])
+        kw = {f.name: np.asarray(d[f.name]) for f in fields(GBuffer) if f.name not in ("height", "width")}
+        return GBuffer(height=h, width=w, **kw)
+
+
+def _normalize(v: np.ndarray) -> np.ndarray:
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-20)
+
+
+def _screen_bary(xy_tri: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Screen-space barycentrics [K, 3] of points (x, y) w.r.t. triangles xy_tri [K, 3, 2] (any point, no clipping)."""
+    p0, p1, p2 = xy_tri[:, 0], xy_tri[:, 1], xy_tri[:, 2]
+    a = p1 - p0
+    b = p2 - p0
+    inv = 1.0 / (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
+    l1 = ((x - p0[:, 0]) * b[:, 1] - (y - p0[:, 1]) * b[:, 0]) * inv
+    l2 = (a[:, 0] * (y - p0[:, 1]) - a[:, 1] * (x - p0[:, 0])) * inv
+    return np.stack([1 - l1 - l2, l1, l2], 1)
+
+
+def _perspective(bary: np.ndarray, inv_z: np.ndarray) -> np.ndarray:
+    w = bary * inv_z
+    return w / w.sum(1, keepdims=True)
+
+
+def rasterize_view(mesh: Mesh, camera, near: float = 1e-3) -> GBuffer:
+    """Rasterize the mesh into one camera (`core.capture.Camera`), with depth testing."""
+    tri_c = mesh.triangle_corners  # [F, 3] corner ids
+    tri_v = mesh.corner_v[tri_c]
+    xy, z = camera.project(mesh.vertices)
+    # Triangles touching the near plane (or behind the camera) are dropped.
+    bad_v = ~(z > near)
+    ok_tri = ~bad_v[tri_v].any(1)
+    inv_z = np.where(z > near, 1.0 / np.maximum(z, near), 0.0)
+    tris_used = np.nonzero(ok_tri)[0]
+    pix, t_local, bary = rasterize_2d(xy, tri_v[tris_used], camera.h, camera.w, inv_depth=inv_z)
+    t = tris_used[t_local]
+    corners = tri_c[t]  # [K, 3]
+    verts = tri_v[t]
+    iz = inv_z[verts]
+    pb = _perspective(bary, iz)
+
+    def interp(attr_per_corner: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return np.einsum("kc,kcd->kd", b, attr_per_corner[corners])
+
+    uv_c = mesh.corner_uv_coords
+    uv = interp(uv_c, pb)
+    # Screen-space UV derivatives from the same triangle's plane, one pixel right / down.
+    px = (pix % camera.w).astype(np.float64) + 0.5
+    py = (pix // camera.w).astype(np.float64) + 0.5
+    xy_tri = xy[verts]
+    uv_dx = interp(uv_c, _perspective(_screen_bary(xy_tri, px + 1.0, py), iz)) - uv
+    uv_dy = interp(uv_c, _perspective(_screen_bary(xy_tri, px, py + 1.0), iz)) - uv
+
+    pos = np.einsum("kc,kcd->kd", pb, mesh.vertices[verts])
+    to_cam = camera.position[None] - pos
+    dist = np.linalg.norm(to_cam, axis=1)
+    view = to_cam / np.maximum(dist[:, None], 1e-20)
+    normal = _normalize(interp(mesh.corner_normals, pb))
+    tang, sgn = mesh.corner_tangents
+    tangent = _normalize(interp(tang, pb))
+    sign = np.where(interp(sgn[:, None], pb)[:, 0] < 0, -1.0, 1.0)
+    face = mesh.triangle_polygon[t]
+    front = (mesh.polygon_normals[face] * view).sum(1) > 0
+
+    f32 = lambda a: np.ascontiguousarray(a, dtype=np.float32)
+    return GBuffer(height=camera.h, width=camera.w, pix=pix.astype(np.int64), uv=f32(uv), duv_dx=f32(uv_dx),
+                   duv_dy=f32(uv_dy), dist=f32(dist), view=f32(view), normal=f32(normal), tangent=f32(tangent),
+                   sign=f32(sign), face=face.astype(np.int64), front=front)
+
+
+def _mesh_hash(mesh: Mesh) -> str:
+    h = hashlib.sha256(GBUFFER_VERSION.encode())
+    for a in (mesh.vertices, mesh.poly_start, mesh.corner_v, mesh.uvs, mesh.corner_uv, mesh.normals, mesh.corner_vn):
+        h.update(b"|" if a is None else np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def view_key(mesh_hash: str, camera) -> str:
+    h = hashlib.sha256(mesh_hash.encode())
+    h.update(np.asarray([camera.w, camera.h, camera.fl_x, camera.fl_y, camera.cx, camera.cy], dtype=np.float64).tobytes())
+    h.update(np.ascontiguousarray(camera.c2w, dtype=np.float64).tobytes())
+    return h.hexdigest()[:24]
+
+
+def default_cache_dir(capture_folder: Path) -> Path:
+    """Next to the capture (`<capture>/.dora_cache`), or the user cache when the capture is read-only."""
+    import os
+
+    d = Path(capture_folder) / ".dora_cache"
+    try:
+        d.mkdir(exist_ok=True)
+        if os.access(d, os.W_OK):
+            return d
+    except OSError:
+        pass
+    base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "dora_face" / "gbuffers"
+    base.mkdir(parents=True, exist_ok=True)
+    return base
+
+
+def rasterize_views(mesh: Mesh, cameras: list, cache_dir: Path | None = None,
+                    progress=None) -> list[GBuffer]:
+    """G-buffers for many views, cached on disk (keyed by a hash of mesh and camera) when cache_dir is set."""
+    from .fileio import atomic_path
+
+    mh = _mesh_hash(mesh) if cache_dir is not None else ""
+    out = []
+    for i, cam in enumerate(cameras):
+        gb = None
+        path = None
+        if cache_dir is not None:
+            path = Path(cache_dir) / f"gbuffer_{view_key(mh, cam)}.npz"
+            if path.is_file():
+                try:
+                    with np.load(path) as d:
+                        gb = GBuffer.from_arrays(d)
+                except Exception:
+                    gb = None  # a damaged cache file is simply rebuilt
+        if gb is None:
+            gb = rasterize_view(mesh, cam)
+            if path is not None:
+                with atomic_path(path) as tmp:
+                    with open(tmp, "wb") as f:
+                        np.savez(f, **gb.to_arrays())
+        out.append(gb)
+        if progress is not None:
+            progress(i + 1, len(cameras))
+    return out

@@ -1,0 +1,1062 @@
+"""Procedural Light-Stage-like facial reflectance maps (the demo prior's training data).
+
+Real Light Stage scans cannot ship, so the demo prior is trained on, and the
+synthetic captures use as ground truth, skin made here: `generate_subject(seed)`
+returns `Maps` in the ICT UV layout, placed with the template's 68 Multi-PIE
+landmarks.
+
+The model, in one paragraph: per texel, a skin chromophore state (melanin
+optical density `mel`, blood `hb`, a yellow "carotene/pheomelanin" term `yel`)
+goes through an empirical two-pigment absorption model to the linear diffuse
+albedo; hairs (brows, stubble, lashes) are composited over it. A height field
+(pores, a furrow network, wrinkles and folds whose depth grows with age, lip
+lines, moles, hair) gives the tangent-space normal, and the specular albedo is a
+regional T-zone map modulated by pores, cavities and oil blotches.
+
+Conventions
+- Everything is a function of (u, v), never of texel indices: feature sizes,
+  landmark placement and the random lattices and dot positions are defined in UV
+  units, and a map of N x N texels samples them at the texel centres
+  (`maps.uv_grid`: row 0 is the top row, v near 1). Detail finer than a texel is
+  band-limited (noise octaves fade out before Nyquist; dots and strokes are
+  blurred to at least ~0.6 texel), so a subject at 256 looks like its 4K map
+  downsampled.
+- Maps as in `core.maps`: diffuse [3, N, N] linear albedo in [0, 1]; specular
+  [1, N, N] in [0, 1] (F0 = 0.08 s); normal [3, N, N] unit tangent-space
+  (MikkTSpace, OpenGL: +X = increasing u, +Y = increasing v); roughness 0.4.
+- The height field `h` is in UV length units; the normal is
+  normalize(-dh/du, -dh/dv, 1) (a bump's normal leans towards -u on its +u side).
+- Randomness: every feature draws from its own numpy stream keyed by
+  (seed, name), so adding a feature does not change the others, and nothing
+  depends on the resolution.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+import zlib
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..errors import DoraError, SettingsError
+from ..fileio import linear_to_srgb, write_image_8bit, write_json
+from ..maps import DEFAULT_ROUGHNESS, Maps, uv_grid, write_maps
+from ..mesh import Template, load_template
+
+__all__ = ["SubjectParams", "Subject", "sample_params", "generate", "generate_subject", "height_to_normal",
+           "write_dataset", "contact_sheet", "closeups", "add_commands"]
+
+# Geometry fields (signed distances, region masks) are smooth, so they are built at
+# most at this resolution and upsampled; fine detail is always drawn at N.
+_GEOMETRY_RES = 512
+_TDT = torch.float32
+
+
+# ============================================================================ parameters
+
+
+@dataclass
+class SubjectParams:
+    """The sampled parameters of one subject (written to params.json)."""
+
+    seed: int
+    skin_tone: float          # 0 = very light .. 1 = very dark (melanin optical density mapped from it)
+    melanin: float            # epidermal melanin optical density (empirical units)
+    yellowness: float         # olive/yellow undertone
+    blood: float              # baseline dermal blood (relative)
+    age: float                # years; drives wrinkle depth, pore size, spots
+    masculinity: float        # 0..1: brow thickness, pores, oiliness, beard
+    has_stubble: bool
+    stubble_density: float
+    freckles: float           # 0 = none
+    n_moles: int
+    cheek_redness: float
+    nose_redness: float
+    under_eye_darkness: float
+    oiliness: float           # specular scale
+    pore_strength: float
+    brow_density: float
+    brow_thickness: float
+    hair_color: list          # linear RGB albedo of brow/beard hair
+    lip_blood: float
+    lip_melanin: float        # lip melanin relative to skin
+    wrinkles: float           # 0..1, from age
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+def _rng(seed: int, name: str) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, zlib.crc32(name.encode())]))
+
+
+def sample_params(seed: int) -> SubjectParams:
+    """Draw a subject's parameters (deterministic for a seed)."""
+    r = _rng(seed, "params")
+    tone = float(r.random())
+    mel = 0.1 * (math.exp(tone * math.log(201.0)) - 1.0)
+    male = r.random() < 0.5
+    masc = float(r.uniform(0.6, 1.0) if male else r.uniform(0.0, 0.4))
+    age = float(r.uniform(18, 75))
+    wr = float(np.clip((age - 22) / 50, 0, 1) ** 1.2)
+    freckle_p = 0.5 if tone < 0.3 else (0.2 if tone < 0.55 else 0.06)
+    freckles = float(r.uniform(0.25, 1.0)) if r.random() < freckle_p else 0.0
+    has_stubble = bool(male and r.random() < 0.6)
+    # hair: darker skin -> darker hair; light skin -> anything from black to blond/red
+    hr = r.random()
+    if tone > 0.5 or hr < 0.35:
+        hair = np.array([0.025, 0.020, 0.017]) * r.uniform(0.7, 1.4)
+    elif hr < 0.7:
+        hair = np.array([0.10, 0.060, 0.035]) * r.uniform(0.6, 1.3)
+    elif hr < 0.88:
+        hair = np.array([0.30, 0.21, 0.12]) * r.uniform(0.7, 1.1)
+    else:
+        hair = np.array([0.26, 0.09, 0.035]) * r.uniform(0.8, 1.2)
+    if age > 55 and r.random() < 0.5:  # greying brows
+        g = r.uniform(0.2, 0.6)
+        hair = hair * (1 - g) + np.array([0.32, 0.31, 0.30]) * g
+    return SubjectParams(
+        seed=int(seed), skin_tone=tone, melanin=mel,
+        yellowness=float(r.uniform(0.0, 0.35) * (1.0 - 0.5 * tone)),
+        blood=float(r.uniform(0.7, 1.35) * (1 + 0.15 * masc)),
+        age=age, masculinity=masc, has_stubble=has_stubble,
+        stubble_density=float(r.uniform(0.5, 1.0)) if has_stubble else 0.0,
+        freckles=freckles, n_moles=int(r.poisson(3.0)),
+        cheek_redness=float(r.uniform(0.0, 1.0) ** 1.5),
+        nose_redness=float(r.uniform(0.1, 1.0)),
+        under_eye_darkness=float(r.uniform(0.2, 1.0)),
+        oiliness=float(r.uniform(0.75, 1.25) * (1 + 0.1 * masc)),
+        pore_strength=float(r.uniform(0.7, 1.3) * (1 + 0.25 * masc) * (1 + 0.3 * wr)),
+        brow_density=float(r.uniform(0.6, 1.0)),
+        brow_thickness=float(r.uniform(0.75, 1.05) * (1 + 0.25 * masc)),
+        hair_color=[float(x) for x in hair],
+        lip_blood=float(r.uniform(2.0, 3.5)),
+        lip_melanin=float(r.uniform(0.55, 1.0) if tone < 0.5 else r.uniform(0.8, 1.3)),
+        wrinkles=wr,
+    )
+
+
+# ============================================================================ colour model
+
+# Fitted (least squares) so that melanin 0 .. 20 spans measured skin albedos from
+# very light (sRGB ~228,188,170) to very dark (~58,38,28): the optical density
+# D = s * ln(1 + mel * eps / s) saturates in green and blue first, which is what
+# makes dark skin brown rather than orange under a plain Beer-Lambert law.
+_C0 = torch.tensor([0.80, 0.56, 0.46])                 # bloodless, melanin-free base albedo
+_EPS_MEL = torch.tensor([1.0, 1.72, 2.87])
+_MEL_SAT = 0.873
+_EPS_HB = torch.tensor([0.10, 0.55, 0.45])             # oxy-haemoglobin: absorbs green and blue
+_EPS_YEL = torch.tensor([0.0, 0.25, 1.0])              # carotene / pheomelanin-like yellowing
+_EPS_DEOXY = torch.tensor([0.30, 0.22, 0.05])          # venous tint (under-eye): darkens red/green
+
+
+def chromophores_to_albedo(mel: torch.Tensor, hb: torch.Tensor, yel: torch.Tensor,
+                           deoxy: torch.Tensor | float = 0.0) -> torch.Tensor:
+    """[3, H, W] linear albedo from per-texel chromophore maps [H, W] (all >= 0)."""
+    e = lambda t: t.view(3, 1, 1)  # noqa: E731
+    d_mel = _MEL_SAT * torch.log1p(mel[None] * e(_EPS_MEL) / _MEL_SAT)
+    # blood shows less through dark epidermis (the light reaching the dermis is dimmer and redder)
+    vis = 1.0 / (1.0 + 0.08 * mel[None])
+    d = d_mel + e(_EPS_HB) * hb[None] * vis + e(_EPS_YEL) * yel[None] + e(_EPS_DEOXY) * deoxy * vis
+    return (e(_C0) * torch.exp(-d)).clamp(0.0, 1.0)
+
+
+def _luminance(c: torch.Tensor) -> torch.Tensor:
+    return 0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2]
+
+
+# ============================================================================ noise
+
+
+def _bspline_taps(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cubic B-spline taps for lattice coordinate x: (indices [n,4] into a lattice padded by 1, weights [n,4]).
+
+    The weights are normalized to unit L2 norm so that interpolated white noise
+    has unit variance everywhere (no lattice-aligned variance ripple).
+    """
+    i = torch.floor(x)
+    t = x - i
+    t2, t3 = t * t, t * t * t
+    w = torch.stack([(1 - t) ** 3, 3 * t3 - 6 * t2 + 4, -3 * t3 + 3 * t2 + 3 * t + 1, t3], 1) / 6
+    w = w / w.norm(dim=1, keepdim=True)
+    idx = i.long()[:, None] + torch.arange(-1, 3)[None] + 1
+    return idx, w
+
+
+def lattice_noise(n: int, freq: float | tuple[float, float], rng: np.random.Generator) -> torch.Tensor:
+    """[n, n] smooth unit-variance noise with `freq` lattice cells per UV unit (u, v may differ: anisotropic).
+
+    B-spline-interpolated Gaussian lattice, evaluated separably at the texel
+    centres: it only depends on (u, v), so every resolution sees the same field.
+    """
+    fu, fv = (freq, freq) if np.isscalar(freq) else freq
+    ku, kv = int(math.ceil(fu)) + 4, int(math.ceil(fv)) + 4
+    lat = torch.from_numpy(rng.standard_normal((kv, ku)).astype(np.float32))
+    ou, ov = rng.random(2)
+    c = (torch.arange(n, dtype=torch.float64) + 0.5) / n
+    iu, wu = _bspline_taps(c * fu + ou)
+    iv, wv = _bspline_taps((1.0 - c) * fv + ov)
+    wu, wv = wu.to(_TDT), wv.to(_TDT)
+    if max(ku, kv) <= 64:  # few lattice cells: dense matrices are fastest
+        mu = torch.zeros(n, ku, dtype=_TDT).scatter_add_(1, iu, wu)
+        mv = torch.zeros(n, kv, dtype=_TDT).scatter_add_(1, iv, wv)
+        return mv @ lat @ mu.T
+    rows = sum(wv[:, k, None] * lat[iv[:, k]] for k in range(4))        # [n, ku]
+    return sum(rows[:, iu[:, k]] * wu[None, :, k] for k in range(4))    # [n, n]
+
+
+def fbm(n: int, seed: int, name: str, base_freq: float, octaves: int, gain: float = 0.5,
+        lacunarity: float = 2.0, aniso: tuple[float, float] = (1.0, 1.0)) -> torch.Tensor:
+    """[n, n] fractal sum of `lattice_noise` octaves, unit variance at full bandwidth.
+
+    Octaves whose lattice is finer than ~1 texel fade out (band limit), so a
+    low resolution gets the blurred version of the same field.
+    """
+    out = torch.zeros(n, n, dtype=_TDT)
+    norm = 0.0
+    for k in range(octaves):
+        f = base_freq * lacunarity ** k
+        a = gain ** k
+        norm += a * a
+        fade = float(np.clip((n - f * max(aniso)) / (0.5 * n), 0.0, 1.0))
+        rng = _rng(seed, f"{name}/{k}")
+        if fade > 0:
+            out += (a * fade) * lattice_noise(n, (f * aniso[0], f * aniso[1]), rng)
+    return out / math.sqrt(norm)
+
+
+# ============================================================================ dots and strokes
+
+
+def _gauss_blur(img: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Separable Gaussian blur of [H, W] (zero padding), sigma in texels."""
+    if sigma < 0.05:
+        return img
+    r = max(1, int(math.ceil(3.0 * sigma)))
+    x = torch.arange(-r, r + 1, dtype=_TDT)
+    k = torch.exp(-0.5 * (x / sigma) ** 2)
+    k = k / k.sum()
+    y = F.conv2d(img[None, None], k.view(1, 1, 1, -1), padding=(0, r))
+    y = F.conv2d(y, k.view(1, 1, -1, 1), padding=(r, 0))
+    return y[0, 0]
+
+
+def splat(n: int, u: np.ndarray, v: np.ndarray, amp: np.ndarray | float, sigma_uv: float,
+          min_sigma_px: float = 0.6) -> torch.Tensor:
+    """[n, n] sum of Gaussian dots of peak `amp` and radius `sigma_uv` at UV points (u, v).
+
+    Dots are splatted bilinearly and blurred; below `min_sigma_px` texels the
+    blur is wider and the peak lower, with the same integral (band limit).
+    Only the bounding box of the dots is blurred.
+    """
+    out = torch.zeros(n, n, dtype=_TDT)
+    u = np.asarray(u, np.float64).ravel()
+    v = np.asarray(v, np.float64).ravel()
+    if u.size == 0:
+        return out
+    amp = np.asarray(amp, np.float64)
+    amp = amp.ravel() if amp.size == u.size else np.broadcast_to(amp, u.shape)
+    s_px = sigma_uv * n
+    s_eff = max(s_px, min_sigma_px)
+    w = amp * 2 * math.pi * s_px * s_px
+    x, y = u * n - 0.5, (1.0 - v) * n - 0.5
+    m = int(math.ceil(3 * s_eff)) + 2
+    c0, c1 = max(int(np.floor(x.min())) - m, 0), min(int(np.ceil(x.max())) + m, n - 1)
+    r0, r1 = max(int(np.floor(y.min())) - m, 0), min(int(np.ceil(y.max())) + m, n - 1)
+    if c1 < c0 or r1 < r0:
+        return out
+    h, wd = r1 - r0 + 1, c1 - c0 + 1
+    xs, ys = x - c0, y - r0
+    x0, y0 = np.floor(xs), np.floor(ys)
+    fx, fy = xs - x0, ys - y0
+    x0, y0 = x0.astype(np.int64), y0.astype(np.int64)
+    acc = np.zeros(h * wd)
+    for dy, dx, ww in ((0, 0, (1 - fx) * (1 - fy)), (0, 1, fx * (1 - fy)), (1, 0, (1 - fx) * fy), (1, 1, fx * fy)):
+        xi, yi = x0 + dx, y0 + dy
+        ok = (xi >= 0) & (xi < wd) & (yi >= 0) & (yi < h)
+        acc += np.bincount(yi[ok] * wd + xi[ok], weights=(w * ww)[ok], minlength=h * wd)
+    box = torch.from_numpy(acc.reshape(h, wd).astype(np.float32))
+    out[r0:r1 + 1, c0:c1 + 1] = _gauss_blur(box, s_eff)
+    return out
+
+
+def _resample_polylines(pts: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points every <= `spacing` (UV) along polylines [S, P, 2]: (u, v, t in [0,1] along the stroke, stroke id)."""
+    seg = np.linalg.norm(np.diff(pts, axis=1), axis=2)          # [S, P-1]
+    length = seg.sum(1)
+    m = max(2, int(math.ceil(length.max() / spacing)) + 1)
+    t = np.linspace(0.0, 1.0, m)
+    cum = np.concatenate([np.zeros((len(pts), 1)), np.cumsum(seg, 1)], 1) / np.maximum(length[:, None], 1e-12)
+    out = np.empty((len(pts), m, 2))
+    for s in range(len(pts)):  # np.interp per stroke; S is at most a few thousand
+        out[s, :, 0] = np.interp(t, cum[s], pts[s, :, 0])
+        out[s, :, 1] = np.interp(t, cum[s], pts[s, :, 1])
+    return out, np.broadcast_to(t, (len(pts), m)), length
+
+
+def strokes(n: int, pts: np.ndarray, amp: np.ndarray | float, sigma_uv: float,
+            taper: float = 0.0, min_sigma_px: float = 0.6) -> torch.Tensor:
+    """[n, n] Gaussian-profile lines of peak `amp` (per stroke) along polylines `pts` [S, P, 2] (UV).
+
+    `taper` in [0, 1] fades each stroke towards its end (hair tips).
+    """
+    pts = np.asarray(pts, np.float64)
+    if pts.size == 0:
+        return torch.zeros(n, n, dtype=_TDT)
+    s_eff = max(sigma_uv * n, min_sigma_px) / n
+    spacing = min(0.5 / n, 0.5 * s_eff)
+    p, t, length = _resample_polylines(pts, spacing)
+    amp = np.broadcast_to(np.asarray(amp, np.float64), (len(pts),))
+    ds = length / (p.shape[1] - 1)                               # UV spacing of each stroke's points
+    # a line of dots spaced ds with peak a has a line density a*sqrt(2 pi)*sigma: convert to dot peaks
+    dot_amp = amp * ds / (math.sqrt(2 * math.pi) * sigma_uv)
+    w = dot_amp[:, None] * (1.0 - taper * t)
+    w[:, [0, -1]] *= 0.5
+    return splat(n, p[..., 0], p[..., 1], w, sigma_uv, min_sigma_px)
+
+
+def _jittered_points(rng: np.random.Generator, spacing: float, lo=(0.0, 0.0), hi=(1.0, 1.0)) -> np.ndarray:
+    """[K, 2] one random point per cell of a `spacing` grid over the box lo..hi (blue-noise-like)."""
+    nu = max(1, int(round((hi[0] - lo[0]) / spacing)))
+    nv = max(1, int(round((hi[1] - lo[1]) / spacing)))
+    g = np.stack(np.meshgrid(np.arange(nu), np.arange(nv), indexing="xy"), -1).reshape(-1, 2).astype(np.float64)
+    g += rng.random(g.shape)
+    return np.asarray(lo) + g * [(hi[0] - lo[0]) / nu, (hi[1] - lo[1]) / nv]
+
+
+def _sample_field(field: torch.Tensor, uv: np.ndarray) -> np.ndarray:
+    """Bilinear lookup of an [H, W] field at UV points [K, 2]."""
+    if len(uv) == 0:
+        return np.zeros(0)
+    g = torch.from_numpy(np.stack([uv[:, 0] * 2 - 1, (1 - uv[:, 1]) * 2 - 1], 1).astype(np.float32))
+    return F.grid_sample(field[None, None], g[None, None], mode="bilinear", align_corners=False,
+                         padding_mode="border")[0, 0, 0].numpy().astype(np.float64)
+
+
+# ============================================================================ geometry from landmarks
+
+
+def _catmull_rom(p: np.ndarray, samples: int = 16, closed: bool = False) -> np.ndarray:
+    """Dense centripetal-free (uniform) Catmull-Rom curve through points [K, 2]."""
+    p = np.asarray(p, np.float64)
+    if closed:
+        q = np.concatenate([p[-1:], p, p[:2]])
+    else:
+        q = np.concatenate([2 * p[:1] - p[1:2], p, 2 * p[-1:] - p[-2:-1]])
+    t = np.linspace(0, 1, samples, endpoint=False)[:, None]
+    segs = []
+    for i in range(1, len(q) - 2):
+        p0, p1, p2, p3 = q[i - 1], q[i], q[i + 1], q[i + 2]
+        segs.append(0.5 * (2 * p1 + (-p0 + p2) * t + (2 * p0 - 5 * p1 + 4 * p2 - p3) * t ** 2
+                           + (-p0 + 3 * p1 - 3 * p2 + p3) * t ** 3))
+    out = np.concatenate(segs)
+    return np.concatenate([out, out[:1]]) if closed else np.concatenate([out, p[-1:]])
+
+
+def _polyline_distance(U: torch.Tensor, V: torch.Tensor, poly: np.ndarray, closed: bool = False) -> torch.Tensor:
+    """Unsigned distance (UV) from texels to a polyline; signed (negative inside) when closed."""
+    P = torch.from_numpy(np.asarray(poly, np.float32))
+    a, b = P[:-1], P[1:]
+    best = torch.full(U.shape, 1e9, dtype=_TDT)
+    for k in range(0, len(a), 32):  # chunks of segments keep memory flat
+        aa, bb = a[k:k + 32], b[k:k + 32]
+        ab = bb - aa
+        px = U[..., None] - aa[:, 0]
+        py = V[..., None] - aa[:, 1]
+        t = ((px * ab[:, 0] + py * ab[:, 1]) / (ab * ab).sum(1).clamp_min(1e-12)).clamp(0, 1)
+        d = torch.hypot(px - t * ab[:, 0], py - t * ab[:, 1]).amin(-1)
+        best = torch.minimum(best, d)
+    if not closed:
+        return best
+    # even-odd rule for the sign
+    inside = torch.zeros(U.shape, dtype=torch.bool)
+    for (x1, y1), (x2, y2) in zip(P[:-1].tolist(), P[1:].tolist()):
+        if y1 == y2:
+            continue
+        cond = (V >= min(y1, y2)) & (V < max(y1, y2))
+        xc = x1 + (V - y1) * (x2 - x1) / (y2 - y1)
+        inside ^= cond & (U < xc)
+    return torch.where(inside, -best, best)
+
+
+def _smoothstep(e0: float, e1: float, x: torch.Tensor) -> torch.Tensor:
+    t = ((x - e0) / (e1 - e0)).clamp(0, 1)
+    return t * t * (3 - 2 * t)
+
+
+def _blob(U, V, c, r, angle: float = 0.0) -> torch.Tensor:
+    """Smooth elliptical bump: 1 at the centre c, 0 beyond radii r (UV), rotated by angle (radians)."""
+    du, dv = U - float(c[0]), V - float(c[1])
+    ca, sa = math.cos(angle), math.sin(angle)
+    x = (du * ca + dv * sa) / r[0]
+    y = (-du * sa + dv * ca) / r[1]
+    q = (x * x + y * y).clamp(max=1.0)
+    return (1 - q) ** 2
+
+
+@dataclass
+class _Layout:
+    """Landmark-derived curves and points of the template's UV layout (numpy, UV units)."""
+
+    lm: np.ndarray
+
+    def __post_init__(self):
+        lm = self.lm
+        self.jaw = lm[0:17]
+        self.brows = (lm[17:22], lm[22:27][::-1])          # each ordered tail -> head (towards the nose)
+        self.eyes = (lm[36:42], lm[42:48])
+        self.eye_c = (lm[36:42].mean(0), lm[42:48].mean(0))
+        self.outer_corner = (lm[36], lm[45])
+        self.nose_tip = lm[30]
+        self.nose_base = lm[31:36]
+        self.alae = (lm[31], lm[35])
+        self.mouth_outer = lm[48:60]
+        self.mouth_c = 0.5 * (lm[62] + lm[66])
+        self.mouth_corners = (lm[48], lm[54])
+        self.upper_lip = lm[48:55]                           # outer contour, corner to corner over the top
+        self.lower_lip = np.concatenate([lm[54:60], lm[48:49]])
+        self.inner_mid = 0.5 * (lm[60:65] + np.concatenate([lm[60:61], lm[67:63:-1]]))
+        self.eye_dist = float(np.linalg.norm(self.eye_c[1] - self.eye_c[0]))
+        self.brow_v = float(lm[17:27, 1].mean())
+        self.center_u = float(lm[27:31, 0].mean())
+
+    def jaw_v(self, u: np.ndarray) -> np.ndarray:
+        return np.interp(u, self.jaw[:, 0], self.jaw[:, 1])
+
+
+# ============================================================================ the generator
+
+
+@dataclass
+class Subject:
+    """A generated subject: its maps, the intermediate fields, and its parameters."""
+
+    maps: Maps
+    height: torch.Tensor        # [N, N] UV length units
+    melanin: torch.Tensor       # [N, N]
+    blood: torch.Tensor         # [N, N]
+    params: SubjectParams
+
+
+def generate_subject(seed: int, resolution: int = 1024, template: Template | None = None) -> Maps:
+    """The reflectance maps of procedural subject `seed` at `resolution` (deterministic)."""
+    return generate(seed, resolution, template).maps
+
+
+def height_to_normal(h: torch.Tensor, strength: float = 1.0) -> torch.Tensor:
+    """[3, N, N] unit tangent-space normal of a height field [N, N] given in UV length units.
+
+    n = normalize(-k dh/du, -k dh/dv, 1) with central differences; row 0 is the
+    top (largest v), so dh/dv is (row above - row below) / (2 / N).
+    """
+    n = h.shape[-1]
+    hp = F.pad(h[None, None], (1, 1, 1, 1), mode="replicate")[0, 0]
+    dhdu = (hp[1:-1, 2:] - hp[1:-1, :-2]) * (n / 2.0)
+    dhdv = (hp[:-2, 1:-1] - hp[2:, 1:-1]) * (n / 2.0)
+    nrm = torch.stack([-strength * dhdu, -strength * dhdv, torch.ones_like(h)])
+    return nrm / nrm.norm(dim=0, keepdim=True)
+
+
+def generate(seed: int, resolution: int = 1024, template: Template | None = None,
+             params: SubjectParams | None = None) -> Subject:
+    """Generate subject `seed` with its intermediate fields (see module docstring)."""
+    n = int(resolution)
+    if n < 16:
+        raise SettingsError(f"resolution {resolution}: procedural maps need at least 16 texels. Fix: pass 256 or more.")
+    template = template or load_template()
+    p = params or sample_params(seed)
+    L = _Layout(np.asarray(template.landmark_uvs, np.float64))
+    return _Generator(n, L, p).run()
+
+
+class _Generator:
+    def __init__(self, n: int, layout: _Layout, p: SubjectParams):
+        self.n, self.L, self.p, self.seed = n, layout, p, p.seed
+        self.ng = min(n, _GEOMETRY_RES)
+        uv = uv_grid(self.ng)
+        self.Ug, self.Vg = uv[0], uv[1]
+
+    # ---------------------------------------------------------------- helpers
+    def rng(self, name: str) -> np.random.Generator:
+        return _rng(self.seed, name)
+
+    def up(self, x: torch.Tensor, mode: str = "bilinear") -> torch.Tensor:
+        """Geometry-resolution field [ng, ng] -> [n, n]."""
+        if x.shape[-1] == self.n:
+            return x
+        return F.interpolate(x[None, None], size=(self.n, self.n), mode=mode, align_corners=False)[0, 0]
+
+    def noise(self, name, f0, octaves, gain=0.5, aniso=(1.0, 1.0), res=None):
+        return fbm(res or self.n, self.seed, name, f0, octaves, gain, aniso=aniso)
+
+    # ---------------------------------------------------------------- regions
+    def regions(self) -> dict[str, torch.Tensor]:
+        """Soft region masks at the geometry resolution (0..1)."""
+        L, U, V = self.L, self.Ug, self.Vg
+        e = L.eye_dist
+        r = {}
+        # noise-warped coordinates so region borders are not perfect ellipses
+        wu = 0.012 * self.noise("region-warp-u", 6, 3, res=self.ng)
+        wv = 0.012 * self.noise("region-warp-v", 6, 3, res=self.ng)
+        Uw, Vw = U + wu, V + wv
+        brow_top = L.brow_v + 0.03
+        r["forehead"] = (_smoothstep(brow_top - 0.01, brow_top + 0.04, Vw)
+                         * (1 - _smoothstep(0.93, 0.99, Vw))
+                         * _smoothstep(0.10, 0.24, Uw) * (1 - _smoothstep(0.76, 0.90, Uw)))
+        nose = _blob(Uw, Vw, (L.center_u, L.nose_tip[1] - 0.01), (0.085, 0.09))
+        bridge = _blob(Uw, Vw, (L.center_u, (L.lm[27, 1] + L.nose_tip[1]) / 2 + 0.02), (0.045, 0.11))
+        r["nose"] = torch.maximum(nose, bridge)
+        r["nose_tip"] = torch.maximum(_blob(U, V, (L.center_u, L.nose_tip[1] - 0.035), (0.05, 0.045)),
+                                      torch.maximum(_blob(U, V, L.alae[0] + [-0.005, 0.01], (0.03, 0.03)),
+                                                    _blob(U, V, L.alae[1] + [0.005, 0.01], (0.03, 0.03))))
+        cheeks = []
+        for side, ec in zip((-1, 1), L.eye_c):
+            c = (ec[0] + side * 0.02, ec[1] - 0.17)
+            cheeks.append(_blob(Uw, Vw, c, (0.115, 0.12)))
+        r["cheeks"] = torch.maximum(*cheeks)
+        ue, lid = [], []
+        for ec in L.eye_c:
+            ue.append(_blob(Uw, Vw, (ec[0] + 0.005, ec[1] - 0.035), (0.075, 0.032)))
+            lid.append(_blob(U, V, (ec[0], ec[1] + 0.028), (0.07, 0.035)))
+        r["under_eye"] = torch.maximum(*ue)
+        r["eyelid"] = torch.maximum(*lid)
+        r["perioral"] = _blob(Uw, Vw, L.mouth_c + [0, 0.01], (0.16, 0.14)) ** 0.7
+        r["chin"] = _blob(Uw, Vw, (L.center_u, L.lm[8, 1] + 0.05), (0.13, 0.07))
+        jv = torch.from_numpy(L.jaw_v(U[0].numpy().astype(np.float64)).astype(np.float32))[None, :]
+        r["neck"] = 1 - _smoothstep(-0.06, 0.01, Vw - jv)
+        r["ears"] = ((1 - _smoothstep(0.045, 0.085, U)) + _smoothstep(0.915, 0.955, U)) * \
+            _smoothstep(0.30, 0.36, V) * (1 - _smoothstep(0.66, 0.72, V))
+        r["scalp"] = _smoothstep(0.92, 0.99, Vw)
+        r["tzone"] = torch.maximum(r["forehead"] * (1 - 0.3 * _smoothstep(0.25, 0.05, (U - 0.5).abs())),
+                                   r["nose"])
+        return r
+
+    def lip_sdf(self) -> torch.Tensor:
+        """Signed distance (UV) to the smoothed outer lip contour at the geometry resolution."""
+        contour = _catmull_rom(self.L.mouth_outer, samples=12, closed=True)
+        return _polyline_distance(self.Ug, self.Vg, contour, closed=True)
+
+    def beard_mask(self) -> torch.Tensor:
+        """Where stubble grows: cheeks below a line from the sideburn to the nose, chin, upper neck; no lips."""
+        L, U, V = self.L, self.Ug, self.Vg
+        side = 0.5 * (L.lm[0] + L.lm[1])
+        ala_r, ala_l = L.alae
+        pts_u = np.array([0.0, side[0], L.lm[3, 0] + 0.06, ala_r[0] - 0.035, L.center_u,
+                          ala_l[0] + 0.035, L.lm[13, 0] - 0.06, 1 - side[0] + 2 * (L.center_u - 0.5), 1.0])
+        pts_v = np.array([side[1] + 0.06, side[1], L.lm[3, 1] + 0.02, ala_r[1] - 0.02, L.lm[33, 1] - 0.012,
+                          ala_l[1] - 0.02, L.lm[13, 1] + 0.02, side[1], side[1] + 0.06])
+        top = torch.from_numpy(np.interp(U[0].numpy(), pts_u, pts_v).astype(np.float32))[None, :]
+        jv = torch.from_numpy(L.jaw_v(U[0].numpy().astype(np.float64)).astype(np.float32))[None, :]
+        wu = 0.01 * self.noise("beard-warp", 8, 3, res=self.ng)
+        m = (1 - _smoothstep(-0.02, 0.01, V + wu - top)) * _smoothstep(-0.13, -0.05, V - jv)
+        m = m * _smoothstep(0.035, 0.10, U) * (1 - _smoothstep(0.90, 0.965, U))
+        return m
+
+    # ---------------------------------------------------------------- features
+    def pores(self, reg, lips) -> tuple[torch.Tensor, torch.Tensor]:
+        """(depth field >= 0, coverage 0..1) of the pores, at N."""
+        n, p = self.n, self.p
+        r = self.rng("pores")
+        pts = _jittered_points(r, 0.0036)
+        dens = (0.55 + 0.45 * reg["nose"] + 0.35 * reg["cheeks"] + 0.15 * reg["forehead"] + 0.2 * reg["chin"]
+                - 0.35 * reg["eyelid"] - 0.25 * reg["under_eye"] - 0.3 * reg["neck"] - 0.4 * reg["scalp"]
+                - 0.3 * reg["ears"]).clamp(0.05, 1.0) * (1 - lips)
+        big = (reg["nose"] * 0.8 + reg["cheeks"] * 0.55 + reg["chin"] * 0.3 + reg["forehead"] * 0.25).clamp(0, 1)
+        d = _sample_field(dens, pts)
+        b = _sample_field(big, pts)
+        keep = r.random(len(pts)) < d
+        pts, b = pts[keep], b[keep]
+        depth = r.lognormal(0.0, 0.35, len(pts)) * p.pore_strength
+        large = r.random(len(pts)) < b
+        h = torch.zeros(n, n, dtype=_TDT)
+        for sel, sig, amp in ((~large, 0.00048, 2.6e-5), (large, 0.00075, 4.2e-5)):
+            h += splat(n, pts[sel, 0], pts[sel, 1], depth[sel] * amp, sig)
+        cov = (h / 4e-5).clamp(0, 1.5) / 1.5
+        return h, cov
+
+    def furrows(self, reg) -> torch.Tensor:
+        """Fine furrow network of the skin surface (zero-crossings of two noise fields), <= 0."""
+        n = self.n
+        a = self.noise("furrow-a", 170, 2, gain=0.5)
+        b = self.noise("furrow-b", 240, 2, gain=0.5)
+        g = torch.exp(-(a / 0.3) ** 2) + 0.7 * torch.exp(-(b / 0.3) ** 2)
+        amt = self.up(1.0 - 0.5 * reg["nose"] - 0.4 * reg["scalp"] + 0.3 * reg["under_eye"] + 0.3 * reg["neck"])
+        return -g * amt * (1.5e-5 * (0.7 + 0.8 * self.p.wrinkles)) * min(1.0, n / 1024.0) ** 0.0
+
+    def wrinkles(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(height <= 0 at N, crease coverage 0..1) of expression wrinkles and folds."""
+        n, L, p = self.n, self.L, self.p
+        r = self.rng("wrinkles")
+        w = p.wrinkles
+        fine, fine_a, broad, broad_a = [], [], [], []
+
+        def wobbly(u0, u1, vfun, k=24, amp=0.002):
+            uu = np.linspace(u0, u1, k)
+            ph = r.uniform(0, 2 * np.pi, 3)
+            wob = amp * (np.sin(uu * 37 + ph[0]) * 0.5 + np.sin(uu * 83 + ph[1]) * 0.3 + np.sin(uu * 151 + ph[2]) * 0.2)
+            return np.stack([uu, vfun(uu) + wob], 1)
+
+        # forehead: horizontal lines, broken into segments
+        brow_top = L.brow_v + 0.035
+        n_lines = int(r.integers(2, 5) + round(2 * w))
+        for i in range(n_lines):
+            v0 = brow_top + 0.012 + i * r.uniform(0.011, 0.02)
+            if v0 > 0.93:
+                break
+            bend = r.uniform(0.05, 0.3)
+            u = 0.30 + r.uniform(-0.06, 0.04)
+            while u < 0.7:
+                length = r.uniform(0.06, 0.25)
+                u1 = min(u + length, 0.72 + r.uniform(-0.04, 0.04))
+                if u1 - u > 0.02:
+                    line = wobbly(u, u1, lambda x: v0 - bend * (x - 0.5) ** 2, amp=0.0025)
+                    fine.append(line)
+                    fine_a.append(r.uniform(0.4, 1.0) * (0.15 + w))
+                u = u1 + r.uniform(0.0, 0.04)
+        # glabella (frown) lines
+        if w > 0.25 or r.random() < 0.3:
+            for s in (-1, 1):
+                if r.random() < 0.8:
+                    u0 = L.center_u + s * r.uniform(0.008, 0.022)
+                    vv = np.linspace(L.brow_v - 0.035, L.brow_v + 0.02, 8)
+                    line = np.stack([u0 + s * 0.1 * (vv - vv[0]) + r.normal(0, 0.0008, 8), vv], 1)
+                    fine.append(line)
+                    fine_a.append(r.uniform(0.5, 1.0) * (0.2 + w))
+        # crow's feet: rays from the outer eye corners
+        for s, c in zip((-1, 1), L.outer_corner):
+            k = int(r.integers(2, 4) + round(6 * w))
+            for ang in np.sort(r.uniform(-0.9, 0.55, k)):
+                ln = r.uniform(0.015, 0.035) * (0.6 + 0.6 * w)
+                d = np.array([s * math.cos(ang), math.sin(ang)])
+                t = np.linspace(0, 1, 8)[:, None]
+                curve = r.uniform(-0.15, 0.15)
+                nrm = np.array([-d[1], d[0]])
+                start = c + np.array([s * 0.012, -0.002]) + r.normal(0, 0.002, 2)
+                line = start + t * ln * d + curve * ln * (t * (1 - t)) * nrm
+                fine.append(line)
+                fine_a.append(r.uniform(0.5, 1.0) * (0.08 + w))
+        # under-eye lines follow the lower lid
+        for eye in L.eyes:
+            lower = eye[[3, 4, 5, 0]] if eye[0, 0] > eye[3, 0] else eye[[0, 5, 4, 3]]
+            for j in range(int(r.integers(1, 3) + round(w))):
+                off = 0.012 + 0.008 * j + r.uniform(0, 0.004)
+                line = _catmull_rom(lower * [1, 1] + [0, -off], samples=6)
+                mid = line.mean(0)
+                line = mid + (line - mid) * r.uniform(0.6, 1.0)
+                fine.append(line)
+                fine_a.append(r.uniform(0.3, 0.8) * (0.1 + w))
+        # nasolabial folds: a broad groove with a crease in it
+        for s, ala, mc in zip((-1, 1), L.alae, L.mouth_corners):
+            pts = np.array([ala + [s * 0.018, 0.006], 0.5 * (ala + mc) + [s * 0.045, 0.0],
+                            mc + [s * 0.038, -0.015], mc + [s * 0.03, -0.06 - 0.03 * w]])
+            line = _catmull_rom(pts, samples=8)
+            broad.append(line)
+            broad_a.append(r.uniform(0.7, 1.2) * (0.35 + w))
+            fine.append(line[: int(len(line) * r.uniform(0.4, 0.9))])
+            fine_a.append(r.uniform(0.3, 0.7) * (0.1 + w))
+        # marionette lines and neck rings for older subjects
+        if w > 0.3:
+            for s, mc in zip((-1, 1), L.mouth_corners):
+                line = np.array([mc + [s * 0.01, -0.008], mc + [s * 0.016, -0.04], mc + [s * 0.012, -0.07]])
+                broad.append(_catmull_rom(line, samples=6))
+                broad_a.append(0.6 * w)
+        for i in range(int(r.integers(1, 3) + round(2 * w))):
+            v0 = L.jaw_v(np.array([0.5]))[0] - 0.07 - 0.035 * i + r.uniform(-0.01, 0.01)
+            fine.append(wobbly(0.3 + r.uniform(-0.05, 0.05), 0.7 + r.uniform(-0.05, 0.05),
+                               lambda x: v0 - 0.2 * (x - 0.5) ** 2, amp=0.003))
+            fine_a.append(r.uniform(0.3, 0.8) * (0.15 + w))
+
+        h = torch.zeros(n, n, dtype=_TDT)
+        cov = torch.zeros(n, n, dtype=_TDT)
+        for line, a in zip(fine, fine_a):
+            line = _catmull_rom(line, samples=4) if len(line) < 12 else line
+            narrow = strokes(n, line[None], a, 0.0006, taper=0.3)
+            h -= 4.0e-5 * narrow + 3.0e-5 * strokes(n, line[None], a, 0.0022)
+            cov += narrow
+        if broad:
+            ng = self.ng
+            hb = torch.zeros(ng, ng, dtype=_TDT)
+            for line, a in zip(broad, broad_a):
+                hb -= 2.2e-4 * strokes(ng, line[None], a, 0.006)
+            h += self.up(hb, "bicubic")
+        return h, cov.clamp(0, 1)
+
+    def brow_hairs(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(coverage at N, hair root density at geometry res) of the eyebrows: many thin curved strokes."""
+        n, p = self.n, self.p
+        r = self.rng("brows")
+        all_lines, all_amp = [], []
+        for side, pts in zip((-1, 1), self.L.brows):
+            curve = _catmull_rom(pts, samples=12)               # tail -> head
+            seg = np.linalg.norm(np.diff(curve, axis=0), axis=1)
+            cum = np.concatenate([[0], np.cumsum(seg)])
+            total = cum[-1]
+            k = int(520 * p.brow_density * p.brow_thickness)
+            s = np.sqrt(r.random(k)) * 1.06 - 0.03          # more hairs towards the head
+            s = np.clip(s, 0, 1)
+            pos = np.stack([np.interp(s * total, cum, curve[:, 0]), np.interp(s * total, cum, curve[:, 1])], 1)
+            tan = np.stack([np.interp(s * total, cum[1:], np.diff(curve[:, 0]) / np.maximum(seg, 1e-9)),
+                            np.interp(s * total, cum[1:], np.diff(curve[:, 1]) / np.maximum(seg, 1e-9))], 1)
+            tan /= np.linalg.norm(tan, axis=1, keepdims=True)
+            nrm = np.stack([-tan[:, 1], tan[:, 0]], 1)
+            nrm *= np.sign(nrm[:, 1:2] + 1e-9)                  # pointing up (+v)
+            half = 0.5 * p.brow_thickness * (0.010 + 0.020 * s ** 0.8)
+            o = r.uniform(-1, 1, k) ** 1.0
+            root = pos + nrm * ((o - 0.25) * half)[:, None]
+            # direction: towards the tail (-tan), converging on the centre line; upward at the head
+            ang = -0.45 * o + r.normal(0, 0.12, k)
+            back = -tan
+            d = back * np.cos(ang)[:, None] + nrm * np.sin(ang)[:, None]
+            head = np.clip((s - 0.8) / 0.2, 0, 1)[:, None]
+            up = np.array([0.0, 1.0]) + np.stack([side * 0.35 * np.ones(k), np.zeros(k)], 1) * 0 - back * 0.3
+            up /= np.linalg.norm(up, axis=1, keepdims=True)
+            d = d * (1 - head) + up * head
+            d /= np.linalg.norm(d, axis=1, keepdims=True)
+            length = r.uniform(0.010, 0.020, k) * (1 + 0.3 * p.masculinity) * (0.75 + 0.35 * (1 - np.abs(o)))
+            bend = r.normal(0, 0.12, k) - 0.12 * o
+            t = np.linspace(0, 1, 6)[None, :, None]
+            dn = np.stack([-d[:, 1], d[:, 0]], 1)
+            lines = root[:, None] + t * (length[:, None, None] * d[:, None]) \
+                + (bend * length)[:, None, None] * (t ** 2) * dn[:, None]
+            all_lines.append(lines)
+            all_amp.append(r.uniform(0.6, 1.0, k) * (1 - 0.5 * np.clip(np.abs(o) - 0.6, 0, 1)))
+        lines = np.concatenate(all_lines)
+        amp = np.concatenate(all_amp)
+        cov = strokes(n, lines, amp, 0.00035, taper=0.5)
+        dens = strokes(self.ng, lines, amp * 0.08, 0.004)
+        return cov, dens
+
+    def stubble(self, beard: torch.Tensor, lips_g: torch.Tensor) -> torch.Tensor:
+        """Coverage at N of short beard hairs (dots/dashes), or zeros."""
+        n, p = self.n, self.p
+        if not p.has_stubble:
+            return torch.zeros(n, n, dtype=_TDT)
+        r = self.rng("stubble")
+        pts = _jittered_points(r, 0.0042, lo=(0.0, 0.0), hi=(1.0, 0.62))
+        m = _sample_field(beard * (1 - _smoothstep(-0.012, 0.004, -lips_g)), pts)
+        keep = r.random(len(pts)) < m * p.stubble_density
+        pts = pts[keep]
+        k = len(pts)
+        if k == 0:
+            return torch.zeros(n, n, dtype=_TDT)
+        ang = -np.pi / 2 + r.normal(0, 0.5, k) + (pts[:, 0] - 0.5) * 1.5
+        d = np.stack([np.cos(ang), np.sin(ang)], 1)
+        length = r.uniform(0.0008, 0.0028, k)
+        t = np.linspace(0, 1, 3)[None, :, None]
+        lines = pts[:, None] + t * (length[:, None, None] * d[:, None])
+        return strokes(n, lines, r.uniform(0.5, 1.0, k), 0.00045)
+
+    def spots(self, reg, lips_g) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(melanin gain at N, mole height at N, mole cover at N) for freckles, age spots and moles."""
+        n, p = self.n, self.p
+        r = self.rng("spots")
+        gain = torch.zeros(n, n, dtype=_TDT)
+        face = (1 - reg["scalp"]) * (1 - 0.8 * reg["neck"]) * (1 - _smoothstep(-0.01, 0.01, -lips_g))
+        if p.freckles > 0:
+            pts = _jittered_points(r, 0.0055)
+            where = (0.9 * reg["cheeks"] + 1.0 * reg["nose"] + 0.35 * reg["forehead"] + 0.2) * face
+            keep = r.random(len(pts)) < _sample_field(where.clamp(0, 1), pts) * p.freckles * 0.55
+            pts = pts[keep]
+            a = r.lognormal(-0.3, 0.5, len(pts)) * 1.1
+            sig = r.uniform(0.0010, 0.0024, len(pts))
+            for lo, hi in ((0.0010, 0.0015), (0.0015, 0.0019), (0.0019, 0.0025)):
+                sel = (sig >= lo) & (sig < hi)
+                gain += splat(n, pts[sel, 0], pts[sel, 1], a[sel], 0.5 * (lo + hi))
+        if p.wrinkles > 0.4:  # age spots (solar lentigines): few, larger, faint
+            k = int(r.poisson(12 * p.wrinkles))
+            pts = r.uniform([0.2, 0.35], [0.8, 0.95], (k, 2))
+            keep = r.random(k) < _sample_field(face * (reg["forehead"] + reg["cheeks"] + 0.3).clamp(0, 1), pts)
+            gain += splat(n, pts[keep, 0], pts[keep, 1], r.uniform(0.3, 0.8, int(keep.sum())), 0.005)
+        # moles: rejection-sampled on facial skin
+        mh = torch.zeros(n, n, dtype=_TDT)
+        mc = torch.zeros(n, n, dtype=_TDT)
+        cand = r.uniform([0.12, 0.18], [0.88, 0.93], (60, 2))
+        ok = r.random(60) < _sample_field(face * (1 - 0.9 * reg["eyelid"]), cand)
+        moles = cand[ok][: p.n_moles]
+        for (u, v) in moles:
+            sig = r.uniform(0.0012, 0.0028)
+            dark = r.uniform(2.0, 6.0)
+            raised = r.uniform(0.0, 1.0) ** 2
+            c = splat(n, [u], [v], 1.0, sig, min_sigma_px=0.8)
+            core = (c * 2.0).clamp(0, 1)
+            gain += dark * core
+            mc += core
+            mh += raised * 2.0e-4 * sig / 0.002 * c
+        return gain, mh, mc.clamp(0, 1)
+
+    def lash_lines(self) -> torch.Tensor:
+        """Coverage at N of the dark lash line along the lid margins."""
+        lines, amp = [], []
+        for eye in self.L.eyes:
+            ring = _catmull_rom(eye, samples=8, closed=True)
+            top = ring[ring[:, 1] >= np.median(ring[:, 1]) - 1e-4]
+            top = top[np.argsort(top[:, 0])]
+            bot = ring[ring[:, 1] < np.median(ring[:, 1])]
+            bot = bot[np.argsort(bot[:, 0])]
+            lines += [top + [0, 0.001], bot - [0, 0.0015]]
+            amp += [1.2, 0.5]
+        n = self.n
+        return sum(strokes(n, ln[None], a, 0.0016) for ln, a in zip(lines, amp)).clamp(0, 1)
+
+    def lip_lines(self, lips: torch.Tensor) -> torch.Tensor:
+        """Height (<= 0) of the vertical lip lines: short strokes from the mouth line towards the contour."""
+        n, L = self.n, self.L
+        r = self.rng("lip-lines")
+        out = []
+        amp = []
+        mid_u = L.inner_mid[:, 0]
+        order = np.argsort(mid_u)
+        mid = L.inner_mid[order]
+        for contour in (L.upper_lip, L.lower_lip):
+            c = contour[np.argsort(contour[:, 0])]
+            k = int(r.integers(55, 85))
+            u = np.sort(r.uniform(c[0, 0] + 0.01, c[-1, 0] - 0.01, k))
+            v_in = np.interp(u, mid[:, 0], mid[:, 1])
+            v_out = np.interp(u, c[:, 0], c[:, 1])
+            f0 = r.uniform(0.0, 0.35, k)
+            f1 = r.uniform(0.55, 1.05, k)
+            fan = (u - L.mouth_c[0]) * 0.25
+            t = np.linspace(0, 1, 6)[None, :]
+            tt = f0[:, None] + (f1 - f0)[:, None] * t
+            uu = u[:, None] + fan[:, None] * tt + r.normal(0, 0.0006, (k, 6))
+            vv = v_in[:, None] + (v_out - v_in)[:, None] * tt
+            out.append(np.stack([uu, vv], -1))
+            amp.append(r.uniform(0.3, 1.0, k))
+        lines = np.concatenate(out)
+        a = np.concatenate(amp)
+        return -3.5e-5 * strokes(n, lines, a, 0.0006) * lips - 1.5e-5 * strokes(n, lines, a, 0.0016) * lips
+
+    # ---------------------------------------------------------------- assembly
+    def run(self) -> Subject:
+        n, p, L = self.n, self.p, self.L
+        reg = self.regions()
+        lip_sdf_g = self.lip_sdf()
+        lip_sdf = self.up(lip_sdf_g)
+        lips = 1 - _smoothstep(-0.0012, 0.0012, lip_sdf)                       # sharp vermilion border
+        lips_core = 1 - _smoothstep(-0.012, 0.0, lip_sdf)
+        R = {k: self.up(v) for k, v in reg.items()}
+
+        # ---- chromophores
+        mottle = self.noise("mel-mottle", 10, 6, gain=0.6)
+        sun = R["forehead"] * 0.08 + R["nose"] * 0.1 + R["cheeks"] * 0.06
+        mel_mod = (1.0 + 0.18 * R["eyelid"] + 0.12 * R["under_eye"] * p.under_eye_darkness
+                   + 0.12 * R["perioral"] * p.skin_tone + sun - 0.06 * R["neck"] + 0.05 * R["ears"])
+        mel = p.melanin * mel_mod * torch.exp(0.11 * mottle)
+        blotch = self.noise("hb-blotch", 6, 5, gain=0.55)
+        cap = self.noise("hb-capillary", 220, 2, gain=0.5)   # fine capillary speckle on nose/cheeks
+        hb_mod = (1.0 + 1.2 * p.cheek_redness * R["cheeks"] + 1.3 * p.nose_redness * R["nose_tip"]
+                  + 0.4 * R["nose"] + 0.8 * R["ears"] + 0.35 * R["chin"] + 0.3 * R["eyelid"]
+                  + 0.3 * R["perioral"] - 0.35 * R["neck"] - 0.2 * R["forehead"] - 0.2 * R["scalp"])
+        hb = 0.22 * p.blood * hb_mod * torch.exp(0.22 * blotch + 0.10 * cap * (R["cheeks"] + R["nose_tip"]))
+        deoxy = 0.9 * p.under_eye_darkness * R["under_eye"] + 0.3 * R["eyelid"]
+        yel = torch.full_like(mel, p.yellowness) * (1 + 0.1 * self.noise("yel", 5, 3))
+
+        gain, mole_h, mole_c = self.spots(reg, lip_sdf_g)
+        mel = mel * (1 + gain)
+        # lips: more blood, their own melanin, a darker rim on darker skin
+        lip_var = 1 + 0.12 * self.noise("lip-var", 60, 3)
+        hb = hb * (1 - lips) + lips * (0.25 * p.lip_blood * p.blood * lip_var * (1 + 0.3 * lips_core))
+        mel = mel * (1 - lips) + lips * p.melanin * p.lip_melanin * (1.15 - 0.3 * lips_core) * lip_var
+        diffuse = chromophores_to_albedo(mel, hb, yel, deoxy)
+
+        # ---- hair over skin
+        hair = torch.tensor(p.hair_color, dtype=_TDT).view(3, 1, 1)
+        skin_lum = float(_luminance(diffuse).median())
+        hair_lum = float(_luminance(hair.view(3, 1, 1))[0, 0])
+        if hair_lum > 0.55 * skin_lum:  # hair darker than the skin it grows on
+            hair = hair * (0.55 * skin_lum / hair_lum)
+        brow_cov, brow_dens = self.brow_hairs()
+        brow_dens = self.up(brow_dens)
+        stub = self.stubble(self.beard_mask(), lip_sdf_g)
+        lash = self.lash_lines()
+        a_brow = 1 - torch.exp(-1.6 * brow_cov)
+        a_stub = 1 - torch.exp(-1.2 * stub)
+        beard_shadow = (0.18 * p.stubble_density * self.up(self.beard_mask())) if p.has_stubble else 0.0
+        diffuse = diffuse * (1 - 0.25 * brow_dens.clamp(0, 1))          # skin under the brow, hair below texel size
+        for a in (beard_shadow, a_stub, 0.85 * a_brow, 0.8 * lash):
+            diffuse = diffuse * (1 - a) + hair * a
+
+        # ---- height and normal
+        pore_h, pore_cov = self.pores(reg, 1 - _smoothstep(-0.002, 0.002, lip_sdf_g))
+        wr_h, wr_cov = self.wrinkles()
+        h = -pore_h + self.furrows(reg) + wr_h + mole_h
+        h = h + self.lip_lines(lips)
+        h = h + 1.2e-5 * brow_cov + 1.0e-5 * stub
+        # vermilion border ridge, lip fullness, philtrum columns, mid-frequency undulation
+        h = h + 6e-5 * torch.exp(-(lip_sdf / 0.0025) ** 2) + 2.5e-4 * lips_core
+        for s in (-1, 1):
+            col = _blob(self.Ug, self.Vg, (L.center_u + s * 0.017, L.lm[51, 1] + 0.017), (0.010, 0.022))
+            h = h + 1.0e-4 * self.up(col, "bicubic")
+        h = h + 2.0e-4 * self.noise("undulation", 12, 4, gain=0.5)
+        normal = height_to_normal(h)
+
+        # ---- specular
+        base = (0.40 + 0.12 * R["tzone"] + 0.06 * R["nose"] - 0.04 * R["cheeks"] - 0.06 * R["under_eye"]
+                - 0.06 * R["eyelid"] - 0.08 * R["neck"] - 0.06 * R["ears"] - 0.05 * R["scalp"])
+        oil = torch.exp(0.16 * self.noise("oil", 14, 5, gain=0.6))
+        speck = 1 + 0.08 * self.noise("spec-speck", 300, 2, gain=0.6)
+        spec = base * p.oiliness * oil * speck
+        spec = spec * (1 - 0.55 * pore_cov) * (1 - 0.5 * wr_cov) * (1 - 0.45 * a_brow) * (1 - 0.35 * a_stub)
+        spec = spec * (1 - 0.5 * (0.3 * brow_dens).clamp(0, 1))
+        spec = spec * (1 - lips * 0.45) * (1 - 0.4 * mole_c)
+        # furrows hold less oil: follow the fine cavity of the height field
+        cav = (h - _gauss_blur(h, 0.002 * n)) / 3e-5
+        spec = spec * (1 + 0.15 * cav.clamp(-2, 1))
+        spec = spec.clamp(0.02, 1.0)
+
+        maps = Maps(diffuse.clamp(0, 1).contiguous(), spec[None].contiguous(), normal.contiguous(),
+                    torch.full((1, n, n), DEFAULT_ROUGHNESS, dtype=_TDT))
+        return Subject(maps=maps, height=h, melanin=mel, blood=hb, params=p)
+
+
+# ============================================================================ datasets and pictures
+
+
+def write_dataset(out_dir: str | Path, n: int, resolution: int = 1024, seed: int = 0, force: bool = False,
+                  template: Template | None = None, progress: bool = True) -> list[Path]:
+    """Write `n` subjects as scan folders `out_dir/subject_000/` .. (16-bit PNG maps + params.json).
+
+    Subject k uses seed `seed + k`. Refuses a non-empty `out_dir` unless `force`
+    (then the subject_* folders it writes are replaced). Returns the folders.
+    """
+    out = Path(out_dir)
+    if n < 1:
+        raise SettingsError(f"--procedural {n}: the number of subjects must be at least 1.")
+    if resolution < 16:
+        raise SettingsError(f"--resolution {resolution}: must be at least 16 (256 or more is useful).")
+    if out.exists() and not out.is_dir():
+        raise SettingsError(f"{out}: exists and is not a folder. Fix: choose another output folder.")
+    if out.is_dir() and any(out.iterdir()) and not force:
+        raise SettingsError(f"{out}: the folder is not empty. Fix: choose an empty or new folder, "
+                            "or pass --force to overwrite its subjects.")
+    from tqdm import tqdm
+
+    template = template or load_template()
+    out.mkdir(parents=True, exist_ok=True)
+    width = max(3, len(str(n - 1)))
+    folders = []
+    for k in tqdm(range(n), desc="procedural subjects", unit="subj", disable=not progress):
+        folder = out / f"subject_{k:0{width}d}"
+        if folder.exists() and force:
+            shutil.rmtree(folder)
+        subj = generate(seed + k, resolution, template)
+        write_maps(folder, subj.maps, exr=False)
+        write_json(folder / "params.json", {"generator": "dora_face.core.prior.procedural", "resolution": resolution,
+                                            **subj.params.to_json()})
+        folders.append(folder)
+    return folders
+
+
+def _preview_tiles(maps: Maps, size: int) -> np.ndarray:
+    """[size, 3*size, 3] float: diffuse (sRGB), specular (grey, x1.6), normal ((n+1)/2), side by side."""
+    def down(t):
+        return F.interpolate(t[None], size=(size, size), mode="area")[0] if t.shape[-1] != size else t
+    d = linear_to_srgb(down(maps.diffuse).clamp(0, 1))
+    s = (down(maps.specular) * 1.6).clamp(0, 1).expand(3, -1, -1)
+    nr = F.normalize(down(maps.normal), dim=0) * 0.5 + 0.5
+    return torch.cat([d, s, nr], 2).permute(1, 2, 0).numpy()
+
+
+def contact_sheet(subjects: list[Maps], path: str | Path, tile: int = 256, columns: int = 2,
+                  gap: int = 6) -> Path:
+    """Write a grid PNG: one cell per subject with its diffuse (sRGB), specular and normal side by side."""
+    if not subjects:
+        raise SettingsError("contact_sheet: no subjects given.")
+    cells = [_preview_tiles(m, tile) for m in subjects]
+    rows = int(math.ceil(len(cells) / columns))
+    h, w = tile, 3 * tile
+    sheet = np.ones((rows * (h + gap) + gap, columns * (w + gap) + gap, 3), np.float32)
+    for k, c in enumerate(cells):
+        i, j = divmod(k, columns)
+        y, x = gap + i * (h + gap), gap + j * (w + gap)
+        sheet[y:y + h, x:x + w] = c
+    write_image_8bit(path, sheet)
+    return Path(path)
+
+
+# close-up windows: (name, landmark index or UV, offset) in UV; windows are square, `size` texels at 1:1
+_CLOSEUP_SPOTS = (("forehead", 27, (0.0, 0.17)), ("nose", 30, (0.0, -0.01)), ("lips", 62, (0.0, -0.02)),
+                  ("eyebrow", 19, (0.02, -0.01)), ("cheek", 2, (0.14, 0.02)))
+
+
+def closeups(subjects: list[Maps], path: str | Path, size: int = 128, template: Template | None = None,
+             gap: int = 4) -> Path:
+    """Write a PNG of 1:1 crops (diffuse, specular, normal) at forehead, nose, lips, eyebrow, cheek.
+
+    One row per subject and map kind; the columns are the five spots.
+    """
+    template = template or load_template()
+    lm = np.asarray(template.landmark_uvs)
+    rows = []
+    for m in subjects:
+        n = m.resolution
+        kinds = [linear_to_srgb(m.diffuse.clamp(0, 1)), (m.specular * 1.6).clamp(0, 1).expand(3, -1, -1),
+                 m.normal * 0.5 + 0.5]
+        for img in kinds:
+            crops = []
+            for _name, idx, off in _CLOSEUP_SPOTS:
+                u, v = lm[idx] + off
+                j = int(np.clip(round(u * n - size / 2), 0, n - size))
+                i = int(np.clip(round((1 - v) * n - size / 2), 0, n - size))
+                crops.append(img[:, i:i + size, j:j + size].permute(1, 2, 0).numpy())
+                crops.append(np.ones((size, gap, 3), np.float32))
+            rows.append(np.concatenate(crops[:-1], 1))
+            rows.append(np.ones((gap, rows[-1].shape[1], 3), np.float32))
+        rows.append(np.ones((2 * gap, rows[-1].shape[1], 3), np.float32))
+    write_image_8bit(path, np.concatenate(rows[:-2], 0))
+    return Path(path)
+
+
+# ============================================================================ CLI
+
+
+def _cmd_make_dataset(args: argparse.Namespace) -> int:
+    if args.procedural is None:
+        raise SettingsError("make-dataset: only procedural datasets can be made so far. "
+                            "Fix: pass --procedural N (the number of subjects).")
+    if args.out is None:
+        raise SettingsError("make-dataset: no output folder given. Fix: dora make-dataset --procedural N OUT.")
+    if args.resolution < 16 or args.resolution > 8192:
+        raise SettingsError(f"--resolution {args.resolution}: must be between 16 and 8192 (1024 is the default).")
+    if args.contact_sheet is not None and Path(args.contact_sheet).suffix.lower() not in (".png", ".jpg", ".jpeg"):
+        raise SettingsError(f"--contact-sheet {args.contact_sheet}: must end in .png or .jpg.")
+    folders = write_dataset(args.out, args.procedural, resolution=args.resolution, seed=args.seed, force=args.force)
+    print(f"wrote {len(folders)} subjects at {args.resolution}x{args.resolution} to {args.out}")
+    if args.contact_sheet is not None:
+        from ..maps import read_maps
+
+        k = min(16, len(folders))
+        contact_sheet([read_maps(f) for f in folders[:k]], args.contact_sheet, columns=2 if k > 1 else 1)
+        print(f"contact sheet of {k} subjects: {args.contact_sheet}")
+    return 0
+
+
+def add_commands(sub) -> None:
+    """`dora make-dataset --procedural N OUT [--resolution R] [--seed S] [--force] [--contact-sheet PNG]`."""
+    p = sub.add_parser("make-dataset", help="write a scan dataset folder (procedural subjects) for train-prior",
+                       description="Write N procedural Light-Stage-like subjects as scan folders "
+                                   "(diffuse_albedo.png, specular_albedo.png, normal.png, roughness.png, params.json).")
+    p.add_argument("out", nargs="?", type=Path, metavar="OUT", help="output folder (new or empty)")
+    p.add_argument("--procedural", type=int, metavar="N", help="number of procedural subjects to generate")
+    p.add_argument("--resolution", type=int, default=1024, metavar="R", help="map size in texels (default 1024)")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the first subject (default 0)")
+    p.add_argument("--force", action="store_true", help="overwrite subjects in a non-empty OUT")
+    p.add_argument("--contact-sheet", type=Path, metavar="PNG", help="also write a contact sheet of the first 16")
+    p.set_defaults(func=_cmd_make_dataset)
+
+
+def _validate_n(n) -> int:  # kept small: argparse gives ints, the API may get anything
+    if not isinstance(n, (int, np.integer)) or n < 1:
+        raise DoraError(f"number of subjects {n!r}: must be a positive integer.")
+    return int(n)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    print(json.dumps(sample_params(0).to_json(), indent=2))

@@ -1,0 +1,446 @@
+"""The differentiable texture-space renderer (CAPTURE_FORMAT.md, "The image formation model").
+
+Pipeline: G-buffers (core.raster, computed once) -> a `PixelSet` that stacks
+the covered pixels of many views -> mipmapped texture lookups that are
+precomputed as (texel index, weight) pairs, because the geometry never
+changes -> the shading model -> encoded pixel values.
+
+    l_o     = l_flash + l_amb
+    l_flash = L / |x - o|^2 * f_pbr(l, v, n, c, s, r) * max(n . l, 0)     (co-located: l = v)
+    l_amb   = c * softplus_beta(sum_k K_k Y_k(n))
+    pixel   = transfer(clamp(l_o, 0, 1))
+
+Array conventions
+- A material map is a torch tensor `[8, H, W]`: diffuse c (3, linear), specular
+  s (1), tangent-space normal t (3, need not be unit), roughness r (1); row 0 is
+  the top of the map (v near 1), see core/maps.py.
+- Texel-space coordinates: X = u * N, Y = (1 - v) * N at map resolution N;
+  texel (i, j) covers [j, j+1) x [i, i+1).
+- Pixel values are `[K, 3]` code values (after the transfer function) for the
+  K pixels of a PixelSet, in its order.
+
+Patch rendering (paper Sec. 5.2, "Efficient Implementation"): a patch
+(row0, col0, size) renders exactly the pixels whose (X, Y) fall inside it,
+sampling the patch tensor itself through the affine map X' = X - col0,
+Y' = Y - row0. It equals full-map rendering wherever the trilinear footprint
+stays inside the patch (at mip level l, about 2^(l-1) texels from the border);
+nearer the border the patch's own edge texels are repeated (clamp-to-edge), as
+at the border of the full map. The mip level is computed from the full map's
+resolution and clamped to the levels the patch can build, so interior pixels
+agree exactly.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .fileio import linear_to_srgb
+
+MATERIAL_CHANNELS = 8  # diffuse 3, specular 1, normal 3, roughness 1
+
+# Real SH basis up to degree 2, order k = l^2 + l + m (CAPTURE_FORMAT.md).
+SH_C0 = 0.282095
+SH_C1 = 0.488603
+SH_C2 = 1.092548
+SH_C3 = 0.315392
+SH_C4 = 0.546274
+
+
+def sh_basis(n: torch.Tensor) -> torch.Tensor:
+    """[K, 9] real spherical harmonics Y_0..Y_8 of unit world-space normals n [K, 3]."""
+    x, y, z = n.unbind(-1)
+    return torch.stack([
+        torch.full_like(x, SH_C0),
+        SH_C1 * y,
+        SH_C1 * z,
+        SH_C1 * x,
+        SH_C2 * x * y,
+        SH_C2 * y * z,
+        SH_C3 * (3 * z * z - 1),
+        SH_C2 * x * z,
+        SH_C4 * (x * x - y * y),
+    ], dim=-1)
+
+
+def softplus_beta(t: torch.Tensor, beta: float) -> torch.Tensor:
+    """log(1 + exp(beta t)) / beta."""
+    return F.softplus(t, beta=beta, threshold=30.0)
+
+
+def disney_brdf(n_dot_l, n_dot_v, n_dot_h, l_dot_h, c, s, r):
+    """f_pbr: Burley diffuse + GGX specular (Smith G, Schlick F, F0 = 0.08 s, alpha = r^2).
+
+    Cosines are [K, 1] (clamped here to avoid the 1/(n.l n.v) pole), c [K, 3], s and r [K, 1].
+    Returns [K, 3] (1/sr).
+    """
+    eps = 1e-4
+    ndl = n_dot_l.clamp(eps, 1.0)
+    ndv = n_dot_v.clamp(eps, 1.0)
+    ndh = n_dot_h.clamp(0.0, 1.0)
+    ldh = torch.as_tensor(l_dot_h, dtype=c.dtype, device=c.device).clamp(0.0, 1.0)
+    fd90 = 0.5 + 2.0 * r * ldh * ldh
+    diffuse = c / math.pi * (1 + (fd90 - 1) * (1 - ndl) ** 5) * (1 + (fd90 - 1) * (1 - ndv) ** 5)
+    alpha = r * r
+    a2 = alpha * alpha
+    d = a2 / (math.pi * (ndh * ndh * (a2 - 1) + 1) ** 2)
+
+    def g1(ndw):
+        return 2.0 / (1.0 + torch.sqrt(1.0 + a2 * (1.0 / (ndw * ndw) - 1.0)))
+
+    f0 = 0.08 * s
+    fres = f0 + (1 - f0) * (1 - ldh) ** 5
+    spec = d * g1(ndl) * g1(ndv) * fres / (4 * ndl * ndv)
+    return diffuse + spec
+
+
+def encode(x: torch.Tensor, transfer: str | float) -> torch.Tensor:
+    """transfer(clamp(x, 0, 1)): "srgb" (IEC 61966-2-1) or a display gamma g (x^(1/g))."""
+    if transfer == "srgb":
+        return linear_to_srgb(x)
+    return x.clamp(1e-8, 1.0) ** (1.0 / float(transfer))
+
+
+def decode(x: torch.Tensor, transfer: str | float) -> torch.Tensor:
+    from .fileio import srgb_to_linear
+
+    if transfer == "srgb":
+        return srgb_to_linear(x)
+    return x.clamp(0.0, 1.0) ** float(transfer)
+
+
+# ============================================================================ lights
+
+
+@dataclass
+class Lights:
+    """Lighting as tensors (differentiable for lighting estimation)."""
+
+    flash: torch.Tensor  # [3]
+    sh: torch.Tensor  # [9, 3]
+    beta: float = 10.0
+    transfer: str | float = "srgb"
+
+    @staticmethod
+    def from_lighting(lt, device="cpu", dtype=torch.float32) -> "Lights":
+        """From a `core.capture.Lighting` (whose flash and sh must be set)."""
+        if lt.flash_intensity is None or lt.sh is None:
+            raise ValueError("lighting is incomplete: estimate flash_intensity and sh first")
+        return Lights(torch.as_tensor(np.asarray(lt.flash_intensity), dtype=dtype, device=device),
+                      torch.as_tensor(np.asarray(lt.sh), dtype=dtype, device=device),
+                      float(lt.softplus_beta), lt.transfer)
+
+
+# ============================================================================ pixels
+
+
+@dataclass
+class PixelSet:
+    """The covered pixels of several views, stacked (K rows), as torch tensors.
+
+    view int64 [K] which view; pix int64 [K] pixel index in that view; X, Y [K]
+    texel-space coordinates at resolution 1 (i.e. u and 1 - v; multiply by N);
+    rho [K] mip footprint at resolution 1 (texels per pixel = rho * N);
+    normal, tangent [K, 3], sign [K], to_cam [K, 3] unit, inv_d2 [K] = 1/|x-o|^2;
+    target [K, 3] or None: the frame's code values; mask [K] bool: pixels the loss uses.
+    """
+
+    view: torch.Tensor
+    pix: torch.Tensor
+    X: torch.Tensor
+    Y: torch.Tensor
+    rho: torch.Tensor
+    normal: torch.Tensor
+    tangent: torch.Tensor
+    sign: torch.Tensor
+    to_cam: torch.Tensor
+    inv_d2: torch.Tensor
+    target: torch.Tensor | None
+    mask: torch.Tensor
+    sizes: list[tuple[int, int]]  # (height, width) per view
+
+    def __len__(self) -> int:
+        return len(self.pix)
+
+    @staticmethod
+    def from_gbuffers(gbuffers, images: list[np.ndarray] | None = None, masks: list[np.ndarray | None] | None = None,
+                      device="cpu", dtype=torch.float32) -> "PixelSet":
+        """Stack G-buffers; images ([H, W, 3] code values) give targets, masks restrict the loss."""
+        cols: dict[str, list] = {k: [] for k in ("view", "pix", "uv", "rho", "normal", "tangent", "sign", "view_dir",
+                                                 "dist", "target", "mask")}
+        for i, gb in enumerate(gbuffers):
+            k = len(gb)
+            cols["view"].append(np.full(k, i, dtype=np.int64))
+            cols["pix"].append(gb.pix)
+            cols["uv"].append(gb.uv.astype(np.float64))
+            rx = np.linalg.norm(gb.duv_dx.astype(np.float64), axis=1)
+            ry = np.linalg.norm(gb.duv_dy.astype(np.float64), axis=1)
+            cols["rho"].append(np.maximum(rx, ry))
+            cols["normal"].append(gb.normal)
+            cols["tangent"].append(gb.tangent)
+            cols["sign"].append(gb.sign)
+            cols["view_dir"].append(gb.view)
+            cols["dist"].append(gb.dist.astype(np.float64))
+            m = np.ones(k, dtype=bool)
+            if masks is not None and masks[i] is not None:
+                m &= masks[i].reshape(-1)[gb.pix]
+            cols["mask"].append(m)
+            if images is not None:
+                cols["target"].append(images[i].reshape(-1, 3)[gb.pix])
+        cat = {k: np.concatenate(v) for k, v in cols.items() if v}
+        t = lambda a, dt=dtype: torch.as_tensor(np.ascontiguousarray(a), dtype=dt, device=device)
+        uv = cat["uv"]
+        return PixelSet(
+            view=t(cat["view"], torch.int64), pix=t(cat["pix"], torch.int64),
+            X=t(uv[:, 0], torch.float64), Y=t(1.0 - uv[:, 1], torch.float64), rho=t(cat["rho"], torch.float64),
+            normal=t(cat["normal"]), tangent=t(cat["tangent"]), sign=t(cat["sign"]), to_cam=t(cat["view_dir"]),
+            inv_d2=t(1.0 / cat["dist"] ** 2),
+            target=t(cat["target"]) if "target" in cat else None, mask=t(cat["mask"], torch.bool),
+            sizes=[(gb.height, gb.width) for gb in gbuffers],
+        )
+
+    def subset(self, idx: torch.Tensor) -> "PixelSet":
+        pick = lambda a: None if a is None else a[idx]
+        return PixelSet(view=self.view[idx], pix=self.pix[idx], X=self.X[idx], Y=self.Y[idx], rho=self.rho[idx],
+                        normal=self.normal[idx], tangent=self.tangent[idx], sign=self.sign[idx],
+                        to_cam=self.to_cam[idx], inv_d2=self.inv_d2[idx], target=pick(self.target),
+                        mask=self.mask[idx], sizes=self.sizes)
+
+    def to_images(self, values: torch.Tensor, background: float = 0.0) -> list[np.ndarray]:
+        """Scatter [K, C] values back to per-view images [H, W, C] (numpy)."""
+        v = values.detach().float().cpu().numpy()
+        view = self.view.cpu().numpy()
+        pix = self.pix.cpu().numpy()
+        out = []
+        for i, (h, w) in enumerate(self.sizes):
+            img = np.full((h * w, v.shape[1]), background, dtype=np.float32)
+            sel = view == i
+            img[pix[sel]] = v[sel]
+            out.append(img.reshape(h, w, -1))
+        return out
+
+
+# ============================================================================ shading
+
+
+def shade(material: torch.Tensor, px: PixelSet, lights: Lights, flash_only: bool = False) -> torch.Tensor:
+    """Encoded pixel values [K, 3] for per-pixel material [K, 8] (c3, s1, t3, r1).
+
+    The co-located flash makes l = v = h, so n.l = n.v = n.h and l.h = 1:
+    F_D90 = 0.5 + 2 r, both Burley factors are equal, and Schlick's F = F0.
+    `disney_brdf` is the general form; a test checks that both agree.
+    """
+    c = material[:, 0:3]
+    s = material[:, 3:4]
+    t = material[:, 4:7]
+    r = material[:, 7:8]
+    N, T = px.normal, px.tangent
+    B = px.sign[:, None] * torch.cross(N, T, dim=-1)
+    n = F.normalize(t[:, 0:1] * T + t[:, 1:2] * B + t[:, 2:3] * N, dim=-1, eps=1e-12)
+    n_dot_v = (n * px.to_cam).sum(-1, keepdim=True)
+    ndv = n_dot_v.clamp(1e-4, 1.0)
+    one_minus5 = (1 - ndv) ** 5
+    fd = 1 + (2 * r - 0.5) * one_minus5
+    diffuse = fd * fd * (1 / math.pi)  # times c
+    a2 = (r * r) ** 2
+    ndv2 = ndv * ndv
+    d = a2 / (math.pi * (ndv2 * (a2 - 1) + 1) ** 2)
+    g1 = 2.0 / (1.0 + torch.sqrt(1.0 + a2 * (1.0 / ndv2 - 1.0)))
+    spec = d * g1 * g1 * (0.08 * s) / (4 * ndv2)
+    k = lights.flash * (px.inv_d2[:, None] * n_dot_v.clamp_min(0.0))  # [K, 3]
+    radiance = k * (c * diffuse + spec)
+    if not flash_only:
+        radiance = radiance + c * softplus_beta(sh_basis(n) @ lights.sh, lights.beta)
+    return encode(radiance, lights.transfer)
+
+
+# ============================================================================ textures
+
+
+def mip_levels_possible(h: int, w: int) -> int:
+    """Number of times [h, w] halves exactly (the coarsest mip level index)."""
+    n = 0
+    while h % 2 == 0 and w % 2 == 0 and h > 1 and w > 1:
+        h //= 2
+        w //= 2
+        n += 1
+    return n
+
+
+def mip_table(tex: torch.Tensor, max_level: int) -> torch.Tensor:
+    """[T, C] channels-last concatenation of mip levels 0..max_level of tex [C, H, W] (2x2 box filter)."""
+    levels = [tex]
+    for _ in range(max_level):
+        levels.append(F.avg_pool2d(levels[-1][None], 2)[0])
+    c = tex.shape[0]
+    return torch.cat([lv.permute(1, 2, 0).reshape(-1, c) for lv in levels], dim=0)
+
+
+class MipSampler:
+    """Precomputed trilinear lookups: each pixel reads 8 texels (2 levels x 2x2) with fixed weights.
+
+    X, Y: float64 [K] texel coordinates at level 0 of a texture of size (h, w);
+    lod:  float64 [K] mip level (log2 of the footprint in level-0 texels).
+    Border texels repeat (clamp to edge). `sample(table)` is one embedding_bag:
+    fast forward and backward on CPU and CUDA, with gradients to the table.
+    """
+
+    def __init__(self, X: torch.Tensor, Y: torch.Tensor, lod: torch.Tensor, h: int, w: int, max_level: int):
+        self.h, self.w, self.max_level = h, w, max_level
+        lod = lod.clamp(0.0, float(max_level))
+        l0 = torch.floor(lod).long().clamp(max=max_level)
+        frac = lod - l0
+        l1 = (l0 + 1).clamp(max=max_level)
+        offsets = [0]
+        for lv in range(max_level):
+            offsets.append(offsets[-1] + (h >> lv) * (w >> lv))
+        offsets = torch.as_tensor(offsets, dtype=torch.int64, device=X.device)
+        idx, wts = [], []
+        for lv, lw in ((l0, 1.0 - frac), (l1, frac)):
+            scale = torch.pow(2.0, lv.double())
+            hl = (h >> lv)
+            wl = (w >> lv)
+            x = X / scale - 0.5
+            y = Y / scale - 0.5
+            x0 = torch.floor(x)
+            y0 = torch.floor(y)
+            fx = x - x0
+            fy = y - y0
+            x0 = x0.long()
+            y0 = y0.long()
+            for dy, wy in ((0, 1 - fy), (1, fy)):
+                for dx, wx in ((0, 1 - fx), (1, fx)):
+                    xi = torch.minimum(torch.clamp(x0 + dx, min=0), wl - 1)
+                    yi = torch.minimum(torch.clamp(y0 + dy, min=0), hl - 1)
+                    idx.append(offsets[lv] + yi * wl + xi)
+                    wts.append(lw * wy * wx)
+        index = torch.stack(idx, 1)
+        self.n_texels = int(offsets[-1] + (h >> max_level) * (w >> max_level))
+        small = self.n_texels < 2**31 - 1
+        self.index = index.to(torch.int32 if small else torch.int64).contiguous()
+        self.weight = torch.stack(wts, 1)
+        self._wt: torch.Tensor | None = None
+
+    def to(self, dtype) -> "MipSampler":
+        self.weight = self.weight.to(dtype)
+        self._wt = None
+        return self
+
+    def transpose_csr(self, dtype) -> torch.Tensor:
+        """W^T as a CSR matrix [T, K] (texel x pixel), built once: the backward pass is one sparse matmul."""
+        if self._wt is None or self._wt.dtype != dtype:
+            k = self.index.shape[0]
+            flat = self.index.reshape(-1).long()
+            order = torch.argsort(flat, stable=True)
+            cols = torch.arange(k, device=flat.device).repeat_interleave(self.index.shape[1])[order]
+            counts = torch.bincount(flat, minlength=self.n_texels)
+            crow = torch.zeros(self.n_texels + 1, dtype=torch.int64, device=flat.device)
+            crow[1:] = torch.cumsum(counts, 0)
+            itype = self.index.dtype
+            self._wt = torch.sparse_csr_tensor(crow.to(itype), cols.to(itype), self.weight.reshape(-1)[order].to(dtype),
+                                               size=(self.n_texels, k), check_invariants=False)
+        return self._wt
+
+    def sample(self, table: torch.Tensor) -> torch.Tensor:
+        """[K, C] filtered values from a mip table [T, C] (see mip_table)."""
+        return _SampleFn.apply(table, self)
+
+
+class _SampleFn(torch.autograd.Function):
+    """Forward: embedding_bag (a weighted gather). Backward: W^T @ grad as a CSR matmul, which is
+    ~20x faster on CPU than embedding_bag's own sort-based backward."""
+
+    @staticmethod
+    def forward(ctx, table, sampler):
+        ctx.sampler = sampler
+        w = sampler.weight if sampler.weight.dtype == table.dtype else sampler.weight.to(table.dtype)
+        return F.embedding_bag(sampler.index, table, per_sample_weights=w, mode="sum")
+
+    @staticmethod
+    def backward(ctx, grad):
+        if not ctx.needs_input_grad[0]:
+            return None, None
+        wt = ctx.sampler.transpose_csr(grad.dtype)
+        return wt @ grad.contiguous(), None
+
+
+def lod_of(px: PixelSet, resolution: int) -> torch.Tensor:
+    return torch.log2((px.rho * resolution).clamp_min(1e-12))
+
+
+class MapRenderer:
+    """Render a full N x N material map into every pixel of a PixelSet."""
+
+    def __init__(self, px: PixelSet, resolution: int, max_level: int | None = None, dtype=torch.float32):
+        self.px = px
+        self.resolution = resolution
+        self.max_level = mip_levels_possible(resolution, resolution) if max_level is None else max_level
+        n = resolution
+        self.sampler = MipSampler(px.X * n, px.Y * n, lod_of(px, n), n, n, self.max_level).to(dtype)
+
+    def material(self, maps: torch.Tensor) -> torch.Tensor:
+        """[K, 8] per-pixel material from maps [8, N, N]."""
+        return self.sampler.sample(mip_table(maps, self.max_level))
+
+    def render(self, maps: torch.Tensor, lights: Lights, flash_only: bool = False) -> torch.Tensor:
+        """[K, 3] encoded pixel values."""
+        return shade(self.material(maps), self.px, lights, flash_only)
+
+
+@dataclass
+class Patch:
+    row0: int
+    col0: int
+    size: int  # square patch of size x size texels
+
+
+class PatchRenderer:
+    """Render patches of an N x N map directly into the pixels that see them (no padding to the full map).
+
+    Per-patch pixel lists and lookups are built once. `render(k, patch_maps)`
+    returns the encoded values of `pixels(k)` (indices into the PixelSet).
+    """
+
+    def __init__(self, px: PixelSet, resolution: int, patches: list[Patch], max_level: int | None = None,
+                 dtype=torch.float32, only_masked: bool = False):
+        self.px = px
+        self.resolution = resolution
+        self.patches = patches
+        n = resolution
+        X = px.X * n
+        Y = px.Y * n
+        lod = lod_of(px, n)
+        self.index: list[torch.Tensor] = []
+        self.samplers: list[MipSampler] = []
+        self.levels: list[int] = []
+        for p in patches:
+            sel = (X >= p.col0) & (X < p.col0 + p.size) & (Y >= p.row0) & (Y < p.row0 + p.size)
+            if only_masked:
+                sel &= px.mask
+            idx = torch.nonzero(sel).reshape(-1)
+            # levels are aligned with the full map's only while the patch origin is a multiple of 2^l
+            lv = min(mip_levels_possible(p.size, p.size), _alignment_levels(p.row0, p.col0))
+            if max_level is not None:
+                lv = min(lv, max_level)
+            self.levels.append(lv)
+            self.index.append(idx)
+            self.samplers.append(MipSampler(X[idx] - p.col0, Y[idx] - p.row0, lod[idx], p.size, p.size, lv).to(dtype))
+
+    def pixels(self, k: int) -> torch.Tensor:
+        return self.index[k]
+
+    def render(self, k: int, patch_maps: torch.Tensor, lights: Lights, flash_only: bool = False) -> torch.Tensor:
+        """[K_k, 3] encoded values for patch k's pixels from its material [8, size, size]."""
+        mat = self.samplers[k].sample(mip_table(patch_maps, self.levels[k]))
+        return shade(mat, self.px.subset(self.index[k]), lights, flash_only)
+
+
+def _alignment_levels(row0: int, col0: int) -> int:
+    g = math.gcd(abs(row0), abs(col0))
+    if g == 0:
+        return 30
+    return (g & -g).bit_length() - 1
