@@ -33,6 +33,7 @@ agree exactly.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -341,8 +342,11 @@ class MipSampler:
             crow = torch.zeros(self.n_texels + 1, dtype=torch.int64, device=flat.device)
             crow[1:] = torch.cumsum(counts, 0)
             itype = self.index.dtype
-            self._wt = torch.sparse_csr_tensor(crow.to(itype), cols.to(itype), self.weight.reshape(-1)[order].to(dtype),
-                                               size=(self.n_texels, k), check_invariants=False)
+            with warnings.catch_warnings():  # "sparse CSR support is in beta": we use only CSR @ dense
+                warnings.simplefilter("ignore", UserWarning)
+                self._wt = torch.sparse_csr_tensor(crow.to(itype), cols.to(itype),
+                                                   self.weight.reshape(-1)[order].to(dtype),
+                                                   size=(self.n_texels, k), check_invariants=False)
         return self._wt
 
     def sample(self, table: torch.Tensor) -> torch.Tensor:

@@ -56,6 +56,9 @@ __all__ = ["SubjectParams", "Subject", "sample_params", "generate", "generate_su
 # Geometry fields (signed distances, region masks) are smooth, so they are built at
 # most at this resolution and upsampled; fine detail is always drawn at N.
 _GEOMETRY_RES = 512
+# The ICT layout maps about 25 cm of face to one UV unit along u and about 35 cm along v
+# (forehead, nose, mouth, chin): round skin features are this much flatter in v.
+_ASPECT = 1.4
 _TDT = torch.float32
 
 
@@ -235,22 +238,29 @@ def fbm(n: int, seed: int, name: str, base_freq: float, octaves: int, gain: floa
 # ============================================================================ dots and strokes
 
 
-def _gauss_blur(img: torch.Tensor, sigma: float) -> torch.Tensor:
-    """Separable Gaussian blur of [H, W] (zero padding), sigma in texels."""
-    if sigma < 0.05:
-        return img
+def _gauss_kernel(sigma: float) -> torch.Tensor:
     r = max(1, int(math.ceil(3.0 * sigma)))
     x = torch.arange(-r, r + 1, dtype=_TDT)
     k = torch.exp(-0.5 * (x / sigma) ** 2)
-    k = k / k.sum()
-    y = F.conv2d(img[None, None], k.view(1, 1, 1, -1), padding=(0, r))
-    y = F.conv2d(y, k.view(1, 1, -1, 1), padding=(r, 0))
+    return k / k.sum()
+
+
+def _gauss_blur(img: torch.Tensor, sigma: float, sigma_rows: float | None = None) -> torch.Tensor:
+    """Separable Gaussian blur of [H, W] (zero padding); sigma along columns (u) and rows (v), in texels."""
+    sigma_rows = sigma if sigma_rows is None else sigma_rows
+    y = img[None, None]
+    if sigma >= 0.05:
+        k = _gauss_kernel(sigma)
+        y = F.conv2d(y, k.view(1, 1, 1, -1), padding=(0, len(k) // 2))
+    if sigma_rows >= 0.05:
+        k = _gauss_kernel(sigma_rows)
+        y = F.conv2d(y, k.view(1, 1, -1, 1), padding=(len(k) // 2, 0))
     return y[0, 0]
 
 
-def splat(n: int, u: np.ndarray, v: np.ndarray, amp: np.ndarray | float, sigma_uv: float,
+def splat(n: int, u: np.ndarray, v: np.ndarray, amp: np.ndarray | float, sigma_uv: float | tuple[float, float],
           min_sigma_px: float = 0.6) -> torch.Tensor:
-    """[n, n] sum of Gaussian dots of peak `amp` and radius `sigma_uv` at UV points (u, v).
+    """[n, n] sum of Gaussian dots of peak `amp` and radius `sigma_uv` (or (sigma_u, sigma_v)) at UV points.
 
     Dots are splatted bilinearly and blurred; below `min_sigma_px` texels the
     blur is wider and the peak lower, with the same integral (band limit).
@@ -263,11 +273,11 @@ def splat(n: int, u: np.ndarray, v: np.ndarray, amp: np.ndarray | float, sigma_u
         return out
     amp = np.asarray(amp, np.float64)
     amp = amp.ravel() if amp.size == u.size else np.broadcast_to(amp, u.shape)
-    s_px = sigma_uv * n
-    s_eff = max(s_px, min_sigma_px)
-    w = amp * 2 * math.pi * s_px * s_px
+    su, sv = (sigma_uv, sigma_uv) if np.isscalar(sigma_uv) else sigma_uv
+    su_eff, sv_eff = max(su * n, min_sigma_px), max(sv * n, min_sigma_px)
+    w = amp * 2 * math.pi * (su * n) * (sv * n)
     x, y = u * n - 0.5, (1.0 - v) * n - 0.5
-    m = int(math.ceil(3 * s_eff)) + 2
+    m = int(math.ceil(3 * max(su_eff, sv_eff))) + 2
     c0, c1 = max(int(np.floor(x.min())) - m, 0), min(int(np.ceil(x.max())) + m, n - 1)
     r0, r1 = max(int(np.floor(y.min())) - m, 0), min(int(np.ceil(y.max())) + m, n - 1)
     if c1 < c0 or r1 < r0:
@@ -283,7 +293,7 @@ def splat(n: int, u: np.ndarray, v: np.ndarray, amp: np.ndarray | float, sigma_u
         ok = (xi >= 0) & (xi < wd) & (yi >= 0) & (yi < h)
         acc += np.bincount(yi[ok] * wd + xi[ok], weights=(w * ww)[ok], minlength=h * wd)
     box = torch.from_numpy(acc.reshape(h, wd).astype(np.float32))
-    out[r0:r1 + 1, c0:c1 + 1] = _gauss_blur(box, s_eff)
+    out[r0:r1 + 1, c0:c1 + 1] = _gauss_blur(box, su_eff, sv_eff)
     return out
 
 
@@ -322,10 +332,11 @@ def strokes(n: int, pts: np.ndarray, amp: np.ndarray | float, sigma_uv: float,
     return splat(n, p[..., 0], p[..., 1], w, sigma_uv, min_sigma_px)
 
 
-def _jittered_points(rng: np.random.Generator, spacing: float, lo=(0.0, 0.0), hi=(1.0, 1.0)) -> np.ndarray:
-    """[K, 2] one random point per cell of a `spacing` grid over the box lo..hi (blue-noise-like)."""
+def _jittered_points(rng: np.random.Generator, spacing: float, lo=(0.0, 0.0), hi=(1.0, 1.0),
+                     aspect: float = 1.0) -> np.ndarray:
+    """[K, 2] one random point per cell of a `spacing` (u) by `spacing / aspect` (v) grid over lo..hi."""
     nu = max(1, int(round((hi[0] - lo[0]) / spacing)))
-    nv = max(1, int(round((hi[1] - lo[1]) / spacing)))
+    nv = max(1, int(round((hi[1] - lo[1]) * aspect / spacing)))
     g = np.stack(np.meshgrid(np.arange(nu), np.arange(nv), indexing="xy"), -1).reshape(-1, 2).astype(np.float64)
     g += rng.random(g.shape)
     return np.asarray(lo) + g * [(hi[0] - lo[0]) / nu, (hi[1] - lo[1]) / nv]
@@ -476,7 +487,17 @@ def generate(seed: int, resolution: int = 1024, template: Template | None = None
     return _Generator(n, L, p).run()
 
 
+def _fixed_count(line: np.ndarray, k: int) -> np.ndarray:
+    """A polyline [P, 2] resampled to k points evenly spaced along its length."""
+    seg = np.linalg.norm(np.diff(line, axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    t = np.linspace(0.0, cum[-1], k)
+    return np.stack([np.interp(t, cum, line[:, 0]), np.interp(t, cum, line[:, 1])], 1)
+
+
 class _Generator:
+    """One subject: the regions and features, then `run` composes the maps."""
+
     def __init__(self, n: int, layout: _Layout, p: SubjectParams):
         self.n, self.L, self.p, self.seed = n, layout, p, p.seed
         self.ng = min(n, _GEOMETRY_RES)
@@ -496,102 +517,105 @@ class _Generator:
     def noise(self, name, f0, octaves, gain=0.5, aniso=(1.0, 1.0), res=None):
         return fbm(res or self.n, self.seed, name, f0, octaves, gain, aniso=aniso)
 
+    def jaw_row(self) -> torch.Tensor:
+        """[1, ng] the jaw line's v per geometry column."""
+        return torch.from_numpy(self.L.jaw_v(self.Ug[0].numpy().astype(np.float64)).astype(np.float32))[None, :]
+
     # ---------------------------------------------------------------- regions
     def regions(self) -> dict[str, torch.Tensor]:
-        """Soft region masks at the geometry resolution (0..1)."""
+        """Soft region masks at the geometry resolution (0..1), from the landmarks."""
         L, U, V = self.L, self.Ug, self.Vg
-        e = L.eye_dist
         r = {}
-        # noise-warped coordinates so region borders are not perfect ellipses
-        wu = 0.012 * self.noise("region-warp-u", 6, 3, res=self.ng)
-        wv = 0.012 * self.noise("region-warp-v", 6, 3, res=self.ng)
-        Uw, Vw = U + wu, V + wv
+        # noise-warped coordinates so region borders are irregular, not ellipses
+        Uw = U + 0.015 * self.noise("region-warp-u", 5, 3, res=self.ng)
+        Vw = V + 0.015 * self.noise("region-warp-v", 5, 3, res=self.ng)
+        cu = L.center_u
         brow_top = L.brow_v + 0.03
-        r["forehead"] = (_smoothstep(brow_top - 0.01, brow_top + 0.04, Vw)
-                         * (1 - _smoothstep(0.93, 0.99, Vw))
-                         * _smoothstep(0.10, 0.24, Uw) * (1 - _smoothstep(0.76, 0.90, Uw)))
-        nose = _blob(Uw, Vw, (L.center_u, L.nose_tip[1] - 0.01), (0.085, 0.09))
-        bridge = _blob(Uw, Vw, (L.center_u, (L.lm[27, 1] + L.nose_tip[1]) / 2 + 0.02), (0.045, 0.11))
+        r["forehead"] = (_smoothstep(brow_top - 0.01, brow_top + 0.05, Vw) * (1 - _smoothstep(0.93, 1.0, Vw))
+                         * _smoothstep(0.08, 0.26, Uw) * (1 - _smoothstep(0.74, 0.92, Uw)))
+        r["forehead_c"] = _blob(Uw, Vw, (cu, brow_top + 0.06), (0.26, 0.10))   # central, oily forehead
+        nose = _blob(Uw, Vw, (cu, L.nose_tip[1] - 0.01), (0.085, 0.085))
+        bridge = _blob(Uw, Vw, (cu, (L.lm[27, 1] + L.nose_tip[1]) / 2 + 0.02), (0.045, 0.11))
         r["nose"] = torch.maximum(nose, bridge)
-        r["nose_tip"] = torch.maximum(_blob(U, V, (L.center_u, L.nose_tip[1] - 0.035), (0.05, 0.045)),
-                                      torch.maximum(_blob(U, V, L.alae[0] + [-0.005, 0.01], (0.03, 0.03)),
-                                                    _blob(U, V, L.alae[1] + [0.005, 0.01], (0.03, 0.03))))
+        r["nose_tip"] = torch.maximum(_blob(Uw, Vw, (cu, L.nose_tip[1] - 0.03), (0.05, 0.05)),
+                                      torch.maximum(_blob(Uw, Vw, L.alae[0] + [-0.005, 0.012], (0.032, 0.032)),
+                                                    _blob(Uw, Vw, L.alae[1] + [0.005, 0.012], (0.032, 0.032))))
         cheeks = []
         for side, ec in zip((-1, 1), L.eye_c):
-            c = (ec[0] + side * 0.02, ec[1] - 0.17)
-            cheeks.append(_blob(Uw, Vw, c, (0.115, 0.12)))
+            cheeks.append(_blob(Uw, Vw, (ec[0] + side * 0.015, ec[1] - 0.16), (0.12, 0.12)))
         r["cheeks"] = torch.maximum(*cheeks)
+        # cheek flush: broken up by noise, not a painted circle
+        r["flush"] = r["cheeks"] * (0.35 + 0.65 * _smoothstep(-0.6, 0.9, self.noise("flush", 9, 3, res=self.ng)))
         ue, lid = [], []
         for ec in L.eye_c:
-            ue.append(_blob(Uw, Vw, (ec[0] + 0.005, ec[1] - 0.035), (0.075, 0.032)))
-            lid.append(_blob(U, V, (ec[0], ec[1] + 0.028), (0.07, 0.035)))
+            ue.append(_blob(Uw, Vw, (ec[0] + 0.005, ec[1] - 0.032), (0.075, 0.03)))
+            lid.append(_blob(U, V, (ec[0], ec[1] + 0.03), (0.07, 0.035)))
         r["under_eye"] = torch.maximum(*ue)
         r["eyelid"] = torch.maximum(*lid)
         r["perioral"] = _blob(Uw, Vw, L.mouth_c + [0, 0.01], (0.16, 0.14)) ** 0.7
-        r["chin"] = _blob(Uw, Vw, (L.center_u, L.lm[8, 1] + 0.05), (0.13, 0.07))
-        jv = torch.from_numpy(L.jaw_v(U[0].numpy().astype(np.float64)).astype(np.float32))[None, :]
-        r["neck"] = 1 - _smoothstep(-0.06, 0.01, Vw - jv)
-        r["ears"] = ((1 - _smoothstep(0.045, 0.085, U)) + _smoothstep(0.915, 0.955, U)) * \
+        r["chin"] = _blob(Uw, Vw, (cu, L.lm[8, 1] + 0.055), (0.12, 0.07))
+        r["neck"] = 1 - _smoothstep(-0.07, 0.0, Vw - self.jaw_row())
+        r["ears"] = ((1 - _smoothstep(0.04, 0.085, U)) + _smoothstep(0.915, 0.96, U)) * \
             _smoothstep(0.30, 0.36, V) * (1 - _smoothstep(0.66, 0.72, V))
-        r["scalp"] = _smoothstep(0.92, 0.99, Vw)
-        r["tzone"] = torch.maximum(r["forehead"] * (1 - 0.3 * _smoothstep(0.25, 0.05, (U - 0.5).abs())),
-                                   r["nose"])
+        r["scalp"] = _smoothstep(0.92, 1.0, Vw)
         return r
 
     def lip_sdf(self) -> torch.Tensor:
-        """Signed distance (UV) to the smoothed outer lip contour at the geometry resolution."""
+        """Signed distance (UV, clamped to 0.04) to the smoothed outer lip contour, at the geometry resolution."""
         contour = _catmull_rom(self.L.mouth_outer, samples=12, closed=True)
-        return _polyline_distance(self.Ug, self.Vg, contour, closed=True)
+        far = 0.04
+        out = torch.full((self.ng, self.ng), far, dtype=_TDT)
+        lo, hi = contour.min(0) - far, contour.max(0) + far
+        cols = np.nonzero((self.Ug[0].numpy() >= lo[0]) & (self.Ug[0].numpy() <= hi[0]))[0]
+        rows = np.nonzero((self.Vg[:, 0].numpy() >= lo[1]) & (self.Vg[:, 0].numpy() <= hi[1]))[0]
+        if len(cols) and len(rows):
+            sl = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+            out[sl] = _polyline_distance(self.Ug[sl], self.Vg[sl], contour, closed=True).clamp(max=far)
+        return out
 
     def beard_mask(self) -> torch.Tensor:
-        """Where stubble grows: cheeks below a line from the sideburn to the nose, chin, upper neck; no lips."""
+        """Where stubble grows: cheeks below a line from the sideburn to the nose, chin, upper neck."""
         L, U, V = self.L, self.Ug, self.Vg
-        side = 0.5 * (L.lm[0] + L.lm[1])
+        side_r, side_l = 0.5 * (L.lm[0] + L.lm[1]), 0.5 * (L.lm[16] + L.lm[15])
         ala_r, ala_l = L.alae
-        pts_u = np.array([0.0, side[0], L.lm[3, 0] + 0.06, ala_r[0] - 0.035, L.center_u,
-                          ala_l[0] + 0.035, L.lm[13, 0] - 0.06, 1 - side[0] + 2 * (L.center_u - 0.5), 1.0])
-        pts_v = np.array([side[1] + 0.06, side[1], L.lm[3, 1] + 0.02, ala_r[1] - 0.02, L.lm[33, 1] - 0.012,
-                          ala_l[1] - 0.02, L.lm[13, 1] + 0.02, side[1], side[1] + 0.06])
-        top = torch.from_numpy(np.interp(U[0].numpy(), pts_u, pts_v).astype(np.float32))[None, :]
-        jv = torch.from_numpy(L.jaw_v(U[0].numpy().astype(np.float64)).astype(np.float32))[None, :]
-        wu = 0.01 * self.noise("beard-warp", 8, 3, res=self.ng)
-        m = (1 - _smoothstep(-0.02, 0.01, V + wu - top)) * _smoothstep(-0.13, -0.05, V - jv)
-        m = m * _smoothstep(0.035, 0.10, U) * (1 - _smoothstep(0.90, 0.965, U))
-        return m
+        pts = np.array([[0.0, side_r[1] + 0.06], side_r, L.lm[3] + [0.07, 0.035], ala_r + [-0.04, -0.03],
+                        [L.center_u, L.lm[33, 1] - 0.012], ala_l + [0.04, -0.03], L.lm[13] + [-0.07, 0.035],
+                        side_l, [1.0, side_l[1] + 0.06]])
+        top = torch.from_numpy(np.interp(U[0].numpy(), pts[:, 0], pts[:, 1]).astype(np.float32))[None, :]
+        wv = 0.012 * self.noise("beard-warp", 8, 3, res=self.ng)
+        m = (1 - _smoothstep(-0.025, 0.01, V + wv - top)) * _smoothstep(-0.14, -0.06, V + wv - self.jaw_row())
+        return m * _smoothstep(0.035, 0.10, U) * (1 - _smoothstep(0.90, 0.965, U))
 
-    # ---------------------------------------------------------------- features
-    def pores(self, reg, lips) -> tuple[torch.Tensor, torch.Tensor]:
-        """(depth field >= 0, coverage 0..1) of the pores, at N."""
+    # ---------------------------------------------------------------- surface relief
+    def pores(self, reg, lips_g) -> tuple[torch.Tensor, torch.Tensor]:
+        """(depth >= 0, coverage 0..1) of the pores at N: jittered dots, denser and larger on nose and cheeks."""
         n, p = self.n, self.p
         r = self.rng("pores")
-        pts = _jittered_points(r, 0.0036)
+        pts = _jittered_points(r, 0.0032, aspect=_ASPECT)
         dens = (0.55 + 0.45 * reg["nose"] + 0.35 * reg["cheeks"] + 0.15 * reg["forehead"] + 0.2 * reg["chin"]
                 - 0.35 * reg["eyelid"] - 0.25 * reg["under_eye"] - 0.3 * reg["neck"] - 0.4 * reg["scalp"]
-                - 0.3 * reg["ears"]).clamp(0.05, 1.0) * (1 - lips)
+                - 0.3 * reg["ears"]).clamp(0.05, 1.0) * (1 - lips_g)
         big = (reg["nose"] * 0.8 + reg["cheeks"] * 0.55 + reg["chin"] * 0.3 + reg["forehead"] * 0.25).clamp(0, 1)
-        d = _sample_field(dens, pts)
-        b = _sample_field(big, pts)
-        keep = r.random(len(pts)) < d
-        pts, b = pts[keep], b[keep]
+        keep = r.random(len(pts)) < _sample_field(dens, pts)
+        b = _sample_field(big, pts[keep])
+        pts = pts[keep]
         depth = r.lognormal(0.0, 0.35, len(pts)) * p.pore_strength
         large = r.random(len(pts)) < b
         h = torch.zeros(n, n, dtype=_TDT)
-        for sel, sig, amp in ((~large, 0.00048, 2.6e-5), (large, 0.00075, 4.2e-5)):
-            h += splat(n, pts[sel, 0], pts[sel, 1], depth[sel] * amp, sig)
-        cov = (h / 4e-5).clamp(0, 1.5) / 1.5
-        return h, cov
+        for sel, sig, amp in ((~large, 0.00045, 2.2e-4), (large, 0.0007, 3.6e-4)):
+            h += splat(n, pts[sel, 0], pts[sel, 1], depth[sel] * amp, (sig, sig / _ASPECT))
+        return h, ((h / 3e-4).clamp(0, 1.5) / 1.5)
 
     def furrows(self, reg) -> torch.Tensor:
         """Fine furrow network of the skin surface (zero-crossings of two noise fields), <= 0."""
-        n = self.n
-        a = self.noise("furrow-a", 170, 2, gain=0.5)
-        b = self.noise("furrow-b", 240, 2, gain=0.5)
+        a = self.noise("furrow-a", 170, 2, gain=0.5, aniso=(1.0, _ASPECT))
+        b = self.noise("furrow-b", 240, 2, gain=0.5, aniso=(1.0, _ASPECT))
         g = torch.exp(-(a / 0.3) ** 2) + 0.7 * torch.exp(-(b / 0.3) ** 2)
         amt = self.up(1.0 - 0.5 * reg["nose"] - 0.4 * reg["scalp"] + 0.3 * reg["under_eye"] + 0.3 * reg["neck"])
-        return -g * amt * (1.5e-5 * (0.7 + 0.8 * self.p.wrinkles)) * min(1.0, n / 1024.0) ** 0.0
+        return -g * amt * (7e-5 * (0.7 + 0.8 * self.p.wrinkles))
 
     def wrinkles(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """(height <= 0 at N, crease coverage 0..1) of expression wrinkles and folds."""
+        """(height <= 0 at N, crease coverage 0..1): forehead, glabella, crow's feet, under-eye, folds, neck."""
         n, L, p = self.n, self.L, self.p
         r = self.rng("wrinkles")
         w = p.wrinkles
@@ -603,21 +627,18 @@ class _Generator:
             wob = amp * (np.sin(uu * 37 + ph[0]) * 0.5 + np.sin(uu * 83 + ph[1]) * 0.3 + np.sin(uu * 151 + ph[2]) * 0.2)
             return np.stack([uu, vfun(uu) + wob], 1)
 
-        # forehead: horizontal lines, broken into segments
+        # forehead: horizontal lines, broken into segments, deeper with age
         brow_top = L.brow_v + 0.035
-        n_lines = int(r.integers(2, 5) + round(2 * w))
-        for i in range(n_lines):
+        for i in range(int(r.integers(2, 5) + round(2 * w))):
             v0 = brow_top + 0.012 + i * r.uniform(0.011, 0.02)
             if v0 > 0.93:
                 break
             bend = r.uniform(0.05, 0.3)
             u = 0.30 + r.uniform(-0.06, 0.04)
             while u < 0.7:
-                length = r.uniform(0.06, 0.25)
-                u1 = min(u + length, 0.72 + r.uniform(-0.04, 0.04))
+                u1 = min(u + r.uniform(0.06, 0.25), 0.72 + r.uniform(-0.04, 0.04))
                 if u1 - u > 0.02:
-                    line = wobbly(u, u1, lambda x: v0 - bend * (x - 0.5) ** 2, amp=0.0025)
-                    fine.append(line)
+                    fine.append(wobbly(u, u1, lambda x, v0=v0, bend=bend: v0 - bend * (x - 0.5) ** 2, amp=0.0025))
                     fine_a.append(r.uniform(0.4, 1.0) * (0.15 + w))
                 u = u1 + r.uniform(0.0, 0.04)
         # glabella (frown) lines
@@ -626,31 +647,24 @@ class _Generator:
                 if r.random() < 0.8:
                     u0 = L.center_u + s * r.uniform(0.008, 0.022)
                     vv = np.linspace(L.brow_v - 0.035, L.brow_v + 0.02, 8)
-                    line = np.stack([u0 + s * 0.1 * (vv - vv[0]) + r.normal(0, 0.0008, 8), vv], 1)
-                    fine.append(line)
+                    fine.append(np.stack([u0 + s * 0.1 * (vv - vv[0]) + r.normal(0, 0.0008, 8), vv], 1))
                     fine_a.append(r.uniform(0.5, 1.0) * (0.2 + w))
         # crow's feet: rays from the outer eye corners
         for s, c in zip((-1, 1), L.outer_corner):
-            k = int(r.integers(2, 4) + round(6 * w))
-            for ang in np.sort(r.uniform(-0.9, 0.55, k)):
+            for ang in r.uniform(-0.9, 0.55, int(r.integers(2, 4) + round(6 * w))):
                 ln = r.uniform(0.015, 0.035) * (0.6 + 0.6 * w)
                 d = np.array([s * math.cos(ang), math.sin(ang)])
                 t = np.linspace(0, 1, 8)[:, None]
-                curve = r.uniform(-0.15, 0.15)
-                nrm = np.array([-d[1], d[0]])
                 start = c + np.array([s * 0.012, -0.002]) + r.normal(0, 0.002, 2)
-                line = start + t * ln * d + curve * ln * (t * (1 - t)) * nrm
-                fine.append(line)
+                fine.append(start + t * ln * d + r.uniform(-0.15, 0.15) * ln * (t * (1 - t)) * np.array([-d[1], d[0]]))
                 fine_a.append(r.uniform(0.5, 1.0) * (0.08 + w))
         # under-eye lines follow the lower lid
         for eye in L.eyes:
-            lower = eye[[3, 4, 5, 0]] if eye[0, 0] > eye[3, 0] else eye[[0, 5, 4, 3]]
+            lower = eye[[0, 5, 4, 3]]
             for j in range(int(r.integers(1, 3) + round(w))):
-                off = 0.012 + 0.008 * j + r.uniform(0, 0.004)
-                line = _catmull_rom(lower * [1, 1] + [0, -off], samples=6)
+                line = _catmull_rom(lower + [0, -(0.012 + 0.008 * j + r.uniform(0, 0.004))], samples=6)
                 mid = line.mean(0)
-                line = mid + (line - mid) * r.uniform(0.6, 1.0)
-                fine.append(line)
+                fine.append(mid + (line - mid) * r.uniform(0.6, 1.0))
                 fine_a.append(r.uniform(0.3, 0.8) * (0.1 + w))
         # nasolabial folds: a broad groove with a crease in it
         for s, ala, mc in zip((-1, 1), L.alae, L.mouth_corners):
@@ -661,255 +675,271 @@ class _Generator:
             broad_a.append(r.uniform(0.7, 1.2) * (0.35 + w))
             fine.append(line[: int(len(line) * r.uniform(0.4, 0.9))])
             fine_a.append(r.uniform(0.3, 0.7) * (0.1 + w))
-        # marionette lines and neck rings for older subjects
+        # marionette lines for older subjects, neck rings for all
         if w > 0.3:
             for s, mc in zip((-1, 1), L.mouth_corners):
-                line = np.array([mc + [s * 0.01, -0.008], mc + [s * 0.016, -0.04], mc + [s * 0.012, -0.07]])
-                broad.append(_catmull_rom(line, samples=6))
+                broad.append(_catmull_rom(np.array([mc + [s * 0.01, -0.008], mc + [s * 0.016, -0.04],
+                                                    mc + [s * 0.012, -0.07]]), samples=6))
                 broad_a.append(0.6 * w)
         for i in range(int(r.integers(1, 3) + round(2 * w))):
             v0 = L.jaw_v(np.array([0.5]))[0] - 0.07 - 0.035 * i + r.uniform(-0.01, 0.01)
             fine.append(wobbly(0.3 + r.uniform(-0.05, 0.05), 0.7 + r.uniform(-0.05, 0.05),
-                               lambda x: v0 - 0.2 * (x - 0.5) ** 2, amp=0.003))
+                               lambda x, v0=v0: v0 - 0.2 * (x - 0.5) ** 2, amp=0.003))
             fine_a.append(r.uniform(0.3, 0.8) * (0.15 + w))
 
-        h = torch.zeros(n, n, dtype=_TDT)
-        cov = torch.zeros(n, n, dtype=_TDT)
-        for line, a in zip(fine, fine_a):
-            line = _catmull_rom(line, samples=4) if len(line) < 12 else line
-            narrow = strokes(n, line[None], a, 0.0006, taper=0.3)
-            h -= 4.0e-5 * narrow + 3.0e-5 * strokes(n, line[None], a, 0.0022)
-            cov += narrow
-        if broad:
-            ng = self.ng
-            hb = torch.zeros(ng, ng, dtype=_TDT)
-            for line, a in zip(broad, broad_a):
-                hb -= 2.2e-4 * strokes(ng, line[None], a, 0.006)
-            h += self.up(hb, "bicubic")
-        return h, cov.clamp(0, 1)
+        fine_l = np.stack([_fixed_count(_catmull_rom(ln, samples=4), 40) for ln in fine])
+        fine_a = np.asarray(fine_a)
+        narrow = strokes(n, fine_l, fine_a, 0.0006, taper=0.3)
+        h = -2.5e-4 * narrow - 2.0e-4 * strokes(n, fine_l, fine_a, 0.0022)
+        broad_l = np.stack([_fixed_count(ln, 40) for ln in broad])
+        h += self.up(-8e-4 * strokes(self.ng, broad_l, np.asarray(broad_a), 0.006), "bicubic")
+        return h, narrow.clamp(0, 1)
 
-    def brow_hairs(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """(coverage at N, hair root density at geometry res) of the eyebrows: many thin curved strokes."""
+    # ---------------------------------------------------------------- hair
+    def brow_hairs(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(pigmented coverage, grey coverage, blurred hair density at geometry res) of the eyebrows.
+
+        Many thin curved strokes rooted in a band along the brow landmarks,
+        thicker at the head; hairs lie towards the tail and converge on the
+        band's centre line, and stand up at the head.
+        """
         n, p = self.n, self.p
         r = self.rng("brows")
-        all_lines, all_amp = [], []
-        for side, pts in zip((-1, 1), self.L.brows):
-            curve = _catmull_rom(pts, samples=12)               # tail -> head
+        grey = float(np.clip((p.age - 50) / 30, 0, 0.6)) * (r.random() < 0.6)
+        lines_all, amp_all, grey_all = [], [], []
+        for pts in self.L.brows:
+            curve = _catmull_rom(pts, samples=12)                   # tail -> head
             seg = np.linalg.norm(np.diff(curve, axis=0), axis=1)
             cum = np.concatenate([[0], np.cumsum(seg)])
-            total = cum[-1]
-            k = int(520 * p.brow_density * p.brow_thickness)
-            s = np.sqrt(r.random(k)) * 1.06 - 0.03          # more hairs towards the head
-            s = np.clip(s, 0, 1)
-            pos = np.stack([np.interp(s * total, cum, curve[:, 0]), np.interp(s * total, cum, curve[:, 1])], 1)
-            tan = np.stack([np.interp(s * total, cum[1:], np.diff(curve[:, 0]) / np.maximum(seg, 1e-9)),
-                            np.interp(s * total, cum[1:], np.diff(curve[:, 1]) / np.maximum(seg, 1e-9))], 1)
+            k = int(700 * p.brow_density * p.brow_thickness)
+            s = np.clip(np.sqrt(r.random(k)) * 1.04 - 0.02, 0, 1)   # more hairs towards the head
+            at = s * cum[-1]
+            pos = np.stack([np.interp(at, cum, curve[:, 0]), np.interp(at, cum, curve[:, 1])], 1)
+            tan = np.stack([np.interp(at, cum[1:], np.diff(curve[:, 0]) / seg),
+                            np.interp(at, cum[1:], np.diff(curve[:, 1]) / seg)], 1)
             tan /= np.linalg.norm(tan, axis=1, keepdims=True)
             nrm = np.stack([-tan[:, 1], tan[:, 0]], 1)
-            nrm *= np.sign(nrm[:, 1:2] + 1e-9)                  # pointing up (+v)
-            half = 0.5 * p.brow_thickness * (0.010 + 0.020 * s ** 0.8)
-            o = r.uniform(-1, 1, k) ** 1.0
-            root = pos + nrm * ((o - 0.25) * half)[:, None]
-            # direction: towards the tail (-tan), converging on the centre line; upward at the head
-            ang = -0.45 * o + r.normal(0, 0.12, k)
-            back = -tan
+            nrm *= np.sign(nrm[:, 1:2] + 1e-9)                      # towards +v (the forehead)
+            half = 0.5 * p.brow_thickness * (0.010 + 0.030 * s ** 0.7)
+            o = np.clip(r.normal(0, 0.5, k), -1, 1)                 # across the band, denser in the middle
+            root = pos + nrm * ((o - 0.2) * half)[:, None]
+            back = -tan                                             # towards the tail
+            ang = 0.12 - 0.4 * o + r.normal(0, 0.12, k)
             d = back * np.cos(ang)[:, None] + nrm * np.sin(ang)[:, None]
-            head = np.clip((s - 0.8) / 0.2, 0, 1)[:, None]
-            up = np.array([0.0, 1.0]) + np.stack([side * 0.35 * np.ones(k), np.zeros(k)], 1) * 0 - back * 0.3
+            head = np.clip((s - 0.82) / 0.18, 0, 1)[:, None]
+            up = np.array([0.0, 1.0]) + 0.4 * back
             up /= np.linalg.norm(up, axis=1, keepdims=True)
             d = d * (1 - head) + up * head
             d /= np.linalg.norm(d, axis=1, keepdims=True)
-            length = r.uniform(0.010, 0.020, k) * (1 + 0.3 * p.masculinity) * (0.75 + 0.35 * (1 - np.abs(o)))
-            bend = r.normal(0, 0.12, k) - 0.12 * o
+            length = r.uniform(0.016, 0.030, k) * (1 + 0.25 * p.masculinity) * (0.75 - 0.25 * head[:, 0]
+                                                                                 + 0.35 * (1 - np.abs(o)))
+            bend = r.normal(0, 0.12, k) - 0.15 * o
             t = np.linspace(0, 1, 6)[None, :, None]
             dn = np.stack([-d[:, 1], d[:, 0]], 1)
-            lines = root[:, None] + t * (length[:, None, None] * d[:, None]) \
-                + (bend * length)[:, None, None] * (t ** 2) * dn[:, None]
-            all_lines.append(lines)
-            all_amp.append(r.uniform(0.6, 1.0, k) * (1 - 0.5 * np.clip(np.abs(o) - 0.6, 0, 1)))
-        lines = np.concatenate(all_lines)
-        amp = np.concatenate(all_amp)
-        cov = strokes(n, lines, amp, 0.00035, taper=0.5)
+            lines_all.append(root[:, None] + t * (length[:, None, None] * d[:, None])
+                             + (bend * length)[:, None, None] * (t ** 2) * dn[:, None])
+            amp_all.append(r.uniform(0.6, 1.0, k) * (1 - 0.6 * np.clip(np.abs(o) - 0.5, 0, 1)))
+            grey_all.append(r.random(k) < grey)
+        lines, amp, g = np.concatenate(lines_all), np.concatenate(amp_all), np.concatenate(grey_all)
+        cov = strokes(n, lines[~g], amp[~g], 0.00035, taper=0.5)
+        cov_grey = strokes(n, lines[g], amp[g], 0.00035, taper=0.5)
         dens = strokes(self.ng, lines, amp * 0.08, 0.004)
-        return cov, dens
+        return cov, cov_grey, dens
 
     def stubble(self, beard: torch.Tensor, lips_g: torch.Tensor) -> torch.Tensor:
-        """Coverage at N of short beard hairs (dots/dashes), or zeros."""
+        """Coverage at N of short beard hairs (dots and dashes pointing down), zeros without stubble."""
         n, p = self.n, self.p
         if not p.has_stubble:
             return torch.zeros(n, n, dtype=_TDT)
         r = self.rng("stubble")
-        pts = _jittered_points(r, 0.0042, lo=(0.0, 0.0), hi=(1.0, 0.62))
-        m = _sample_field(beard * (1 - _smoothstep(-0.012, 0.004, -lips_g)), pts)
-        keep = r.random(len(pts)) < m * p.stubble_density
+        pts = _jittered_points(r, 0.0042, lo=(0.0, 0.0), hi=(1.0, 0.62), aspect=_ASPECT)
+        keep = r.random(len(pts)) < _sample_field(beard * (1 - lips_g), pts) * p.stubble_density
         pts = pts[keep]
         k = len(pts)
         if k == 0:
             return torch.zeros(n, n, dtype=_TDT)
         ang = -np.pi / 2 + r.normal(0, 0.5, k) + (pts[:, 0] - 0.5) * 1.5
-        d = np.stack([np.cos(ang), np.sin(ang)], 1)
+        d = np.stack([np.cos(ang), np.sin(ang) / _ASPECT], 1)
         length = r.uniform(0.0008, 0.0028, k)
         t = np.linspace(0, 1, 3)[None, :, None]
-        lines = pts[:, None] + t * (length[:, None, None] * d[:, None])
-        return strokes(n, lines, r.uniform(0.5, 1.0, k), 0.00045)
+        return strokes(n, pts[:, None] + t * (length[:, None, None] * d[:, None]), r.uniform(0.5, 1.0, k), 0.00045)
 
-    def spots(self, reg, lips_g) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(melanin gain at N, mole height at N, mole cover at N) for freckles, age spots and moles."""
+    def lash_lines(self) -> torch.Tensor:
+        """Coverage at N of the dark lash line along the lid margins (upper darker)."""
+        lines, amp = [], []
+        for eye in self.L.eyes:
+            ring = _catmull_rom(eye, samples=8, closed=True)
+            mid = np.median(ring[:, 1])
+            for sel, dv, a in ((ring[:, 1] >= mid - 1e-4, 0.001, 1.2), (ring[:, 1] < mid, -0.0015, 0.5)):
+                part = ring[sel]
+                lines.append(_fixed_count(part[np.argsort(part[:, 0])] + [0, dv], 40))
+                amp.append(a)
+        return strokes(self.n, np.stack(lines), np.asarray(amp), 0.0016).clamp(0, 1)
+
+    # ---------------------------------------------------------------- pigment spots
+    def spots(self, reg, lips_g) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(melanin gain, mole height, mole cover, capillary blood) at N: freckles, age spots, moles, red dots."""
         n, p = self.n, self.p
         r = self.rng("spots")
         gain = torch.zeros(n, n, dtype=_TDT)
-        face = (1 - reg["scalp"]) * (1 - 0.8 * reg["neck"]) * (1 - _smoothstep(-0.01, 0.01, -lips_g))
+        face = (1 - reg["scalp"]) * (1 - 0.8 * reg["neck"]) * (1 - lips_g)
         if p.freckles > 0:
-            pts = _jittered_points(r, 0.0055)
-            where = (0.9 * reg["cheeks"] + 1.0 * reg["nose"] + 0.35 * reg["forehead"] + 0.2) * face
-            keep = r.random(len(pts)) < _sample_field(where.clamp(0, 1), pts) * p.freckles * 0.55
+            pts = _jittered_points(r, 0.005, aspect=_ASPECT)
+            cluster = _smoothstep(-0.8, 0.8, self.noise("freckle-cluster", 12, 3, res=self.ng))
+            where = ((0.9 * reg["cheeks"] + 1.0 * reg["nose"] + 0.35 * reg["forehead"] + 0.15) * face
+                     * (0.3 + 0.7 * cluster))
+            keep = r.random(len(pts)) < _sample_field(where.clamp(0, 1), pts) * p.freckles * 0.7
             pts = pts[keep]
-            a = r.lognormal(-0.3, 0.5, len(pts)) * 1.1
-            sig = r.uniform(0.0010, 0.0024, len(pts))
-            for lo, hi in ((0.0010, 0.0015), (0.0015, 0.0019), (0.0019, 0.0025)):
-                sel = (sig >= lo) & (sig < hi)
-                gain += splat(n, pts[sel, 0], pts[sel, 1], a[sel], 0.5 * (lo + hi))
+            a = r.lognormal(-0.4, 0.5, len(pts)) * 1.2
+            for sig in (0.0009, 0.0013, 0.0018):   # irregular shapes: each freckle is two or three dots
+                sel = r.random(len(pts)) < 0.6
+                off = r.normal(0, 0.8 * sig, (int(sel.sum()), 2)) * [1, 1 / _ASPECT]
+                gain += splat(n, pts[sel, 0] + off[:, 0], pts[sel, 1] + off[:, 1], a[sel], (sig, sig / _ASPECT))
         if p.wrinkles > 0.4:  # age spots (solar lentigines): few, larger, faint
             k = int(r.poisson(12 * p.wrinkles))
             pts = r.uniform([0.2, 0.35], [0.8, 0.95], (k, 2))
             keep = r.random(k) < _sample_field(face * (reg["forehead"] + reg["cheeks"] + 0.3).clamp(0, 1), pts)
-            gain += splat(n, pts[keep, 0], pts[keep, 1], r.uniform(0.3, 0.8, int(keep.sum())), 0.005)
-        # moles: rejection-sampled on facial skin
+            gain += splat(n, pts[keep, 0], pts[keep, 1], r.uniform(0.3, 0.8, int(keep.sum())),
+                          (0.005, 0.005 / _ASPECT))
+        # moles: rejection-sampled on facial skin, some raised
         mh = torch.zeros(n, n, dtype=_TDT)
         mc = torch.zeros(n, n, dtype=_TDT)
         cand = r.uniform([0.12, 0.18], [0.88, 0.93], (60, 2))
         ok = r.random(60) < _sample_field(face * (1 - 0.9 * reg["eyelid"]), cand)
-        moles = cand[ok][: p.n_moles]
-        for (u, v) in moles:
+        for (u, v) in cand[ok][: p.n_moles]:
             sig = r.uniform(0.0012, 0.0028)
-            dark = r.uniform(2.0, 6.0)
-            raised = r.uniform(0.0, 1.0) ** 2
-            c = splat(n, [u], [v], 1.0, sig, min_sigma_px=0.8)
+            c = splat(n, [u], [v], 1.0, (sig, sig / _ASPECT), min_sigma_px=0.8)
             core = (c * 2.0).clamp(0, 1)
-            gain += dark * core
+            gain += r.uniform(2.0, 6.0) * core
             mc += core
-            mh += raised * 2.0e-4 * sig / 0.002 * c
-        return gain, mh, mc.clamp(0, 1)
+            mh += r.uniform(0.0, 1.0) ** 2 * 6.0e-4 * sig / 0.002 * c
+        # capillaries: small red dots on nose and cheeks
+        k = int(r.poisson(150 * (0.3 + p.cheek_redness + p.nose_redness)))
+        pts = r.uniform([0.25, 0.45], [0.75, 0.75], (k, 2))
+        keep = r.random(k) < _sample_field(reg["nose_tip"] + 0.6 * reg["flush"], pts)
+        cap = splat(n, pts[keep, 0], pts[keep, 1], r.uniform(0.3, 1.0, int(keep.sum())), (0.0008, 0.0008 / _ASPECT))
+        return gain, mh, mc.clamp(0, 1), cap
 
-    def lash_lines(self) -> torch.Tensor:
-        """Coverage at N of the dark lash line along the lid margins."""
-        lines, amp = [], []
-        for eye in self.L.eyes:
-            ring = _catmull_rom(eye, samples=8, closed=True)
-            top = ring[ring[:, 1] >= np.median(ring[:, 1]) - 1e-4]
-            top = top[np.argsort(top[:, 0])]
-            bot = ring[ring[:, 1] < np.median(ring[:, 1])]
-            bot = bot[np.argsort(bot[:, 0])]
-            lines += [top + [0, 0.001], bot - [0, 0.0015]]
-            amp += [1.2, 0.5]
-        n = self.n
-        return sum(strokes(n, ln[None], a, 0.0016) for ln, a in zip(lines, amp)).clamp(0, 1)
-
-    def lip_lines(self, lips: torch.Tensor) -> torch.Tensor:
-        """Height (<= 0) of the vertical lip lines: short strokes from the mouth line towards the contour."""
-        n, L = self.n, self.L
-        r = self.rng("lip-lines")
-        out = []
-        amp = []
-        mid_u = L.inner_mid[:, 0]
-        order = np.argsort(mid_u)
-        mid = L.inner_mid[order]
+    # ---------------------------------------------------------------- lips
+    def lip_lines(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(height <= 0, crease coverage) of the vertical lip lines: strokes from the mouth line to the contour."""
+        L, r = self.L, self.rng("lip-lines")
+        mid = L.inner_mid[np.argsort(L.inner_mid[:, 0])]
+        out, amp = [], []
         for contour in (L.upper_lip, L.lower_lip):
             c = contour[np.argsort(contour[:, 0])]
-            k = int(r.integers(55, 85))
-            u = np.sort(r.uniform(c[0, 0] + 0.01, c[-1, 0] - 0.01, k))
-            v_in = np.interp(u, mid[:, 0], mid[:, 1])
-            v_out = np.interp(u, c[:, 0], c[:, 1])
-            f0 = r.uniform(0.0, 0.35, k)
-            f1 = r.uniform(0.55, 1.05, k)
-            fan = (u - L.mouth_c[0]) * 0.25
-            t = np.linspace(0, 1, 6)[None, :]
-            tt = f0[:, None] + (f1 - f0)[:, None] * t
-            uu = u[:, None] + fan[:, None] * tt + r.normal(0, 0.0006, (k, 6))
-            vv = v_in[:, None] + (v_out - v_in)[:, None] * tt
-            out.append(np.stack([uu, vv], -1))
-            amp.append(r.uniform(0.3, 1.0, k))
-        lines = np.concatenate(out)
-        a = np.concatenate(amp)
-        return -3.5e-5 * strokes(n, lines, a, 0.0006) * lips - 1.5e-5 * strokes(n, lines, a, 0.0016) * lips
+            k = int(r.integers(70, 110))
+            u = np.sort(r.uniform(c[0, 0] + 0.008, c[-1, 0] - 0.008, k))
+            v_in, v_out = np.interp(u, mid[:, 0], mid[:, 1]), np.interp(u, c[:, 0], c[:, 1])
+            f0, f1 = r.uniform(-0.05, 0.4, k), r.uniform(0.45, 1.05, k)
+            tt = f0[:, None] + (f1 - f0)[:, None] * np.linspace(0, 1, 6)[None, :]
+            uu = u[:, None] + ((u - L.mouth_c[0]) * 0.25)[:, None] * tt + r.normal(0, 0.0006, (k, 6))
+            out.append(np.stack([uu, v_in[:, None] + (v_out - v_in)[:, None] * tt], -1))
+            amp.append(r.uniform(0.2, 1.0, k))
+        lines, a = np.concatenate(out), np.concatenate(amp)
+        crease = strokes(self.n, lines, a, 0.0005)
+        return -2.0e-4 * crease - 1.0e-4 * strokes(self.n, lines, a, 0.0015), crease.clamp(0, 1)
+
+    def mouth_line(self) -> torch.Tensor:
+        """Coverage at N of the line where the lips meet (the UV mouth slit), for occlusion and wetness."""
+        L = self.L
+        upper = L.lm[60:65]
+        lower = np.concatenate([L.lm[60:61], L.lm[67:63:-1]])
+        line = _catmull_rom(0.5 * (upper + lower), samples=10)
+        return strokes(self.n, _fixed_count(line, 60)[None], 1.0, 0.004)
 
     # ---------------------------------------------------------------- assembly
     def run(self) -> Subject:
         n, p, L = self.n, self.p, self.L
         reg = self.regions()
         lip_sdf_g = self.lip_sdf()
+        lips_g = 1 - _smoothstep(-0.002, 0.002, lip_sdf_g)
         lip_sdf = self.up(lip_sdf_g)
         lips = 1 - _smoothstep(-0.0012, 0.0012, lip_sdf)                       # sharp vermilion border
-        lips_core = 1 - _smoothstep(-0.012, 0.0, lip_sdf)
+        lips_core = 1 - _smoothstep(-0.014, 0.0, lip_sdf)
         R = {k: self.up(v) for k, v in reg.items()}
 
         # ---- chromophores
-        mottle = self.noise("mel-mottle", 10, 6, gain=0.6)
+        mottle = self.noise("mel-mottle", 8, 7, gain=0.62)
         sun = R["forehead"] * 0.08 + R["nose"] * 0.1 + R["cheeks"] * 0.06
-        mel_mod = (1.0 + 0.18 * R["eyelid"] + 0.12 * R["under_eye"] * p.under_eye_darkness
-                   + 0.12 * R["perioral"] * p.skin_tone + sun - 0.06 * R["neck"] + 0.05 * R["ears"])
-        mel = p.melanin * mel_mod * torch.exp(0.11 * mottle)
-        blotch = self.noise("hb-blotch", 6, 5, gain=0.55)
-        cap = self.noise("hb-capillary", 220, 2, gain=0.5)   # fine capillary speckle on nose/cheeks
-        hb_mod = (1.0 + 1.2 * p.cheek_redness * R["cheeks"] + 1.3 * p.nose_redness * R["nose_tip"]
+        mel_mod = (1.0 + 0.2 * R["eyelid"] + 0.15 * R["under_eye"] * p.under_eye_darkness
+                   + 0.15 * R["perioral"] * p.skin_tone + sun - 0.06 * R["neck"] + 0.05 * R["ears"])
+        mel = p.melanin * mel_mod * torch.exp(0.17 * mottle)
+        blotch = self.noise("hb-blotch", 6, 5, gain=0.6)
+        fine_hb = self.noise("hb-fine", 90, 3, gain=0.6)
+        hb_mod = (1.0 + 2.2 * p.cheek_redness * R["flush"] + 1.8 * p.nose_redness * R["nose_tip"]
                   + 0.4 * R["nose"] + 0.8 * R["ears"] + 0.35 * R["chin"] + 0.3 * R["eyelid"]
                   + 0.3 * R["perioral"] - 0.35 * R["neck"] - 0.2 * R["forehead"] - 0.2 * R["scalp"])
-        hb = 0.22 * p.blood * hb_mod * torch.exp(0.22 * blotch + 0.10 * cap * (R["cheeks"] + R["nose_tip"]))
+        hb = 0.22 * p.blood * hb_mod * torch.exp(0.25 * blotch + 0.12 * fine_hb)
         deoxy = 0.9 * p.under_eye_darkness * R["under_eye"] + 0.3 * R["eyelid"]
-        yel = torch.full_like(mel, p.yellowness) * (1 + 0.1 * self.noise("yel", 5, 3))
-
-        gain, mole_h, mole_c = self.spots(reg, lip_sdf_g)
+        yel = p.yellowness * (1 + 0.15 * self.noise("yel", 5, 3)) * (1 + 0.3 * R["forehead"] - 0.3 * R["cheeks"])
+        gain, mole_h, mole_c, cap = self.spots(reg, lips_g)
         mel = mel * (1 + gain)
-        # lips: more blood, their own melanin, a darker rim on darker skin
-        lip_var = 1 + 0.12 * self.noise("lip-var", 60, 3)
-        hb = hb * (1 - lips) + lips * (0.25 * p.lip_blood * p.blood * lip_var * (1 + 0.3 * lips_core))
-        mel = mel * (1 - lips) + lips * p.melanin * p.lip_melanin * (1.15 - 0.3 * lips_core) * lip_var
+        hb = hb + 0.6 * p.blood * cap
+
+        # lips: more blood, their own melanin, paler border and darker corners; lines show slightly
+        line_h, line_c = self.lip_lines()
+        mouth = self.mouth_line()
+        lip_var = (1 + 0.06 * self.noise("lip-var", 25, 4)) * (1 + 0.15 * line_c)
+        corners = torch.zeros_like(lips)
+        for mc in L.mouth_corners:
+            corners = torch.maximum(corners, self.up(_blob(self.Ug, self.Vg, mc, (0.04, 0.035))))
+        lip_hb = 0.25 * p.lip_blood * p.blood * lip_var * (0.75 + 0.35 * lips_core) * (1 + 0.4 * mouth)
+        lip_mel = p.melanin * p.lip_melanin * (1.2 - 0.35 * lips_core + 0.3 * corners) * lip_var
+        hb = hb * (1 - lips) + lips * lip_hb
+        mel = mel * (1 - lips) + lips * lip_mel
         diffuse = chromophores_to_albedo(mel, hb, yel, deoxy)
+
+        # ---- surface relief (needed for the cavities in the albedo too)
+        pore_h, pore_cov = self.pores(reg, lips_g)
+        wr_h, wr_cov = self.wrinkles()
 
         # ---- hair over skin
         hair = torch.tensor(p.hair_color, dtype=_TDT).view(3, 1, 1)
         skin_lum = float(_luminance(diffuse).median())
-        hair_lum = float(_luminance(hair.view(3, 1, 1))[0, 0])
+        hair_lum = float(_luminance(hair)[0, 0])
         if hair_lum > 0.55 * skin_lum:  # hair darker than the skin it grows on
             hair = hair * (0.55 * skin_lum / hair_lum)
-        brow_cov, brow_dens = self.brow_hairs()
-        brow_dens = self.up(brow_dens)
-        stub = self.stubble(self.beard_mask(), lip_sdf_g)
+        white = torch.tensor([0.55, 0.53, 0.50], dtype=_TDT).view(3, 1, 1)
+        brow_cov, brow_grey, brow_dens = self.brow_hairs()
+        brow_dens = self.up(brow_dens).clamp(0, 1)
+        beard = self.beard_mask()
+        stub = self.stubble(beard, lips_g)
         lash = self.lash_lines()
         a_brow = 1 - torch.exp(-1.6 * brow_cov)
+        a_grey = 1 - torch.exp(-1.6 * brow_grey)
         a_stub = 1 - torch.exp(-1.2 * stub)
-        beard_shadow = (0.18 * p.stubble_density * self.up(self.beard_mask())) if p.has_stubble else 0.0
-        diffuse = diffuse * (1 - 0.25 * brow_dens.clamp(0, 1))          # skin under the brow, hair below texel size
-        for a in (beard_shadow, a_stub, 0.85 * a_brow, 0.8 * lash):
-            diffuse = diffuse * (1 - a) + hair * a
+        diffuse = diffuse * (1 - 0.07 * pore_cov) * (1 - 0.12 * wr_cov) * (1 - 0.25 * mouth)
+        diffuse = diffuse * (1 - 0.25 * brow_dens)              # skin under the brow; hairs below a texel
+        if p.has_stubble:  # the shaved beard's grey-blue shadow
+            shadow = 0.2 * p.stubble_density * self.up(beard)
+            diffuse = diffuse * (1 - shadow) + shadow * hair * torch.tensor([0.9, 1.0, 1.15]).view(3, 1, 1)
+        for a, col in ((a_stub, hair), (0.85 * a_brow, hair), (0.8 * a_grey, white), (0.8 * lash, hair)):
+            diffuse = diffuse * (1 - a) + col * a
 
         # ---- height and normal
-        pore_h, pore_cov = self.pores(reg, 1 - _smoothstep(-0.002, 0.002, lip_sdf_g))
-        wr_h, wr_cov = self.wrinkles()
-        h = -pore_h + self.furrows(reg) + wr_h + mole_h
-        h = h + self.lip_lines(lips)
-        h = h + 1.2e-5 * brow_cov + 1.0e-5 * stub
+        h = -pore_h + self.furrows(reg) + wr_h + mole_h + line_h * lips
+        h = h + 1.0e-4 * (brow_cov + brow_grey) + 6e-5 * stub
         # vermilion border ridge, lip fullness, philtrum columns, mid-frequency undulation
-        h = h + 6e-5 * torch.exp(-(lip_sdf / 0.0025) ** 2) + 2.5e-4 * lips_core
+        h = h + 2e-4 * torch.exp(-(lip_sdf / 0.0025) ** 2) + 4e-4 * lips_core - 3e-4 * mouth
         for s in (-1, 1):
             col = _blob(self.Ug, self.Vg, (L.center_u + s * 0.017, L.lm[51, 1] + 0.017), (0.010, 0.022))
-            h = h + 1.0e-4 * self.up(col, "bicubic")
-        h = h + 2.0e-4 * self.noise("undulation", 12, 4, gain=0.5)
+            h = h + 3.0e-4 * self.up(col, "bicubic")
+        h = h + 3.0e-4 * self.noise("undulation", 12, 5, gain=0.5)
         normal = height_to_normal(h)
 
-        # ---- specular
-        base = (0.40 + 0.12 * R["tzone"] + 0.06 * R["nose"] - 0.04 * R["cheeks"] - 0.06 * R["under_eye"]
-                - 0.06 * R["eyelid"] - 0.08 * R["neck"] - 0.06 * R["ears"] - 0.05 * R["scalp"])
-        oil = torch.exp(0.16 * self.noise("oil", 14, 5, gain=0.6))
-        speck = 1 + 0.08 * self.noise("spec-speck", 300, 2, gain=0.6)
+        # ---- specular: T-zone high, lips and brows low, pores and creases dark
+        base = (0.27 + 0.16 * R["forehead_c"] + 0.05 * R["forehead"] + 0.17 * R["nose"] + 0.04 * R["cheeks"]
+                + 0.06 * R["chin"] - 0.05 * R["under_eye"] - 0.04 * R["eyelid"] - 0.06 * R["neck"]
+                - 0.05 * R["ears"] - 0.04 * R["scalp"])
+        oil = torch.exp(0.10 * self.noise("oil", 14, 5, gain=0.6))
+        speck = 1 + 0.05 * self.noise("spec-speck", 300, 2, gain=0.6)
         spec = base * p.oiliness * oil * speck
-        spec = spec * (1 - 0.55 * pore_cov) * (1 - 0.5 * wr_cov) * (1 - 0.45 * a_brow) * (1 - 0.35 * a_stub)
-        spec = spec * (1 - 0.5 * (0.3 * brow_dens).clamp(0, 1))
-        spec = spec * (1 - lips * 0.45) * (1 - 0.4 * mole_c)
-        # furrows hold less oil: follow the fine cavity of the height field
-        cav = (h - _gauss_blur(h, 0.002 * n)) / 3e-5
-        spec = spec * (1 + 0.15 * cav.clamp(-2, 1))
-        spec = spec.clamp(0.02, 1.0)
+        spec = spec * (1 - 0.55 * pore_cov) * (1 - 0.5 * wr_cov) * (1 - 0.45 * a_brow) * (1 - 0.45 * a_grey)
+        spec = spec * (1 - 0.35 * a_stub) * (1 - 0.3 * brow_dens) * (1 - 0.4 * mole_c)
+        spec = spec * (1 - 0.45 * lips * (1 - 0.3 * line_c))
+        cav = (h - _gauss_blur(h, 0.002 * n)) / 2e-4               # furrows hold less oil
+        spec = (spec * (1 + 0.15 * cav.clamp(-2, 1))).clamp(0.02, 1.0)
 
         maps = Maps(diffuse.clamp(0, 1).contiguous(), spec[None].contiguous(), normal.contiguous(),
                     torch.full((1, n, n), DEFAULT_ROUGHNESS, dtype=_TDT))
@@ -982,7 +1012,7 @@ def contact_sheet(subjects: list[Maps], path: str | Path, tile: int = 256, colum
 
 
 # close-up windows: (name, landmark index or UV, offset) in UV; windows are square, `size` texels at 1:1
-_CLOSEUP_SPOTS = (("forehead", 27, (0.0, 0.17)), ("nose", 30, (0.0, -0.01)), ("lips", 62, (0.0, -0.02)),
+_CLOSEUP_SPOTS = (("forehead", 27, (0.0, 0.20)), ("nose", 30, (0.0, -0.01)), ("lips", 62, (0.0, -0.02)),
                   ("eyebrow", 19, (0.02, -0.01)), ("cheek", 2, (0.14, 0.02)))
 
 

@@ -1,0 +1,69 @@
+import json
+
+import numpy as np
+import torch
+
+from dora_face.core.capture import load_capture
+from dora_face.core.maps import read_maps
+from dora_face.core.raster import rasterize_views
+from dora_face.core.render import Lights, MapRenderer, PixelSet
+from dora_face.core.synth import SynthConfig, make_synthetic_capture
+
+
+def test_synthetic_capture_is_a_valid_capture_with_truth(tiny_capture_dir):
+    c = load_capture(tiny_capture_dir)
+    assert len(c) == 8 and c.lighting.complete and c.gt_dir is not None
+    gt = read_maps(c.gt_dir)
+    assert gt.resolution == 64
+    assert (tiny_capture_dir / "contact_sheet.jpg").is_file()
+    # cameras: 35-45 cm from the face, facing it, yaw spanning both sides
+    from dora_face.core.synth import face_centre
+    from dora_face.core.mesh import load_template
+
+    centre = face_centre(load_template(), c.mesh)
+    pos = np.stack([f.camera.position for f in c.frames])
+    d = np.linalg.norm(pos - centre, axis=1)
+    assert (d > 34).all() and (d < 46).all()
+    fwd = -np.stack([f.camera.c2w[:3, 2] for f in c.frames])
+    to_face = (centre - pos) / d[:, None]
+    assert ((fwd * to_face).sum(1) > 0.99).all()
+    yaw = np.degrees(np.arctan2(pos[:, 0] - centre[0], pos[:, 2] - centre[2]))
+    assert yaw.min() < -55 and yaw.max() > 55
+
+
+def test_synth_is_deterministic_for_a_seed(tmp_path):
+    cfg = SynthConfig(seed=11, views=3, width=48, height=36, map_resolution=32)
+    a = make_synthetic_capture(tmp_path / "a", cfg)
+    b = make_synthetic_capture(tmp_path / "b", cfg)
+    c = make_synthetic_capture(tmp_path / "c", SynthConfig(seed=12, views=3, width=48, height=36, map_resolution=32))
+    ja, jb, jc = (json.loads((p / "transforms.json").read_text()) for p in (a, b, c))
+    assert ja == jb and ja != jc
+    for k in range(3):
+        assert (a / "image" / f"{k:05d}.png").read_bytes() == (b / "image" / f"{k:05d}.png").read_bytes()
+    assert (a / "mesh.obj").read_text() == (b / "mesh.obj").read_text()
+
+
+def test_frames_re_render_from_the_truth(tmp_path):
+    """Without noise, re-rendering gt/ with the stored lighting reproduces the 8-bit frames."""
+    out = make_synthetic_capture(tmp_path / "s", SynthConfig(seed=2, views=4, width=80, height=60,
+                                                             map_resolution=64, noise=0.0))
+    c = load_capture(out)
+    gt = read_maps(c.gt_dir)
+    gbs = rasterize_views(c.mesh, [f.camera for f in c.frames])
+    images = [c.load_image(i) for i in range(len(c))]
+    px = PixelSet.from_gbuffers(gbs, images)
+    mat = torch.cat([gt.diffuse, gt.specular, gt.normal, gt.roughness])
+    with torch.no_grad():
+        v = MapRenderer(px, 64).render(mat, Lights.from_lighting(c.lighting))
+    err = (v - px.target).abs()
+    # 16-bit map quantization + 8-bit frames: within about one code value
+    assert float(err.max()) < 2.5 / 255 and float(err.mean()) < 0.6 / 255
+
+
+def test_masks_cover_skin_not_eyes_or_background(tiny_capture_dir):
+    c = load_capture(tiny_capture_dir)
+    m = c.load_mask(4)
+    img = c.load_image(4)
+    assert m.any()
+    assert img[m].mean() > 0.1  # masked pixels are lit face
+    assert (img[~m].mean(axis=-1) < 0.02).mean() > 0.5  # most unmasked pixels are the dark background
