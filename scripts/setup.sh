@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# Set up DoRA Face Capture for development on a fresh machine (Linux, Python 3.11):
+# system libraries for bpy (when missing), a virtual environment in .venv, torch, the project with its dev extra.
+# Idempotent: a second run installs nothing new.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+PY=${PYTHON:-python3.11}
+command -v "$PY" >/dev/null 2>&1 || PY=python3
+
+# bpy (Blender as a Python module) needs a few X/GL client libraries even headless (BLENDER_FACTS.md).
+missing=()
+for pair in libX11.so.6:libx11-6 libXrender.so.1:libxrender1 libXfixes.so.3:libxfixes3 libXi.so.6:libxi6 \
+            libxkbcommon.so.0:libxkbcommon0 libSM.so.6:libsm6 libICE.so.6:libice6 libGL.so.1:libgl1; do
+  lib=${pair%%:*}; pkg=${pair##*:}
+  ldconfig -p 2>/dev/null | grep -q "$lib" || missing+=("$pkg")
+done
+if [ ${#missing[@]} -gt 0 ]; then
+  echo "setup: installing system libraries for bpy: ${missing[*]}"
+  SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+  $SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${missing[@]}"
+fi
+
+[ -x .venv/bin/python ] || "$PY" -m venv .venv
+.venv/bin/python -m pip install -q --upgrade pip >/dev/null 2>&1 || true
+# torch first: on this machine kind 2.13.0 is a CPU build on local disk (no multi-GB CUDA download);
+# the project's torch range accepts it, so the next step installs no other torch.
+.venv/bin/python -m pip install -q "torch==2.13.0" 2>&1 | grep -v "is ignored" || true
+.venv/bin/python -m pip install -q -e ".[dev]" 2>&1 | grep -v "is ignored" || true
+.venv/bin/python -c "import torch, bpy, dora_face.core.render; print('setup: ok (torch', torch.__version__, '+ bpy', bpy.app.version_string + ')')"
