@@ -25,6 +25,6 @@ fi
 .venv/bin/python -m pip install -q --upgrade pip >/dev/null 2>&1 || true
 # torch first: on this machine kind 2.13.0 is a CPU build on local disk (no multi-GB CUDA download);
 # the project's torch range accepts it, so the next step installs no other torch.
-.venv/bin/python -m pip install -q "torch==2.13.0" 2>&1 | grep -v "is ignored" || true
-.venv/bin/python -m pip install -q -e ".[dev]" 2>&1 | grep -v "is ignored" || true
-.venv/bin/python -c "import torch, bpy, dora_face.core.render; print('setup: ok (torch', torch.__version__, '+ bpy', bpy.app.version_string + ')')"
+.venv/bin/python -m pip install -q "torch==2.13.0"
+.venv/bin/python -m pip install -q -e ".[dev]"
+.venv/bin/python -c "import torch, bpy, pytest, dora_face.core.render; print('setup: ok (torch', torch.__version__, '+ bpy', bpy.app.version_string + ')')"
