@@ -16,6 +16,7 @@ from .errors import Cancelled, DoraError
 
 COMMAND_MODULES = [
     "synth",
+    "bench",
 ]
 
 
