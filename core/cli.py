@@ -17,6 +17,8 @@ from .errors import Cancelled, DoraError
 COMMAND_MODULES = [
     "synth",
     "bench",
+    "prior.train",
+    "prior.evaluate",
 ]
 
 

@@ -40,8 +40,8 @@ class PriorConfig:
     p_mean: float = -1.2
     p_std: float = 1.2
     # ---- UNet (k-diffusion image_v1 style)
-    widths: tuple[int, ...] = (32, 64, 96, 128)  # channels per level; level i is at 1/2^i resolution
-    depths: tuple[int, ...] = (1, 1, 2, 2)  # residual blocks per level, in the down and in the up path
+    widths: tuple[int, ...] = (32, 64, 128, 128)  # channels per level; level i is at 1/2^i resolution
+    depths: tuple[int, ...] = (1, 1, 2, 1)  # residual blocks per level, in the down and in the up path
     attn: tuple[bool, ...] = (False, False, False, True)  # self-attention after each block of a level
     feats: int = 128  # noise embedding width (Fourier features + mapping MLP)
     mapping_layers: int = 2
@@ -57,7 +57,7 @@ class PriorConfig:
     grad_clip: float = 1.0
     ema_power: float = 2 / 3  # k-diffusion EMAWarmup: decay = 1 - (1 + step)^-power, capped
     ema_max: float = 0.999
-    min_coverage: float = 0.6  # reject crops whose face (UV mask) coverage is lower
+    min_coverage: float = 0.75  # reject crops whose face (UV mask) coverage is lower (eye, mouth slits, borders)
     mirror: float = 0.5  # probability of the u -> 1 - u mirror augmentation (the ICT layout is symmetric)
     data_storage: str = "float16"  # "float16" | "uint8": how the dataset keeps maps in memory
     # ---- description of the data the weights were trained on (filled in by train-prior)
@@ -119,7 +119,7 @@ class PriorConfig:
 PRESETS: dict[str, dict[str, Any]] = {
     "tiny": dict(map_resolution=128, patch_size=16, widths=(16, 32), depths=(1, 1), attn=(False, True),
                  feats=32, group_size=8, head_size=16, pe_octaves=4, batch=16, lr=1e-3, warmup_steps=20,
-                 ema_max=0.99, min_coverage=0.5),
+                 ema_max=0.99),
     "demo": dict(),
     # k-diffusion's image_v1 256^2 configs: 6 levels, attention at 16^2 and 8^2.
     "paper": dict(map_resolution=4096, patch_size=256, widths=(128, 256, 256, 512, 512, 512),

@@ -38,6 +38,8 @@ class Prior(nn.Module):
         self.config = config
         self.cond_channels = cond_channels(config.cond, config.pe_octaves)
         self.inner = UNet(config, config.channels + self.cond_channels, config.channels)
+        # channels_last: oneDNN's bf16 convolutions run about 2x faster on it (CPU); also what CUDA prefers
+        self.inner.to(memory_format=torch.channels_last)
 
     @property
     def sigma_data(self) -> float:
@@ -75,9 +77,14 @@ class Prior(nn.Module):
         x = x.float()
         sigma = self._sigma(sigma, x)
         c_skip, c_out, c_in = (append_dims(c, x.ndim) for c in self.get_scalings(sigma))
-        net_in = torch.cat([x * c_in, encode_uv(uv, self.config.cond, self.config.pe_octaves)], dim=1)
-        f = self.inner(net_in, sigma.log() / 4).float()
-        return c_skip * x + c_out * f
+        f = self._inner(x * c_in, sigma, uv)
+        return (c_skip * x + c_out * f).contiguous()
+
+    def _inner(self, x_in: torch.Tensor, sigma: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+        """F_theta(c_in x ++ cond(uv), ln(sigma) / 4) as float32."""
+        net_in = torch.cat([x_in, encode_uv(uv, self.config.cond, self.config.pe_octaves)], dim=1)
+        net_in = net_in.contiguous(memory_format=torch.channels_last)
+        return self.inner(net_in, sigma.log() / 4).float()
 
     def loss(self, x0: torch.Tensor, uv: torch.Tensor, sigma: torch.Tensor | None = None,
              noise: torch.Tensor | None = None, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -93,8 +100,7 @@ class Prior(nn.Module):
         sigma, noise = self._sigma(sigma, x0), noise.to(x0.device, torch.float32)
         c_skip, c_out, c_in = (append_dims(c, x0.ndim) for c in self.get_scalings(sigma))
         x_t = x0 + noise * append_dims(sigma, x0.ndim)
-        net_in = torch.cat([x_t * c_in, encode_uv(uv, self.config.cond, self.config.pe_octaves)], dim=1)
-        f = self.inner(net_in, sigma.log() / 4).float()
+        f = self._inner(x_t * c_in, sigma, uv)
         target = (x0 - c_skip * x_t) / c_out
         return (f - target).pow(2).mean()
 
