@@ -1,0 +1,261 @@
+"""Patch-level diffusion posterior sampling (paper Sec. 5.2, Eq. 14-17, with the Tiled Diffusion blend).
+
+At every deterministic (DDIM, eta = 0) step the full map x_t [7, N, N] is
+split into overlapping patches (a grid of p x p tiles, each enlarged by p_pad
+on every side, p+ = p + 2 p_pad; at the map borders the window is shifted
+inside the map so every patch has the same size); each patch takes a DPS step:
+
+    x0_hat      = D(x_t, sigma_t, uv)                          (the prior, model space)
+    L_pho       = sum over the patch's masked pixels of all training views of |R(x0_hat) - I|^2
+    x'_{t-1}    = x0_hat + (sigma_{t-1} / sigma_t) (x_t - x0_hat)                  (DDIM)
+    x_{t-1}     = x'_{t-1} - zeta_t * s_t * grad_{x_t} L_pho,   zeta_t = zeta' / sqrt(L_pho)
+
+and the overlapping results are averaged (each texel is the mean of every
+patch that covers it). The paper writes DPS for the variance-preserving
+parameterization; in EDM's sigma parameterization (x = x0 + sigma eps) the
+same update carries the factor s_t = sqrt((1 + sigma_t^2)(1 + sigma_{t-1}^2)),
+which is what converting x^VP = x^VE / sqrt(1 + sigma^2) on both sides gives.
+With `guidance="x0"` the gradient is taken with respect to x0_hat (no
+back-propagation through the denoiser) and applied with s_t = 1.
+
+Arrays: maps are [C, N, N] with row 0 = top of the image (v near 1), see
+core/maps.py; patches are [B, C, p+, p+].
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import torch
+
+from .errors import Cancelled, SettingsError
+from .maps import model_to_maps, uv_grid
+from .render import Lights, Patch, PatchRenderer, PixelSet
+from .sampling import ddim_step, initial_noise, karras_sigmas
+
+
+# ============================================================================ tiling
+
+
+def patch_grid(resolution: int, p: int, p_pad: int) -> list[Patch]:
+    """Overlapping square patches of size p + 2 p_pad covering an N x N map.
+
+    Tile (i, j) covers rows [i p, (i + 1) p) (the last tile is shifted to end at N);
+    its patch extends p_pad beyond on every side, shifted to stay inside the map.
+    With p_pad = 0 and p dividing N the patches are the disjoint tiles.
+    """
+    if p < 1:
+        raise SettingsError(f"patch size p must be >= 1 (got {p}).")
+    if p_pad < 0:
+        raise SettingsError(f"padding p_pad must be >= 0 (got {p_pad}).")
+    if p_pad >= p and p < resolution:
+        raise SettingsError(f"p_pad ({p_pad}) must be smaller than p ({p}): the padding only makes neighbouring "
+                            "patches overlap. Use e.g. --pad {p // 4}.")
+    size = min(p + 2 * p_pad, resolution)
+    n_tiles = max(1, math.ceil(resolution / p))
+    starts = []
+    for i in range(n_tiles):
+        t0 = min(i * p, max(resolution - p, 0))
+        s = min(max(t0 - p_pad, 0), resolution - size)
+        starts.append(s)
+    starts = sorted(set(starts))
+    return [Patch(r, c, size) for r in starts for c in starts]
+
+
+def split_patches(x: torch.Tensor, patches: list[Patch]) -> torch.Tensor:
+    """[C, N, N] -> [B, C, p+, p+]."""
+    return torch.stack([x[:, q.row0:q.row0 + q.size, q.col0:q.col0 + q.size] for q in patches])
+
+
+def blend_patches(xp: torch.Tensor, patches: list[Patch], resolution: int) -> torch.Tensor:
+    """[B, C, p+, p+] -> [C, N, N]: each texel is the mean of the patches covering it (binary masks M^ij)."""
+    c = xp.shape[1]
+    acc = xp.new_zeros(c, resolution, resolution)
+    cnt = xp.new_zeros(1, resolution, resolution)
+    for q, t in zip(patches, xp):
+        acc[:, q.row0:q.row0 + q.size, q.col0:q.col0 + q.size] += t
+        cnt[:, q.row0:q.row0 + q.size, q.col0:q.col0 + q.size] += 1
+    if bool((cnt == 0).any()):
+        raise ValueError("patches do not cover the map")
+    return acc / cnt
+
+
+class Blender:
+    """Running blend: add patch results one batch at a time, then `result()`."""
+
+    def __init__(self, channels: int, resolution: int, dtype=torch.float32, device="cpu"):
+        self.acc = torch.zeros(channels, resolution, resolution, dtype=dtype, device=device)
+        self.cnt = torch.zeros(1, resolution, resolution, dtype=dtype, device=device)
+
+    def add(self, xp: torch.Tensor, patches: list[Patch]) -> None:
+        for q, t in zip(patches, xp):
+            self.acc[:, q.row0:q.row0 + q.size, q.col0:q.col0 + q.size] += t
+            self.cnt[:, q.row0:q.row0 + q.size, q.col0:q.col0 + q.size] += 1
+
+    def result(self) -> torch.Tensor:
+        return self.acc / self.cnt.clamp_min(1)
+
+
+# ============================================================================ DPS
+
+
+@dataclass
+class DPSSettings:
+    steps: int = 50
+    p: int = 256
+    p_pad: int = 32
+    zeta: float = 1.0
+    guidance: str = "dps"  # "dps" | "x0"
+    no_overlap: bool = False
+    batch: int = 4  # patches per denoiser call
+    bf16: bool = True  # bf16 autocast for the denoiser (CPU AMX / CUDA)
+    seed: int = 0
+    sigma_min: float = 0.002
+    sigma_max: float = 80.0
+    rho: float = 7.0
+    roughness: float = 0.4
+
+
+@dataclass
+class StepInfo:
+    i: int
+    steps: int
+    sigma: float
+    loss: float  # sum of L_pho over patches at this step (before the update)
+    x0: torch.Tensor | None  # blended clean estimate [7, N, N] (model space), when asked for
+    timings: dict = field(default_factory=dict)
+
+
+def guidance_scale(sigma: float, sigma_next: float, guidance: str) -> float:
+    if guidance == "x0":
+        return 1.0
+    return math.sqrt((1 + sigma**2) * (1 + sigma_next**2))
+
+
+def material_from_model(x0: torch.Tensor, roughness: float) -> torch.Tensor:
+    """[B, 7, h, w] model space -> [B, 8, h, w] renderer material (c, s, t, r)."""
+    m = model_to_maps(x0, roughness)
+    return torch.cat([m.diffuse, m.specular, m.normal, m.roughness], dim=-3)
+
+
+class PatchDPS:
+    """The sampler state that does not change between steps: patches, their pixels, the condition."""
+
+    def __init__(self, denoiser: Callable, px: PixelSet, lights: Lights, resolution: int, settings: DPSSettings,
+                 device="cpu", patches: list[Patch] | None = None):
+        if px.target is None:
+            raise ValueError("the PixelSet needs targets (frames)")
+        self.denoiser = denoiser
+        self.px = px
+        self.lights = lights
+        self.n = resolution
+        self.s = settings
+        self.device = torch.device(device)
+        if settings.guidance not in ("dps", "x0"):
+            raise SettingsError(f"guidance must be 'dps' or 'x0' (got {settings.guidance!r}).")
+        pad = 0 if settings.no_overlap else settings.p_pad
+        if settings.no_overlap and resolution % settings.p:
+            raise SettingsError(f"--no-overlap needs a patch size that divides the map resolution "
+                                f"({settings.p} does not divide {resolution}).")
+        self.patches = patches if patches is not None else patch_grid(resolution, settings.p, pad)
+        self.renderer = PatchRenderer(px, resolution, self.patches, only_masked=True)
+        self.uv = uv_grid(resolution).to(self.device)
+        self.uv_patches = split_patches(self.uv, self.patches)
+        self.sigmas = karras_sigmas(settings.steps, settings.sigma_min, settings.sigma_max, settings.rho)
+
+    def patch_losses(self, x0p: torch.Tensor, ids: list[int]) -> torch.Tensor:
+        """[B] L_pho of each patch's clean estimate (sum of squared errors over its masked pixels)."""
+        mat = material_from_model(x0p.to(self.px.normal.dtype), self.s.roughness)
+        out = []
+        for b, k in enumerate(ids):
+            idx = self.renderer.pixels(k)
+            if len(idx) == 0:
+                out.append(mat.sum() * 0.0)
+                continue
+            pred = self.renderer.render(k, mat[b], self.lights)
+            out.append(((pred - self.px.target[idx]) ** 2).sum())
+        return torch.stack(out)
+
+    def step(self, x: torch.Tensor, i: int, want_x0: bool = False,
+             cancel: threading.Event | None = None) -> tuple[torch.Tensor, StepInfo]:
+        s = self.s
+        sigma = float(self.sigmas[i])
+        sigma_next = float(self.sigmas[i + 1])
+        scale = guidance_scale(sigma, sigma_next, s.guidance)
+        xp_all = split_patches(x, self.patches)
+        out = Blender(x.shape[0], self.n, x.dtype, x.device)
+        x0_blend = Blender(x.shape[0], self.n, x.dtype, x.device) if want_x0 else None
+        total = 0.0
+        tm = {"denoise": 0.0, "render": 0.0, "backward": 0.0, "blend": 0.0}
+        for b0 in range(0, len(self.patches), s.batch):
+            if cancel is not None and cancel.is_set():
+                raise Cancelled()
+            ids = list(range(b0, min(b0 + s.batch, len(self.patches))))
+            xp = xp_all[ids].clone()
+            up = self.uv_patches[ids]
+            sig = torch.full((len(ids),), sigma, device=x.device)
+            t0 = time.perf_counter()
+            guided = s.zeta > 0
+            if guided and s.guidance == "dps":
+                xp.requires_grad_(True)
+            with torch.set_grad_enabled(guided and s.guidance == "dps"):
+                with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=s.bf16):
+                    x0 = self.denoiser(xp, sig, up)
+                x0 = x0.to(x.dtype)
+            t1 = time.perf_counter()
+            if guided and s.guidance == "x0":
+                x0 = x0.detach().requires_grad_(True)
+            with torch.set_grad_enabled(guided):
+                losses = self.patch_losses(x0, ids)
+            t2 = time.perf_counter()
+            if guided and bool((losses > 0).any()):
+                wrt = xp if s.guidance == "dps" else x0
+                grad, = torch.autograd.grad(losses.sum(), wrt)
+            else:
+                grad = None
+            t3 = time.perf_counter()
+            with torch.no_grad():
+                x0d = x0.detach()
+                nxt = ddim_step(xp.detach(), x0d, sigma, sigma_next)
+                if grad is not None:
+                    zeta_t = torch.where(losses > 0, s.zeta / losses.detach().clamp_min(1e-12).sqrt(),
+                                         torch.zeros_like(losses))
+                    nxt = nxt - (zeta_t * scale).view(-1, 1, 1, 1) * grad
+                out.add(nxt, [self.patches[k] for k in ids])
+                if x0_blend is not None:
+                    x0_blend.add(x0d, [self.patches[k] for k in ids])
+            total += float(losses.detach().sum())
+            tm["denoise"] += t1 - t0
+            tm["render"] += t2 - t1
+            tm["backward"] += t3 - t2
+            tm["blend"] += time.perf_counter() - t3
+        t4 = time.perf_counter()
+        x_next = out.result()
+        tm["blend"] += time.perf_counter() - t4
+        return x_next, StepInfo(i, len(self.sigmas) - 1, sigma, total, x0_blend.result() if want_x0 else None, tm)
+
+    def initial(self, channels: int = 7) -> torch.Tensor:
+        return initial_noise((channels, self.n, self.n), float(self.sigmas[0]), self.s.seed, self.device)
+
+    def run(self, callback: Callable[[StepInfo, torch.Tensor], None] | None = None,
+            cancel: threading.Event | None = None, x0_every: int = 0) -> torch.Tensor:
+        """Sample the posterior; returns the final map [7, N, N] in model space."""
+        x = self.initial()
+        steps = len(self.sigmas) - 1
+        for i in range(steps):
+            want = x0_every > 0 and (i % x0_every == 0 or i == steps - 1)
+            x, info = self.step(x, i, want_x0=want, cancel=cancel)
+            if callback is not None:
+                callback(info, x)
+        return x
+
+
+def bench_reconstruct(args):
+    """`dora bench reconstruct` (see core/reconstruct.py for the implementation)."""
+    from .reconstruct import bench_reconstruct as impl
+
+    return impl(args)

@@ -1,0 +1,192 @@
+import math
+import threading
+
+import numpy as np
+import pytest
+import torch
+
+from dora_face.core import posterior as P
+from dora_face.core.capture import load_capture
+from dora_face.core.errors import Cancelled, SettingsError
+from dora_face.core.maps import maps_to_model, read_maps
+from dora_face.core.raster import rasterize_views
+from dora_face.core.render import Lights, PixelSet
+from dora_face.core.sampling import karras_sigmas, sample_ddim
+
+
+class GaussianDenoiser(torch.nn.Module):
+    """The exact denoiser of data ~ N(mu, s^2 I): D(x, sigma) = mu + s^2 / (sigma^2 + s^2) (x - mu).
+    Optionally mixes neighbouring texels (blur) so that patches can leak into each other."""
+
+    def __init__(self, mu: torch.Tensor, s: float = 0.5, blur: bool = False):
+        super().__init__()
+        self.mu = mu  # [7, 1, 1]
+        self.s = s
+        self.blur = blur
+
+    def forward(self, x, sigma, uv):
+        sig = torch.as_tensor(sigma, dtype=x.dtype).reshape(-1, 1, 1, 1)
+        y = x
+        if self.blur:
+            y = torch.nn.functional.avg_pool2d(x, 3, stride=1, padding=1, count_include_pad=False)
+        return self.mu + self.s**2 / (sig**2 + self.s**2) * (y - self.mu)
+
+
+@pytest.mark.parametrize("n,p,pad", [(64, 16, 4), (64, 24, 8), (50, 16, 3), (32, 32, 0), (32, 64, 8), (96, 40, 12)])
+def test_blend_of_split_is_identity(n, p, pad):
+    x = torch.randn(3, n, n, generator=torch.Generator().manual_seed(n + p))
+    patches = P.patch_grid(n, p, pad)
+    sizes = {q.size for q in patches}
+    assert len(sizes) == 1  # one patch size: batchable
+    for q in patches:
+        assert 0 <= q.row0 and q.row0 + q.size <= n and 0 <= q.col0 and q.col0 + q.size <= n
+    torch.testing.assert_close(P.blend_patches(P.split_patches(x, patches), patches, n), x)
+
+
+def test_patches_overlap_by_the_padding():
+    patches = P.patch_grid(128, 32, 8)
+    assert patches[0].size == 48
+    starts = sorted({q.row0 for q in patches})
+    assert starts == [0, 24, 56, 80]  # tiles at 0, 32, 64, 96, enlarged by 8 and shifted inside
+    assert P.patch_grid(128, 32, 0)[1].col0 == 32
+
+
+def test_bad_tiling_settings_are_clear():
+    with pytest.raises(SettingsError, match="p_pad"):
+        P.patch_grid(256, 32, 32)
+    with pytest.raises(SettingsError):
+        P.patch_grid(256, 0, 0)
+
+
+def test_ddim_with_the_exact_gaussian_denoiser_converges_to_the_ode_solution():
+    """For Gaussian data the probability-flow ODE has the closed form
+    x(sigma) = mu + sqrt(sigma^2 + s^2) / sqrt(sigma_max^2 + s^2) (x_T - mu); DDIM (Euler) approaches
+    it at first order in the number of steps."""
+    mu = torch.tensor([0.3, -0.2]).view(2, 1, 1).double()
+    d = GaussianDenoiser(mu, 0.5)
+    g = torch.Generator().manual_seed(0)
+    xT = torch.randn(1, 2, 4, 4, generator=g, dtype=torch.float64) * 80
+    expect = mu + 0.5 / math.sqrt(80**2 + 0.25) * (xT - mu)
+    errs = []
+    for n in (100, 800):
+        out = sample_ddim(lambda x, s: d(x, s, None), xT, karras_sigmas(n).double())
+        errs.append(float(((out - mu) / (expect - mu) - 1).abs().max()))
+    assert errs[1] < 0.01
+    assert errs[1] < errs[0] / 5  # first order: 8x the steps, ~8x smaller error
+
+
+@pytest.fixture(scope="module")
+def tiny(tiny_capture_dir):
+    c = load_capture(tiny_capture_dir)
+    gbs = rasterize_views(c.mesh, [f.camera for f in c.frames])
+    px = PixelSet.from_gbuffers(gbs, [c.load_image(i) for i in range(len(c))], [c.load_mask(i) for i in range(len(c))])
+    gt = read_maps(c.gt_dir)
+    mu = maps_to_model(gt).mean(dim=(1, 2), keepdim=True)
+    return c, px, Lights.from_lighting(c.lighting), gt, mu
+
+
+def settings(**kw):
+    base = dict(steps=6, p=32, p_pad=8, batch=4, bf16=False, sigma_max=10.0)
+    base.update(kw)
+    return P.DPSSettings(**base)
+
+
+def test_one_dps_step_lowers_the_photometric_loss(tiny):
+    c, px, lights, gt, mu = tiny
+    den = GaussianDenoiser(mu)
+    dps = P.PatchDPS(den, px, lights, 64, settings(zeta=1.0))
+    free = P.PatchDPS(den, px, lights, 64, settings(zeta=0.0))
+    i = 3
+    x = dps.initial()
+    x = x / float(dps.sigmas[0]) * float(dps.sigmas[i]) + mu  # a sample at noise level sigma_i
+    x_g, info = dps.step(x, i)
+    x_f, _ = free.step(x, i)
+    ids = list(range(len(dps.patches)))
+    sig_next = float(dps.sigmas[i + 1])
+
+    def loss_at(xx):
+        x0 = den(P.split_patches(xx, dps.patches), torch.full((len(ids),), sig_next), None)
+        return float(dps.patch_losses(x0, ids).sum())
+
+    assert loss_at(x_g) < 0.9 * loss_at(x_f)
+    assert info.loss > 0
+
+
+def test_guidance_gradient_matches_finite_differences(tiny):
+    c, px, lights, gt, mu = tiny
+    px64 = PixelSet(**{k: (v.double() if torch.is_tensor(v) and v.is_floating_point() else v)
+                       for k, v in px.__dict__.items()})
+    lights64 = Lights(lights.flash.double(), lights.sh.double(), lights.beta, lights.transfer)
+    torch.manual_seed(0)
+    net = torch.nn.Conv2d(7 + 2, 7, 3, padding=1).double()
+
+    def tiny_model(x, sigma, uv):
+        return torch.tanh(net(torch.cat([x, uv.to(x.dtype)], 1))) * 0.9
+
+    dps = P.PatchDPS(tiny_model, px64, lights64, 64, settings(), patches=[P.Patch(16, 16, 16)])
+    xp = (torch.randn(1, 7, 16, 16, dtype=torch.float64) * 0.3).requires_grad_(True)
+    uv = dps.uv_patches.double()
+
+    def f(x):
+        return dps.patch_losses(tiny_model(x, None, uv), [0])
+
+    assert float(f(xp).detach()) > 0
+    assert torch.autograd.gradcheck(f, (xp,), eps=1e-6, atol=1e-5, rtol=1e-3)
+
+
+def test_sampling_is_deterministic_for_a_seed(tiny):
+    c, px, lights, gt, mu = tiny
+    den = GaussianDenoiser(mu, blur=True)
+    a = P.PatchDPS(den, px, lights, 64, settings(seed=4)).run()
+    b = P.PatchDPS(den, px, lights, 64, settings(seed=4)).run()
+    d = P.PatchDPS(den, px, lights, 64, settings(seed=5)).run()
+    torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert (a - d).abs().max() > 1e-3
+
+
+def test_no_overlap_equals_sampling_each_patch_independently(tiny):
+    c, px, lights, gt, mu = tiny
+    den = GaussianDenoiser(mu, blur=True)  # mixes neighbours, so any leak would show
+    s = settings(no_overlap=True, p=32)
+    full = P.PatchDPS(den, px, lights, 64, s)
+    assert len(full.patches) == 4 and all(q.size == 32 for q in full.patches)
+    x_full = full.run()
+    x_T = full.initial()
+    for q in full.patches:
+        alone = P.PatchDPS(den, px, lights, 64, s, patches=[q])
+        x = x_T.clone()
+        for i in range(s.steps):
+            x, _ = alone.step(x, i)
+        sl = (slice(None), slice(q.row0, q.row0 + q.size), slice(q.col0, q.col0 + q.size))
+        torch.testing.assert_close(x[sl], x_full[sl], rtol=0, atol=1e-6)
+    # with overlap, neighbouring patches do talk to each other
+    x_ov = P.PatchDPS(den, px, lights, 64, settings(p=32, p_pad=8)).run()
+    assert (x_ov - x_full).abs().max() > 1e-3
+
+
+def test_cancel_stops_within_a_step(tiny):
+    c, px, lights, gt, mu = tiny
+    ev = threading.Event()
+    seen = []
+
+    def cb(info, x):
+        seen.append(info.i)
+        if info.i == 1:
+            ev.set()
+
+    with pytest.raises(Cancelled):
+        P.PatchDPS(GaussianDenoiser(mu), px, lights, 64, settings()).run(callback=cb, cancel=ev)
+    assert seen == [0, 1]
+
+
+def test_x0_guidance_needs_no_denoiser_backward(tiny):
+    c, px, lights, gt, mu = tiny
+
+    class NoGrad(GaussianDenoiser):
+        def forward(self, x, sigma, uv):
+            assert not torch.is_grad_enabled()
+            return super().forward(x, sigma, uv)
+
+    dps = P.PatchDPS(NoGrad(mu), px, lights, 64, settings(guidance="x0", zeta=1.0))
+    x, info = dps.step(dps.initial(), 0)
+    assert torch.isfinite(x).all() and info.loss > 0
