@@ -150,7 +150,10 @@ def _data_description(data: ScanDataset) -> dict:
 
 
 def train(opts: TrainOptions) -> dict:
-    """Train (or resume); returns a summary dict. Rank 0 writes the files described in the module docstring."""
+    """Train (or resume); returns a summary dict (with the modules: "prior" = EMA, "model" = raw weights).
+
+    Rank 0 writes the files described in the module docstring.
+    """
     rank, world, local = _init_distributed(opts.device)
     is_main = rank == 0
     if opts.device == "cuda" and not torch.cuda.is_available():
@@ -320,7 +323,7 @@ def train(opts: TrainOptions) -> dict:
         grid()
         log_file.close()
     result = {**summary, "step": step, "loss": last["loss"], "val_loss": last["val_loss"],
-              "elapsed_s": elapsed(), "out": str(out)}
+              "elapsed_s": elapsed(), "out": str(out), "prior": ema, "model": model}
     if world > 1:
         dist.barrier()
         dist.destroy_process_group()
