@@ -1,0 +1,1 @@
+"""Operators: one module per user action, each thin: read settings, call core / jobs / scene, report."""

@@ -1,0 +1,53 @@
+"""Import Capture: the registered face mesh (with its UVs) and one camera per frame, to check the registration."""
+
+from __future__ import annotations
+
+import bpy
+
+from ..core.errors import DoraError
+from ..dora_addon import jobs, preferences, scene
+from ._common import abspath
+
+
+class DORA_OT_import_capture(bpy.types.Operator):
+    """Import the capture's face mesh and a camera per frame (with the frame as its background image)"""
+
+    bl_idname = "dora.import_capture"
+    bl_label = "Import Capture"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        s = getattr(context.scene, "dora", None)
+        if s is None or not s.capture_dir:
+            cls.poll_message_set("Choose the capture folder first")
+            return False
+        if jobs.is_running():
+            cls.poll_message_set("A reconstruction is running")
+            return False
+        return True
+
+    def execute(self, context):
+        from ..core.capture import load_capture
+
+        s = context.scene.dora
+        folder = abspath(s.capture_dir)
+        prefs = preferences.get_prefs(context)
+        try:
+            capture = load_capture(folder, ict_dir=abspath(prefs.ict_dir))
+            result = scene.import_capture(context, capture)
+        except DoraError as e:
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+        s.target = result.face
+        for ob in context.view_layer.objects:
+            ob.select_set(False)
+        if result.face.name in context.view_layer.objects:
+            result.face.select_set(True)
+            context.view_layer.objects.active = result.face
+        self.report({"INFO"}, f"Imported {result.face.name} ({len(result.face.data.vertices)} vertices) and "
+                              f"{len(result.cameras)} cameras from {folder}")
+        return {"FINISHED"}
+
+
+CLASSES = (DORA_OT_import_capture,)

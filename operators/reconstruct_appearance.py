@@ -1,0 +1,167 @@
+"""Reconstruct Appearance: run core.api.reconstruct on a worker thread, then build the material from its maps.
+
+Interactively the operator returns at once and a main-thread timer (jobs._tick)
+follows the job; headless (no event loop) it drains the job's queue itself
+until the worker ends, so `blender -b` and the bpy module get the same result
+and the same reports.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import bpy
+
+from ..core.errors import DoraError, SettingsError
+from ..dora_addon import deps, jobs, preferences, scene
+from ._common import abspath, report_later
+
+
+def build_config(settings, prefs):
+    """A core.api.ReconstructConfig from the scene settings and preferences; raises DoraError on bad input.
+
+    Checks what can be checked without torch: the capture folder, the prior,
+    the dependencies, the device. The core validates the rest (the mesh's ICT
+    topology, the frames) and reports it from the worker.
+    """
+    from ..core import api
+
+    missing = deps.missing_required()
+    if missing:
+        raise DoraError(f"Missing Python packages: {', '.join(missing)}. Fix: Edit > Preferences > Add-ons > "
+                        "DoRA Face Capture > Install Dependencies (needs online access).")
+    if not hasattr(api, "reconstruct"):
+        raise DoraError("This version of the core has no api.reconstruct(). Fix: update the extension.")
+    capture = abspath(settings.capture_dir)
+    if capture is None:
+        raise SettingsError("No capture folder. Fix: choose the folder that holds transforms.json.")
+    if not capture.is_dir():
+        raise SettingsError(f"{capture}: the capture folder does not exist. Fix: choose the folder that holds "
+                            "transforms.json.")
+    if not (capture / "transforms.json").is_file():
+        raise SettingsError(f"{capture}: no transforms.json. Fix: choose a capture folder (CAPTURE_FORMAT.md).")
+    prior = abspath(settings.prior) or abspath(prefs.prior)
+    if settings.method == "dps":
+        if prior is None:
+            prior = preferences.shipped_prior()
+            if prior is None:
+                raise SettingsError("No prior checkpoint: the demo prior is not in core/prior/weights. Fix: choose "
+                                    "a prior (.safetensors) in the panel or in the preferences.")
+        elif not prior.is_file():
+            raise SettingsError(f"{prior}: prior checkpoint not found. Fix: choose an existing .safetensors file.")
+    if prefs.device == "cuda" and deps.cuda_state()[0] == "no":
+        raise SettingsError(f"Device CUDA is chosen, but {deps.cuda_state()[1]}. Fix: choose CPU in the preferences.")
+    return api.ReconstructConfig(
+        capture=capture,
+        out=scene.default_output_dir(settings),
+        prior=prior,
+        resolution=settings.resolution or None,
+        method=settings.method,
+        guidance=settings.guidance,
+        steps=settings.steps or None,
+        patch=settings.patch or None,
+        pad=None if settings.pad < 0 else settings.pad,
+        zeta=settings.zeta,
+        views=settings.views,
+        seed=settings.seed,
+        device=prefs.device,
+        threads=prefs.threads or None,
+        force=settings.overwrite,
+        ict_dir=abspath(prefs.ict_dir),
+    )
+
+
+def reconstruct_work(config):
+    """The worker's callable: the core entry with the config bound (runs off the main thread, no bpy)."""
+
+    def work(progress, cancel):
+        from ..core import api
+
+        return api.reconstruct(config, progress=progress, cancel=cancel)
+
+    return work
+
+
+def apply_result(target_name: str, roughness_default: float = 0.4):
+    """on_done: build the material from the maps the core wrote (main thread)."""
+
+    def on_done(job, result):
+        obj = bpy.data.objects.get(target_name)
+        if obj is None:
+            raise DoraError(f"The face object '{target_name}' was deleted during the reconstruction; the maps are in "
+                            f"{result.out_dir}. Fix: Build Material from that folder.")
+        rough = float((getattr(result, "lighting", None) or {}).get("roughness", roughness_default))
+        scene.build_material(obj, result.out_dir, roughness=rough)
+        wm = getattr(bpy.context.window_manager, "dora_job", None)
+        if wm is not None:
+            wm.output_dir = str(result.out_dir)
+        job.message = f"maps written to {result.out_dir}"
+
+    return on_done
+
+
+def start_job(context, work=None, wait: bool | None = None) -> jobs.Job:
+    """Start a reconstruction for the scene settings (the operator and tests use this)."""
+    s = context.scene.dora
+    cfg = build_config(s, preferences.get_prefs(context))
+    if s.target is None:
+        raise SettingsError("No face object. Fix: Import Capture (or pick the face as Target).")
+    interactive = not bpy.app.background
+
+    def on_finish(job):
+        if interactive:
+            level = {"done": "INFO", "cancelled": "WARNING"}.get(job.state, "ERROR")
+            report_later(level, f"Reconstruct Appearance {job.state}: {job.message}")
+
+    job = jobs.Job("Reconstruct", work or reconstruct_work(cfg), on_done=apply_result(s.target.name),
+                   on_finish=on_finish)
+    job.config = cfg
+    return jobs.start(job, interactive=interactive)
+
+
+class DORA_OT_reconstruct_appearance(bpy.types.Operator):
+    """Reconstruct diffuse, specular and normal maps from the capture and put them in a Principled BSDF"""
+
+    bl_idname = "dora.reconstruct_appearance"
+    bl_label = "Reconstruct Appearance"
+
+    wait: bpy.props.BoolProperty(name="Wait", default=True, options={"SKIP_SAVE", "HIDDEN"},
+                                 description="Headless: block until the job ends (off: return at once, the caller "
+                                             "drains jobs.current())")
+
+    @classmethod
+    def poll(cls, context):
+        s = getattr(context.scene, "dora", None)
+        if s is None:
+            return False
+        if jobs.is_running():
+            cls.poll_message_set("A reconstruction is already running")
+            return False
+        if s.target is None or s.target.type != "MESH":
+            cls.poll_message_set("Import the capture first (the face object is the target)")
+            return False
+        if not s.capture_dir:
+            cls.poll_message_set("Choose the capture folder first")
+            return False
+        return True
+
+    def execute(self, context):
+        try:
+            job = start_job(context)
+        except DoraError as e:
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+        if not bpy.app.background:
+            self.report({"INFO"}, f"Reconstruction started; maps go to {job.config.out}")
+            return {"FINISHED"}
+        if not self.wait:
+            return {"FINISHED"}
+        state = job.wait()
+        if state == "done":
+            self.report({"INFO"}, f"Reconstruct Appearance: {job.message}")
+            return {"FINISHED"}
+        self.report({"WARNING" if state == "cancelled" else "ERROR"}, f"Reconstruct Appearance {state}: {job.message}")
+        return {"CANCELLED"}
+
+
+CLASSES = (DORA_OT_reconstruct_appearance,)

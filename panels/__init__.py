@@ -1,0 +1,1 @@
+"""The sidebar UI: View3D > Sidebar > DoRA."""
