@@ -17,8 +17,10 @@ from .errors import Cancelled, DoraError
 COMMAND_MODULES = [
     "synth",
     "bench",
+    "reconstruct",
     "prior.train",
     "prior.evaluate",
+    "prior.procedural",
 ]
 
 

@@ -34,7 +34,6 @@ Conventions
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import shutil
 import zlib
@@ -45,7 +44,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..errors import DoraError, SettingsError
+from ..errors import SettingsError
 from ..fileio import linear_to_srgb, write_image_8bit, write_json
 from ..maps import DEFAULT_ROUGHNESS, Maps, uv_grid, write_maps
 from ..mesh import Template, load_template
@@ -103,7 +102,7 @@ def _rng(seed: int, name: str) -> np.random.Generator:
 def sample_params(seed: int) -> SubjectParams:
     """Draw a subject's parameters (deterministic for a seed)."""
     r = _rng(seed, "params")
-    tone = float(r.random())
+    tone = float(r.random() ** 1.25)  # a little more weight on light and medium tones
     mel = 0.1 * (math.exp(tone * math.log(201.0)) - 1.0)
     male = r.random() < 0.5
     masc = float(r.uniform(0.6, 1.0) if male else r.uniform(0.0, 0.4))
@@ -122,9 +121,6 @@ def sample_params(seed: int) -> SubjectParams:
         hair = np.array([0.30, 0.21, 0.12]) * r.uniform(0.7, 1.1)
     else:
         hair = np.array([0.26, 0.09, 0.035]) * r.uniform(0.8, 1.2)
-    if age > 55 and r.random() < 0.5:  # greying brows
-        g = r.uniform(0.2, 0.6)
-        hair = hair * (1 - g) + np.array([0.32, 0.31, 0.30]) * g
     return SubjectParams(
         seed=int(seed), skin_tone=tone, melanin=mel,
         yellowness=float(r.uniform(0.0, 0.35) * (1.0 - 0.5 * tone)),
@@ -216,22 +212,34 @@ def lattice_noise(n: int, freq: float | tuple[float, float], rng: np.random.Gene
 
 
 def fbm(n: int, seed: int, name: str, base_freq: float, octaves: int, gain: float = 0.5,
-        lacunarity: float = 2.0, aniso: tuple[float, float] = (1.0, 1.0)) -> torch.Tensor:
+        lacunarity: float = 2.0, aniso: tuple[float, float] = (1.0, 1.0), coarse_res: int | None = None) -> torch.Tensor:
     """[n, n] fractal sum of `lattice_noise` octaves, unit variance at full bandwidth.
 
     Octaves whose lattice is finer than ~1 texel fade out (band limit), so a
-    low resolution gets the blurred version of the same field.
+    low resolution gets the blurred version of the same field. With
+    `coarse_res`, octaves coarse enough for that resolution are evaluated there
+    and upsampled (bicubic), which is the same field at a fraction of the cost.
     """
     out = torch.zeros(n, n, dtype=_TDT)
+    coarse = None
     norm = 0.0
     for k in range(octaves):
         f = base_freq * lacunarity ** k
         a = gain ** k
         norm += a * a
-        fade = float(np.clip((n - f * max(aniso)) / (0.5 * n), 0.0, 1.0))
+        fmax = f * max(aniso)
+        fade = float(np.clip((n - fmax) / (0.5 * n), 0.0, 1.0))
         rng = _rng(seed, f"{name}/{k}")
-        if fade > 0:
+        if fade <= 0:
+            continue
+        if coarse_res is not None and coarse_res < n and fmax <= coarse_res / 4:
+            if coarse is None:
+                coarse = torch.zeros(coarse_res, coarse_res, dtype=_TDT)
+            coarse += (a * fade) * lattice_noise(coarse_res, (f * aniso[0], f * aniso[1]), rng)
+        else:
             out += (a * fade) * lattice_noise(n, (f * aniso[0], f * aniso[1]), rng)
+    if coarse is not None:
+        out += F.interpolate(coarse[None, None], size=(n, n), mode="bicubic", align_corners=False)[0, 0]
     return out / math.sqrt(norm)
 
 
@@ -259,14 +267,15 @@ def _gauss_blur(img: torch.Tensor, sigma: float, sigma_rows: float | None = None
 
 
 def splat(n: int, u: np.ndarray, v: np.ndarray, amp: np.ndarray | float, sigma_uv: float | tuple[float, float],
-          min_sigma_px: float = 0.6) -> torch.Tensor:
+          min_sigma_px: float = 0.6, out: torch.Tensor | None = None) -> torch.Tensor:
     """[n, n] sum of Gaussian dots of peak `amp` and radius `sigma_uv` (or (sigma_u, sigma_v)) at UV points.
 
     Dots are splatted bilinearly and blurred; below `min_sigma_px` texels the
     blur is wider and the peak lower, with the same integral (band limit).
-    Only the bounding box of the dots is blurred.
+    Only the bounding box of the dots is blurred. With `out`, adds into it.
     """
-    out = torch.zeros(n, n, dtype=_TDT)
+    if out is None:
+        out = torch.zeros(n, n, dtype=_TDT)
     u = np.asarray(u, np.float64).ravel()
     v = np.asarray(v, np.float64).ravel()
     if u.size == 0:
@@ -293,7 +302,7 @@ def splat(n: int, u: np.ndarray, v: np.ndarray, amp: np.ndarray | float, sigma_u
         ok = (xi >= 0) & (xi < wd) & (yi >= 0) & (yi < h)
         acc += np.bincount(yi[ok] * wd + xi[ok], weights=(w * ww)[ok], minlength=h * wd)
     box = torch.from_numpy(acc.reshape(h, wd).astype(np.float32))
-    out[r0:r1 + 1, c0:c1 + 1] = _gauss_blur(box, su_eff, sv_eff)
+    out[r0:r1 + 1, c0:c1 + 1] += _gauss_blur(box, su_eff, sv_eff)
     return out
 
 
@@ -312,14 +321,14 @@ def _resample_polylines(pts: np.ndarray, spacing: float) -> tuple[np.ndarray, np
 
 
 def strokes(n: int, pts: np.ndarray, amp: np.ndarray | float, sigma_uv: float,
-            taper: float = 0.0, min_sigma_px: float = 0.6) -> torch.Tensor:
+            taper: float = 0.0, min_sigma_px: float = 0.6, out: torch.Tensor | None = None) -> torch.Tensor:
     """[n, n] Gaussian-profile lines of peak `amp` (per stroke) along polylines `pts` [S, P, 2] (UV).
 
     `taper` in [0, 1] fades each stroke towards its end (hair tips).
     """
     pts = np.asarray(pts, np.float64)
     if pts.size == 0:
-        return torch.zeros(n, n, dtype=_TDT)
+        return torch.zeros(n, n, dtype=_TDT) if out is None else out
     s_eff = max(sigma_uv * n, min_sigma_px) / n
     spacing = min(0.5 / n, 0.5 * s_eff)
     p, t, length = _resample_polylines(pts, spacing)
@@ -329,7 +338,7 @@ def strokes(n: int, pts: np.ndarray, amp: np.ndarray | float, sigma_uv: float,
     dot_amp = amp * ds / (math.sqrt(2 * math.pi) * sigma_uv)
     w = dot_amp[:, None] * (1.0 - taper * t)
     w[:, [0, -1]] *= 0.5
-    return splat(n, p[..., 0], p[..., 1], w, sigma_uv, min_sigma_px)
+    return splat(n, p[..., 0], p[..., 1], w, sigma_uv, min_sigma_px, out=out)
 
 
 def _jittered_points(rng: np.random.Generator, spacing: float, lo=(0.0, 0.0), hi=(1.0, 1.0),
@@ -439,7 +448,13 @@ class _Layout:
         self.center_u = float(lm[27:31, 0].mean())
 
     def jaw_v(self, u: np.ndarray) -> np.ndarray:
-        return np.interp(u, self.jaw[:, 0], self.jaw[:, 1])
+        """v of the lower face border per u: the jaw from landmark 4 to 12, continued to the tile's sides below
+        the ears (the upper jaw landmarks run up in front of the ears, not across the neck)."""
+        j = self.jaw[4:13]
+        lo = 0.5 * (self.jaw[3, 1] + self.jaw[4, 1]) - 0.05
+        pts = np.concatenate([[[0.0, lo - 0.02], [self.jaw[3, 0] - 0.05, lo]], j,
+                              [[self.jaw[13, 0] + 0.05, lo], [1.0, lo - 0.02]]])
+        return np.interp(u, pts[:, 0], pts[:, 1])
 
 
 # ============================================================================ the generator
@@ -515,7 +530,7 @@ class _Generator:
         return F.interpolate(x[None, None], size=(self.n, self.n), mode=mode, align_corners=False)[0, 0]
 
     def noise(self, name, f0, octaves, gain=0.5, aniso=(1.0, 1.0), res=None):
-        return fbm(res or self.n, self.seed, name, f0, octaves, gain, aniso=aniso)
+        return fbm(res or self.n, self.seed, name, f0, octaves, gain, aniso=aniso, coarse_res=self.ng)
 
     def jaw_row(self) -> torch.Tensor:
         """[1, ng] the jaw line's v per geometry column."""
@@ -532,7 +547,7 @@ class _Generator:
         cu = L.center_u
         brow_top = L.brow_v + 0.03
         r["forehead"] = (_smoothstep(brow_top - 0.01, brow_top + 0.05, Vw) * (1 - _smoothstep(0.93, 1.0, Vw))
-                         * _smoothstep(0.08, 0.26, Uw) * (1 - _smoothstep(0.74, 0.92, Uw)))
+                         * torch.exp(-((Uw - cu) / 0.3) ** 4))
         r["forehead_c"] = _blob(Uw, Vw, (cu, brow_top + 0.06), (0.26, 0.10))   # central, oily forehead
         nose = _blob(Uw, Vw, (cu, L.nose_tip[1] - 0.01), (0.085, 0.085))
         bridge = _blob(Uw, Vw, (cu, (L.lm[27, 1] + L.nose_tip[1]) / 2 + 0.02), (0.045, 0.11))
@@ -583,7 +598,7 @@ class _Generator:
                         side_l, [1.0, side_l[1] + 0.06]])
         top = torch.from_numpy(np.interp(U[0].numpy(), pts[:, 0], pts[:, 1]).astype(np.float32))[None, :]
         wv = 0.012 * self.noise("beard-warp", 8, 3, res=self.ng)
-        m = (1 - _smoothstep(-0.025, 0.01, V + wv - top)) * _smoothstep(-0.14, -0.06, V + wv - self.jaw_row())
+        m = (1 - _smoothstep(-0.04, 0.01, V + wv - top)) * _smoothstep(-0.15, -0.05, V + wv - self.jaw_row())
         return m * _smoothstep(0.035, 0.10, U) * (1 - _smoothstep(0.90, 0.965, U))
 
     # ---------------------------------------------------------------- surface relief
@@ -602,17 +617,26 @@ class _Generator:
         depth = r.lognormal(0.0, 0.35, len(pts)) * p.pore_strength
         large = r.random(len(pts)) < b
         h = torch.zeros(n, n, dtype=_TDT)
-        for sel, sig, amp in ((~large, 0.00045, 2.2e-4), (large, 0.0007, 3.6e-4)):
-            h += splat(n, pts[sel, 0], pts[sel, 1], depth[sel] * amp, (sig, sig / _ASPECT))
-        return h, ((h / 3e-4).clamp(0, 1.5) / 1.5)
+        for sel, sig, amp in ((~large, 0.0004, 1.5e-4), (large, 0.0006, 2.4e-4)):
+            splat(n, pts[sel, 0], pts[sel, 1], depth[sel] * amp, (sig, sig / _ASPECT), out=h)
+        return h, ((h / 2e-4).clamp(0, 1.5) / 1.5)
 
     def furrows(self, reg) -> torch.Tensor:
-        """Fine furrow network of the skin surface (zero-crossings of two noise fields), <= 0."""
-        a = self.noise("furrow-a", 170, 2, gain=0.5, aniso=(1.0, _ASPECT))
-        b = self.noise("furrow-b", 240, 2, gain=0.5, aniso=(1.0, _ASPECT))
-        g = torch.exp(-(a / 0.3) ** 2) + 0.7 * torch.exp(-(b / 0.3) ** 2)
+        """Fine furrow network of the skin surface (zero-crossings of two noise fields), <= 0.
+
+        A zero-crossing line of unit-variance lattice noise of frequency f is
+        about w / (1.67 f) wide in UV; w is widened to keep the line >= ~0.7
+        texel, with the depth lowered to keep its cross-section (band limit).
+        """
+        n = self.n
+        g = torch.zeros(n, n, dtype=_TDT)
+        for name, f, wt in (("furrow-a", 260.0, 1.0), ("furrow-b", 380.0, 0.6)):
+            a = self.noise(name, f, 1, aniso=(1.0, _ASPECT))
+            w0 = 0.22
+            w = max(w0, 1.67 * f * 0.7 / n)
+            g += (wt * w0 / w) * torch.exp(-(a / w) ** 2)
         amt = self.up(1.0 - 0.5 * reg["nose"] - 0.4 * reg["scalp"] + 0.3 * reg["under_eye"] + 0.3 * reg["neck"])
-        return -g * amt * (7e-5 * (0.7 + 0.8 * self.p.wrinkles))
+        return -g * amt * (5e-5 * (0.7 + 0.8 * self.p.wrinkles))
 
     def wrinkles(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(height <= 0 at N, crease coverage 0..1): forehead, glabella, crow's feet, under-eye, folds, neck."""
@@ -705,13 +729,13 @@ class _Generator:
         """
         n, p = self.n, self.p
         r = self.rng("brows")
-        grey = float(np.clip((p.age - 50) / 30, 0, 0.6)) * (r.random() < 0.6)
+        grey = float(np.clip((p.age - 45) / 30, 0, 0.6)) * r.random()
         lines_all, amp_all, grey_all = [], [], []
         for pts in self.L.brows:
             curve = _catmull_rom(pts, samples=12)                   # tail -> head
             seg = np.linalg.norm(np.diff(curve, axis=0), axis=1)
             cum = np.concatenate([[0], np.cumsum(seg)])
-            k = int(700 * p.brow_density * p.brow_thickness)
+            k = int(480 * p.brow_density * p.brow_thickness)
             s = np.clip(np.sqrt(r.random(k)) * 1.04 - 0.02, 0, 1)   # more hairs towards the head
             at = s * cum[-1]
             pos = np.stack([np.interp(at, cum, curve[:, 0]), np.interp(at, cum, curve[:, 1])], 1)
@@ -742,7 +766,7 @@ class _Generator:
             grey_all.append(r.random(k) < grey)
         lines, amp, g = np.concatenate(lines_all), np.concatenate(amp_all), np.concatenate(grey_all)
         cov = strokes(n, lines[~g], amp[~g], 0.00035, taper=0.5)
-        cov_grey = strokes(n, lines[g], amp[g], 0.00035, taper=0.5)
+        cov_grey = strokes(n, lines[g], 0.6 * amp[g], 0.0003, taper=0.6)  # unpigmented hairs: thin, translucent
         dens = strokes(self.ng, lines, amp * 0.08, 0.004)
         return cov, cov_grey, dens
 
@@ -857,87 +881,96 @@ class _Generator:
         lip_sdf = self.up(lip_sdf_g)
         lips = 1 - _smoothstep(-0.0012, 0.0012, lip_sdf)                       # sharp vermilion border
         lips_core = 1 - _smoothstep(-0.014, 0.0, lip_sdf)
-        R = {k: self.up(v) for k, v in reg.items()}
+
+        # ---- regional modulation, combined at the geometry resolution (smooth), then upsampled once
+        g = reg
+        mel_mod = self.up(1.0 + 0.12 * g["eyelid"] + 0.12 * g["under_eye"] * p.under_eye_darkness
+                          + 0.15 * g["perioral"] * p.skin_tone + 0.08 * g["forehead"] + 0.1 * g["nose"]
+                          + 0.06 * g["cheeks"] - 0.06 * g["neck"] + 0.05 * g["ears"])
+        hb_mod = self.up(1.0 + 2.2 * p.cheek_redness * g["flush"] + 1.8 * p.nose_redness * g["nose_tip"]
+                         + 0.4 * g["nose"] + 0.8 * g["ears"] + 0.35 * g["chin"] + 0.2 * g["eyelid"]
+                         + 0.3 * g["perioral"] - 0.35 * g["neck"] - 0.2 * g["forehead"] - 0.2 * g["scalp"])
+        deoxy = self.up(0.7 * p.under_eye_darkness * g["under_eye"] + 0.15 * g["eyelid"])
+        yel_mod = self.up(1 + 0.3 * g["forehead"] - 0.3 * g["cheeks"])
+        spec_base = self.up(0.27 + 0.16 * g["forehead_c"] + 0.05 * g["forehead"] + 0.17 * g["nose"]
+                            + 0.04 * g["cheeks"] + 0.06 * g["chin"] - 0.05 * g["under_eye"] - 0.04 * g["eyelid"]
+                            - 0.06 * g["neck"] - 0.05 * g["ears"] - 0.04 * g["scalp"])
 
         # ---- chromophores
-        mottle = self.noise("mel-mottle", 8, 7, gain=0.62)
-        sun = R["forehead"] * 0.08 + R["nose"] * 0.1 + R["cheeks"] * 0.06
-        mel_mod = (1.0 + 0.2 * R["eyelid"] + 0.15 * R["under_eye"] * p.under_eye_darkness
-                   + 0.15 * R["perioral"] * p.skin_tone + sun - 0.06 * R["neck"] + 0.05 * R["ears"])
-        mel = p.melanin * mel_mod * torch.exp(0.17 * mottle)
-        blotch = self.noise("hb-blotch", 6, 5, gain=0.6)
-        fine_hb = self.noise("hb-fine", 90, 3, gain=0.6)
-        hb_mod = (1.0 + 2.2 * p.cheek_redness * R["flush"] + 1.8 * p.nose_redness * R["nose_tip"]
-                  + 0.4 * R["nose"] + 0.8 * R["ears"] + 0.35 * R["chin"] + 0.3 * R["eyelid"]
-                  + 0.3 * R["perioral"] - 0.35 * R["neck"] - 0.2 * R["forehead"] - 0.2 * R["scalp"])
-        hb = 0.22 * p.blood * hb_mod * torch.exp(0.25 * blotch + 0.12 * fine_hb)
-        deoxy = 0.9 * p.under_eye_darkness * R["under_eye"] + 0.3 * R["eyelid"]
-        yel = p.yellowness * (1 + 0.15 * self.noise("yel", 5, 3)) * (1 + 0.3 * R["forehead"] - 0.3 * R["cheeks"])
+        mel = p.melanin * mel_mod * torch.exp(0.06 * self.noise("mel-low", 3, 3)
+                                              + 0.12 * self.noise("mel-mottle", 16, 6, gain=0.62)
+                                              + 0.05 * self.noise("mel-fine", 250, 2, gain=0.6, aniso=(1, _ASPECT)))
+        del mel_mod
+        hb = 0.22 * p.blood * hb_mod * torch.exp(0.2 * self.noise("hb-blotch", 10, 5, gain=0.6)
+                                                  + 0.12 * self.noise("hb-fine", 90, 3, gain=0.6))
+        del hb_mod
+        yel = p.yellowness * (1 + 0.15 * self.noise("yel", 5, 3)) * yel_mod
         gain, mole_h, mole_c, cap = self.spots(reg, lips_g)
-        mel = mel * (1 + gain)
-        hb = hb + 0.6 * p.blood * cap
+        mel *= 1 + gain
+        hb += 0.6 * p.blood * cap
+        del gain, cap
 
         # lips: more blood, their own melanin, paler border and darker corners; lines show slightly
         line_h, line_c = self.lip_lines()
         mouth = self.mouth_line()
-        lip_var = (1 + 0.06 * self.noise("lip-var", 25, 4)) * (1 + 0.15 * line_c)
-        corners = torch.zeros_like(lips)
-        for mc in L.mouth_corners:
-            corners = torch.maximum(corners, self.up(_blob(self.Ug, self.Vg, mc, (0.04, 0.035))))
+        lip_var = (1 + 0.06 * self.noise("lip-var", 25, 4)) * (1 + 0.08 * line_c)
+        corners = self.up(torch.maximum(*(_blob(self.Ug, self.Vg, mc, (0.04, 0.035)) for mc in L.mouth_corners)))
         lip_hb = 0.25 * p.lip_blood * p.blood * lip_var * (0.75 + 0.35 * lips_core) * (1 + 0.4 * mouth)
         lip_mel = p.melanin * p.lip_melanin * (1.2 - 0.35 * lips_core + 0.3 * corners) * lip_var
         hb = hb * (1 - lips) + lips * lip_hb
         mel = mel * (1 - lips) + lips * lip_mel
+        del lip_hb, lip_mel, lip_var, corners
         diffuse = chromophores_to_albedo(mel, hb, yel, deoxy)
+        del yel, deoxy
 
-        # ---- surface relief (needed for the cavities in the albedo too)
+        # ---- surface relief (its cavities show in the albedo too)
         pore_h, pore_cov = self.pores(reg, lips_g)
         wr_h, wr_cov = self.wrinkles()
 
         # ---- hair over skin
         hair = torch.tensor(p.hair_color, dtype=_TDT).view(3, 1, 1)
-        skin_lum = float(_luminance(diffuse).median())
+        skin_lum = float(_luminance(diffuse[:, ::8, ::8]).median())
         hair_lum = float(_luminance(hair)[0, 0])
         if hair_lum > 0.55 * skin_lum:  # hair darker than the skin it grows on
             hair = hair * (0.55 * skin_lum / hair_lum)
-        white = torch.tensor([0.55, 0.53, 0.50], dtype=_TDT).view(3, 1, 1)
+        white = torch.tensor([0.40, 0.37, 0.32], dtype=_TDT).view(3, 1, 1)
         brow_cov, brow_grey, brow_dens = self.brow_hairs()
         brow_dens = self.up(brow_dens).clamp(0, 1)
         beard = self.beard_mask()
         stub = self.stubble(beard, lips_g)
         lash = self.lash_lines()
-        a_brow = 1 - torch.exp(-1.6 * brow_cov)
-        a_grey = 1 - torch.exp(-1.6 * brow_grey)
+        a_brow = 1 - torch.exp(-1.8 * brow_cov)
+        a_grey = 1 - torch.exp(-1.8 * brow_grey)
         a_stub = 1 - torch.exp(-1.2 * stub)
-        diffuse = diffuse * (1 - 0.07 * pore_cov) * (1 - 0.12 * wr_cov) * (1 - 0.25 * mouth)
-        diffuse = diffuse * (1 - 0.25 * brow_dens)              # skin under the brow; hairs below a texel
+        diffuse *= (1 - 0.10 * pore_cov) * (1 - 0.12 * wr_cov) * (1 - 0.25 * mouth) * (1 - 0.2 * brow_dens)
         if p.has_stubble:  # the shaved beard's grey-blue shadow
-            shadow = 0.2 * p.stubble_density * self.up(beard)
+            shadow = 0.1 * p.stubble_density * self.up(beard)
             diffuse = diffuse * (1 - shadow) + shadow * hair * torch.tensor([0.9, 1.0, 1.15]).view(3, 1, 1)
-        for a, col in ((a_stub, hair), (0.85 * a_brow, hair), (0.8 * a_grey, white), (0.8 * lash, hair)):
+            del shadow
+        for a, col in ((a_stub, hair), (0.9 * a_brow, hair), (0.6 * a_grey, white), (0.8 * lash, hair)):
             diffuse = diffuse * (1 - a) + col * a
+        del lash
 
         # ---- height and normal
-        h = -pore_h + self.furrows(reg) + wr_h + mole_h + line_h * lips
-        h = h + 1.0e-4 * (brow_cov + brow_grey) + 6e-5 * stub
+        h = self.furrows(reg)
+        h -= pore_h
+        h += wr_h + mole_h + line_h * lips + 1.0e-4 * (brow_cov + brow_grey) + 6e-5 * stub
+        del pore_h, wr_h, line_h, brow_cov, brow_grey
         # vermilion border ridge, lip fullness, philtrum columns, mid-frequency undulation
-        h = h + 2e-4 * torch.exp(-(lip_sdf / 0.0025) ** 2) + 4e-4 * lips_core - 3e-4 * mouth
-        for s in (-1, 1):
-            col = _blob(self.Ug, self.Vg, (L.center_u + s * 0.017, L.lm[51, 1] + 0.017), (0.010, 0.022))
-            h = h + 3.0e-4 * self.up(col, "bicubic")
-        h = h + 3.0e-4 * self.noise("undulation", 12, 5, gain=0.5)
+        h += 2e-4 * torch.exp(-(lip_sdf / 0.0025) ** 2) + 4e-4 * lips_core - 3e-4 * mouth
+        cols = sum(_blob(self.Ug, self.Vg, (L.center_u + s * 0.017, L.lm[51, 1] + 0.017), (0.010, 0.022))
+                   for s in (-1, 1))
+        h += 3.0e-4 * self.up(cols, "bicubic")
+        h += 5.0e-4 * self.noise("undulation", 10, 5, gain=0.5)
         normal = height_to_normal(h)
 
         # ---- specular: T-zone high, lips and brows low, pores and creases dark
-        base = (0.27 + 0.16 * R["forehead_c"] + 0.05 * R["forehead"] + 0.17 * R["nose"] + 0.04 * R["cheeks"]
-                + 0.06 * R["chin"] - 0.05 * R["under_eye"] - 0.04 * R["eyelid"] - 0.06 * R["neck"]
-                - 0.05 * R["ears"] - 0.04 * R["scalp"])
-        oil = torch.exp(0.10 * self.noise("oil", 14, 5, gain=0.6))
-        speck = 1 + 0.05 * self.noise("spec-speck", 300, 2, gain=0.6)
-        spec = base * p.oiliness * oil * speck
-        spec = spec * (1 - 0.55 * pore_cov) * (1 - 0.5 * wr_cov) * (1 - 0.45 * a_brow) * (1 - 0.45 * a_grey)
-        spec = spec * (1 - 0.35 * a_stub) * (1 - 0.3 * brow_dens) * (1 - 0.4 * mole_c)
-        spec = spec * (1 - 0.45 * lips * (1 - 0.3 * line_c))
+        spec = spec_base * p.oiliness * torch.exp(0.07 * self.noise("oil", 20, 5, gain=0.6)
+                                                  + 0.05 * self.noise("spec-speck", 300, 2, gain=0.6))
+        del spec_base
+        spec *= (1 - 0.4 * pore_cov) * (1 - 0.5 * wr_cov) * (1 - 0.5 * a_brow) * (1 - 0.5 * a_grey)
+        spec *= (1 - 0.35 * a_stub) * (1 - 0.3 * brow_dens) * (1 - 0.4 * mole_c)
+        spec *= 1 - 0.45 * lips * (1 - 0.3 * line_c)
         cav = (h - _gauss_blur(h, 0.002 * n)) / 2e-4               # furrows hold less oil
         spec = (spec * (1 + 0.15 * cav.clamp(-2, 1))).clamp(0.02, 1.0)
 
@@ -951,37 +984,54 @@ class _Generator:
 
 def write_dataset(out_dir: str | Path, n: int, resolution: int = 1024, seed: int = 0, force: bool = False,
                   template: Template | None = None, progress: bool = True) -> list[Path]:
-    """Write `n` subjects as scan folders `out_dir/subject_000/` .. (16-bit PNG maps + params.json).
+    """Write `n` subjects as scan folders `out_dir/subject_000/` .. and `out_dir/dataset.json`; returns the folders.
 
-    Subject k uses seed `seed + k`. Refuses a non-empty `out_dir` unless `force`
-    (then the subject_* folders it writes are replaced). Returns the folders.
+    Each folder holds the contract's 16-bit PNG maps (diffuse_albedo, specular_albedo,
+    normal, roughness) and params.json (the sampled parameters); subject k uses
+    seed `seed + k`. A subject is written into a hidden temporary folder and
+    renamed when complete, so an interrupted run leaves only whole subjects
+    (dataset readers skip dot-folders). Refuses a non-empty `out_dir` unless
+    `force`, which replaces the subject_* folders and dataset.json there.
     """
     out = Path(out_dir)
-    if n < 1:
-        raise SettingsError(f"--procedural {n}: the number of subjects must be at least 1.")
-    if resolution < 16:
-        raise SettingsError(f"--resolution {resolution}: must be at least 16 (256 or more is useful).")
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise SettingsError(f"--procedural {n!r}: the number of subjects must be a positive integer.")
+    if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or not 16 <= resolution <= 8192:
+        raise SettingsError(f"--resolution {resolution!r}: must be an integer from 16 to 8192 (1024 is the default).")
     if out.exists() and not out.is_dir():
         raise SettingsError(f"{out}: exists and is not a folder. Fix: choose another output folder.")
-    if out.is_dir() and any(out.iterdir()) and not force:
-        raise SettingsError(f"{out}: the folder is not empty. Fix: choose an empty or new folder, "
-                            "or pass --force to overwrite its subjects.")
+    if out.is_dir() and any(out.iterdir()):
+        if not force:
+            raise SettingsError(f"{out}: the folder is not empty. Fix: choose a new or empty folder, "
+                                "or pass --force to replace the subjects in it.")
+        for old in out.iterdir():  # only what this function writes
+            if old.is_dir() and (old.name.startswith("subject_") or old.name.startswith(".subject_")):
+                shutil.rmtree(old)
+        (out / "dataset.json").unlink(missing_ok=True)
     from tqdm import tqdm
 
     template = template or load_template()
     out.mkdir(parents=True, exist_ok=True)
     width = max(3, len(str(n - 1)))
     folders = []
-    for k in tqdm(range(n), desc="procedural subjects", unit="subj", disable=not progress):
+    for k in tqdm(range(n), desc="procedural subjects", unit="subject", disable=not progress):
         folder = out / f"subject_{k:0{width}d}"
-        if folder.exists() and force:
-            shutil.rmtree(folder)
+        tmp = out / f".{folder.name}.tmp"
+        if tmp.exists():
+            shutil.rmtree(tmp)
         subj = generate(seed + k, resolution, template)
-        write_maps(folder, subj.maps, exr=False)
-        write_json(folder / "params.json", {"generator": "dora_face.core.prior.procedural", "resolution": resolution,
-                                            **subj.params.to_json()})
+        write_maps(tmp, subj.maps, exr=False)
+        write_json(tmp / "params.json", {"generator": __name__, "resolution": resolution, **subj.params.to_json()})
+        tmp.rename(folder)
         folders.append(folder)
+    write_json(out / "dataset.json", {"generator": __name__, "kind": "procedural", "subjects": n,
+                                      "resolution": resolution, "first_seed": seed,
+                                      "template": str(template.folder.name)})
     return folders
+
+
+# `dora eval-prior` calls it by this name
+make_dataset = write_dataset
 
 
 def _preview_tiles(maps: Maps, size: int) -> np.ndarray:
@@ -1053,10 +1103,13 @@ def _cmd_make_dataset(args: argparse.Namespace) -> int:
                             "Fix: pass --procedural N (the number of subjects).")
     if args.out is None:
         raise SettingsError("make-dataset: no output folder given. Fix: dora make-dataset --procedural N OUT.")
-    if args.resolution < 16 or args.resolution > 8192:
-        raise SettingsError(f"--resolution {args.resolution}: must be between 16 and 8192 (1024 is the default).")
+    if not 16 <= args.resolution <= 8192:
+        raise SettingsError(f"--resolution {args.resolution}: must be from 16 to 8192 (1024 is the default).")
+    if args.procedural < 1:
+        raise SettingsError(f"--procedural {args.procedural}: the number of subjects must be at least 1.")
     if args.contact_sheet is not None and Path(args.contact_sheet).suffix.lower() not in (".png", ".jpg", ".jpeg"):
-        raise SettingsError(f"--contact-sheet {args.contact_sheet}: must end in .png or .jpg.")
+        raise SettingsError(f"--contact-sheet {args.contact_sheet}: the sheet is an image. "
+                            "Fix: give a file name ending in .png or .jpg.")
     folders = write_dataset(args.out, args.procedural, resolution=args.resolution, seed=args.seed, force=args.force)
     print(f"wrote {len(folders)} subjects at {args.resolution}x{args.resolution} to {args.out}")
     if args.contact_sheet is not None:
@@ -1080,13 +1133,3 @@ def add_commands(sub) -> None:
     p.add_argument("--force", action="store_true", help="overwrite subjects in a non-empty OUT")
     p.add_argument("--contact-sheet", type=Path, metavar="PNG", help="also write a contact sheet of the first 16")
     p.set_defaults(func=_cmd_make_dataset)
-
-
-def _validate_n(n) -> int:  # kept small: argparse gives ints, the API may get anything
-    if not isinstance(n, (int, np.integer)) or n < 1:
-        raise DoraError(f"number of subjects {n!r}: must be a positive integer.")
-    return int(n)
-
-
-if __name__ == "__main__":  # pragma: no cover
-    print(json.dumps(sample_params(0).to_json(), indent=2))
