@@ -62,3 +62,11 @@ class ReconstructResult:
 
 
 ProgressFn = Callable[[Progress], None]
+
+
+def reconstruct(config: ReconstructConfig, progress: ProgressFn | None = None,
+                cancel: threading.Event | None = None) -> ReconstructResult:
+    """Run a reconstruction; see core/reconstruct.py. Imports torch on first use."""
+    from .reconstruct import reconstruct as _run
+
+    return _run(config, progress, cancel)

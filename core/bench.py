@@ -185,8 +185,6 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "render":
         res = bench_render(args.views, args.threads, big=not args.quick)
     else:
-        from .posterior import bench_reconstruct
-
         res = bench_reconstruct(args)
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2))

@@ -18,6 +18,7 @@ COMMAND_MODULES = [
     "synth",
     "bench",
     "reconstruct",
+    "evaluate",
     "prior.train",
     "prior.evaluate",
     "prior.procedural",

@@ -253,9 +253,3 @@ class PatchDPS:
                 callback(info, x)
         return x
 
-
-def bench_reconstruct(args):
-    """`dora bench reconstruct` (see core/reconstruct.py for the implementation)."""
-    from .reconstruct import bench_reconstruct as impl
-
-    return impl(args)

@@ -1,0 +1,247 @@
+"""`dora evaluate` and `dora demo`: how good is a reconstruction?
+
+- Held-out views (the paper's Table 1 protocol): frames not used for the
+  reconstruction (`dora reconstruct --holdout K` records them in report.json)
+  are re-rendered from the maps with the lighting used, and compared inside
+  the skin masks: PSNR and SSIM (Gaussian window 11, sigma 1.5) on the code
+  values in [0, 1].
+- Maps against gt/ (synthetic captures): PSNR of the diffuse albedo (sRGB
+  encoded, as people look at it) and of the specular albedo (linear), and the
+  mean angle between normals, over the texels the training views observe.
+- Seam score: the mean gradient magnitude across patch-window borders divided
+  by the same on lines 3-6 texels to either side (1.0 = no seam), on the
+  diffuse map (sRGB) and the normal map, over observed texels.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .capture import Capture, Lighting, load_capture
+from .errors import DoraError
+from .fileio import linear_to_srgb, read_json, write_json
+from .maps import read_maps
+from .raster import default_cache_dir, rasterize_views
+
+
+def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
+    d = (np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2
+    if mask is not None:
+        d = d[mask]
+    mse = float(d.mean()) if d.size else float("nan")
+    return float("inf") if mse == 0 else 10 * math.log10(1.0 / mse)
+
+
+def ssim(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """Mean SSIM (Wang et al. 2004; Gaussian 11x11, sigma 1.5, K1 0.01, K2 0.03) over mask pixels."""
+    x = torch.as_tensor(np.asarray(a, np.float64)).permute(2, 0, 1)[None]
+    y = torch.as_tensor(np.asarray(b, np.float64)).permute(2, 0, 1)[None]
+    c = x.shape[1]
+    g = torch.exp(-((torch.arange(11, dtype=torch.float64) - 5) ** 2) / (2 * 1.5**2))
+    g = g / g.sum()
+    w = (g[:, None] * g[None, :]).expand(c, 1, 11, 11)
+    blur = lambda t: F.conv2d(t, w, padding=5, groups=c)
+    mx, my = blur(x), blur(y)
+    sxx = blur(x * x) - mx**2
+    syy = blur(y * y) - my**2
+    sxy = blur(x * y) - mx * my
+    c1, c2 = 0.01**2, 0.03**2
+    m = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx**2 + my**2 + c1) * (sxx + syy + c2))
+    m = m.mean(1)[0].numpy()
+    return float(m[mask].mean()) if mask is not None else float(m.mean())
+
+
+def normal_angle_deg(a: torch.Tensor, b: torch.Tensor, mask: np.ndarray) -> float:
+    cos = (F.normalize(a, dim=0) * F.normalize(b, dim=0)).sum(0).clamp(-1, 1)
+    return float(torch.rad2deg(torch.acos(cos)).numpy()[mask].mean())
+
+
+def observed_texels(capture: Capture, frames: list[int], resolution: int) -> np.ndarray:
+    """bool [N, N]: texels seen by masked pixels of the given frames."""
+    gbs = rasterize_views(capture.mesh, [capture.frames[i].camera for i in frames], default_cache_dir(capture.folder))
+    obs = np.zeros(resolution * resolution, bool)
+    for i, gb in zip(frames, gbs):
+        m = capture.load_mask(i)
+        keep = m.reshape(-1)[gb.pix] if m is not None else gb.front
+        X = np.clip((gb.uv[keep, 0] * resolution).astype(int), 0, resolution - 1)
+        Y = np.clip(((1 - gb.uv[keep, 1]) * resolution).astype(int), 0, resolution - 1)
+        obs[Y * resolution + X] = True
+    return obs.reshape(resolution, resolution)
+
+
+def patch_borders(resolution: int, report: dict) -> list[int]:
+    """Row/column indices where a patch window starts or ends (excluding the map edges)."""
+    from .posterior import patch_grid
+    from .reconstruct import default_tiling
+
+    st = report.get("settings", {})
+    p = st.get("p") or default_tiling(resolution, "cpu")[0]
+    pad = st.get("p_pad")
+    if pad is None:
+        pad = default_tiling(resolution, "cpu")[1]
+    lines = set()
+    for q in patch_grid(resolution, p, pad):
+        lines.update({q.row0, q.row0 + q.size})
+    return sorted(l for l in lines if 0 < l < resolution)
+
+
+def seam_score(x: torch.Tensor, borders: list[int], mask: np.ndarray, offsets=(3, 4, 5, 6)) -> float:
+    """Mean |finite difference| across the patch-window border lines divided by the same on lines a few texels
+    to either side (which see the same kind of content), over observed texel pairs. 1.0 = no seam."""
+    x = x.double()
+    m = torch.as_tensor(mask)
+    dx = (x[:, :, 1:] - x[:, :, :-1]).abs().sum(0)  # difference between columns j and j+1 at index j
+    dy = (x[:, 1:, :] - x[:, :-1, :]).abs().sum(0)
+    mx = m[:, 1:] & m[:, :-1]
+    my = m[1:, :] & m[:-1, :]
+    n = x.shape[-1]
+    at = torch.zeros(n - 1, dtype=torch.bool)
+    ref = torch.zeros(n - 1, dtype=torch.bool)
+    for b in borders:
+        at[b - 1] = True
+        for o in offsets:
+            for j in (b - 1 - o, b - 1 + o):
+                if 0 <= j < n - 1:
+                    ref[j] = True
+    ref &= ~at
+
+    def mean_on(lines):
+        v = torch.cat([dx[:, lines][mx[:, lines]], dy[lines, :][my[lines, :]]])
+        return v.mean() if len(v) else torch.tensor(float("nan"), dtype=torch.float64)
+
+    return float(mean_on(at) / mean_on(ref).clamp_min(1e-12))
+
+
+def evaluate(capture_dir: str | Path, recon_dir: str | Path, max_views: int = 8) -> dict:
+    recon_dir = Path(recon_dir)
+    rpath = recon_dir / "report.json"
+    if not rpath.is_file():
+        raise DoraError(f"{rpath} is missing: {recon_dir} is not the output of `dora reconstruct`.")
+    report = read_json(rpath)
+    capture = load_capture(capture_dir, require_ict=False)
+    maps = read_maps(recon_dir)
+    lighting = Lighting.from_json(read_json(recon_dir / "lighting.json"), recon_dir / "lighting.json")
+    n = maps.resolution
+    train = report["views"]["train"]
+    held = report["views"]["holdout"][:max_views]
+    out: dict = {"capture": str(capture_dir), "reconstruction": str(recon_dir), "method": report.get("method"),
+                 "resolution": n}
+
+    from .reconstruct import render_views
+
+    views = held if held else train[:max_views]
+    out["image_metrics_on"] = "held-out views" if held else "training views (no --holdout was used)"
+    ps, ss = [], []
+    renders = render_views(maps, capture, views, lighting)
+    for i, r in zip(views, renders):
+        img = capture.load_image(i)
+        m = capture.load_mask(i)
+        if m is None:
+            m = r.sum(-1) > 0
+        ps.append(psnr(r, img, m))
+        ss.append(ssim(r, img, m))
+    out["psnr"] = float(np.mean(ps))
+    out["ssim"] = float(np.mean(ss))
+    out["per_view"] = [{"frame": i, "psnr": p, "ssim": s} for i, p, s in zip(views, ps, ss)]
+
+    obs = observed_texels(capture, train, n)
+    out["observed_texel_fraction"] = float(obs.mean())
+    if capture.gt_dir is not None:
+        gt = read_maps(capture.gt_dir, resolution=n)
+        enc = lambda t: linear_to_srgb(t).numpy().transpose(1, 2, 0)
+        out["diffuse_psnr"] = psnr(enc(maps.diffuse), enc(gt.diffuse), obs)
+        out["specular_psnr"] = psnr(maps.specular.numpy()[0], gt.specular.numpy()[0], obs)
+        out["normal_angle_deg"] = normal_angle_deg(maps.normal, gt.normal, obs)
+    borders = patch_borders(n, report)
+    out["seam_score_diffuse"] = seam_score(linear_to_srgb(maps.diffuse), borders, obs)
+    out["seam_score_normal"] = seam_score(maps.normal, borders, obs)
+    if capture.gt_dir is not None:
+        gt = read_maps(capture.gt_dir, resolution=n)
+        out["seam_score_diffuse_gt"] = seam_score(linear_to_srgb(gt.diffuse), borders, obs)
+    return out
+
+
+def format_metrics(m: dict) -> str:
+    lines = [f"{m['method']} at {m['resolution']}^2 - {m['image_metrics_on']}: "
+             f"PSNR {m['psnr']:.2f} dB, SSIM {m['ssim']:.4f}"]
+    if "diffuse_psnr" in m:
+        lines.append(f"maps vs truth (observed texels, {100 * m['observed_texel_fraction']:.0f}% of the map): "
+                     f"diffuse PSNR {m['diffuse_psnr']:.2f} dB, specular PSNR {m['specular_psnr']:.2f} dB, "
+                     f"normal error {m['normal_angle_deg']:.2f} deg")
+    lines.append(f"seam score (1.0 = no seam): diffuse {m['seam_score_diffuse']:.3f}, "
+                 f"normal {m['seam_score_normal']:.3f}"
+                 + (f" (truth: {m['seam_score_diffuse_gt']:.3f})" if "seam_score_diffuse_gt" in m else ""))
+    return "\n".join(lines)
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    m = evaluate(args.capture, args.recon)
+    print(format_metrics(m))
+    if args.json:
+        write_json(args.json, m)
+    return 0
+
+
+# ============================================================================ demo
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from .synth import SynthConfig, make_synthetic_capture
+
+    out = Path(args.out)
+    cap = out / "capture"
+    rec = out / ("reconstruction" if args.method == "dps" else f"reconstruction_{args.method}")
+    t0 = time.perf_counter()
+    if not (cap / "transforms.json").is_file():
+        n = args.map_resolution
+        print(f"[demo] writing a synthetic capture to {cap} ({args.views + args.holdout} frames "
+              f"{args.width}x{args.height}, {n}^2 truth maps)")
+        make_synthetic_capture(cap, SynthConfig(seed=args.seed, views=args.views + args.holdout, width=args.width,
+                                                height=args.height, map_resolution=n), force=True)
+    else:
+        print(f"[demo] reusing the synthetic capture in {cap}")
+    ns = argparse.Namespace(capture=cap, out=rec, prior=args.prior, resolution=args.resolution, method=args.method,
+                            guidance="dps", steps=args.steps, patch=None, pad=None, zeta=args.zeta, views=args.views,
+                            holdout=args.holdout, no_overlap=False, seed=args.seed, device=args.device,
+                            threads=None, force=True, ict_dir=None)
+    from .reconstruct import _cmd_reconstruct as run
+
+    print(f"[demo] reconstructing with {args.method} into {rec}")
+    run(ns)
+    print("[demo] evaluating on the held-out frames and against the truth")
+    m = evaluate(cap, rec)
+    write_json(rec / "metrics.json", m)
+    print(format_metrics(m))
+    print(f"[demo] done in {time.perf_counter() - t0:.0f} s; look at {rec / 'preview.png'}")
+    return 0
+
+
+def add_commands(sub) -> None:
+    p = sub.add_parser("evaluate", help="metrics of a reconstruction (held-out views, truth maps, seams)")
+    p.add_argument("capture", type=Path)
+    p.add_argument("recon", type=Path, help="the output folder of `dora reconstruct`")
+    p.add_argument("--json", type=Path, default=None, help="also write the metrics as JSON")
+    p.set_defaults(func=_cmd_evaluate)
+
+    d = sub.add_parser("demo", help="the main job on a built-in synthetic subject: synth -> reconstruct -> evaluate")
+    d.add_argument("--out", type=Path, default=Path("dora_demo"))
+    d.add_argument("--method", choices=["dps", "optimize"], default="dps")
+    d.add_argument("--prior", type=Path, default=None)
+    d.add_argument("--resolution", type=int, default=None)
+    d.add_argument("--map-resolution", type=int, default=1024, help="resolution of the synthetic truth maps")
+    d.add_argument("--steps", type=int, default=None)
+    d.add_argument("--zeta", type=float, default=1.0)
+    d.add_argument("--views", type=int, default=20)
+    d.add_argument("--holdout", type=int, default=4)
+    d.add_argument("--width", type=int, default=960)
+    d.add_argument("--height", type=int, default=720)
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
+    d.set_defaults(func=_cmd_demo)

@@ -1,0 +1,554 @@
+"""`dora reconstruct`: capture folder -> reflectance maps, through the one typed entry `reconstruct()`.
+
+Stages: load and validate the capture, pick V training views (and K held-out
+ones), rasterize them once (cached next to the capture), estimate the lighting
+when lighting.json lacks it, then either patch-level DPS with the prior
+(`method="dps"`, the product) or direct Adam optimization of the maps without a
+prior (`method="optimize"`, the CoRA-like baseline), and write the contract's
+output files. Everything is written into a staging folder inside the output
+folder and renamed into place only when complete, so a cancelled or failed run
+leaves no final files behind (and an existing result is untouched until then).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import platform
+import resource
+import shutil
+import threading
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .api import Progress, ProgressFn, ReconstructConfig, ReconstructResult
+from .capture import Capture, Lighting, load_capture
+from .errors import Cancelled, DoraError, SettingsError
+from .fileio import linear_to_srgb, write_image_8bit, write_json
+from .maps import LAYOUT, Maps, model_to_maps, write_maps
+from .mesh import ICT_TEMPLATE_ID
+from .raster import default_cache_dir, rasterize_views
+from .render import Lights, MapRenderer, PixelSet
+
+OUTPUT_FILES = ("diffuse_albedo.png", "diffuse_albedo.exr", "specular_albedo.png", "normal.png", "normal.exr",
+                "roughness.png", "lighting.json", "report.json", "preview.png")
+
+DEFAULT_DPS_STEPS = 50
+DEFAULT_OPTIMIZE_STEPS = 300
+
+
+def default_tiling(resolution: int, device: str) -> tuple[int, int]:
+    """(p, p_pad). CPU: 4x4 tiles with 1/8 padding (measured, see README "Speed"); CUDA: the paper's
+    448 + 2 * 64 = 576 at 4K, scaled with the resolution."""
+    if device == "cuda":
+        p = max(64, int(round(resolution * 448 / 4096 / 16)) * 16)
+        return p, max(8, p // 7 // 8 * 8)
+    p = max(32, resolution // 4)
+    return p, max(4, p // 8)
+
+
+# ============================================================================ helpers
+
+
+class _Clock:
+    def __init__(self):
+        self.t0 = time.perf_counter()
+        self.marks: dict[str, float] = {}
+
+    def mark(self, name: str, since: float) -> float:
+        dt = time.perf_counter() - since
+        self.marks[name] = self.marks.get(name, 0.0) + dt
+        return dt
+
+    @property
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.t0
+
+
+def _peak_rss_gb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0**2
+
+
+def _check_settings(cfg: ReconstructConfig) -> None:
+    if cfg.method not in ("dps", "optimize"):
+        raise SettingsError(f"--method must be 'dps' or 'optimize' (got {cfg.method!r}).")
+    if cfg.guidance not in ("dps", "x0"):
+        raise SettingsError(f"--guidance must be 'dps' or 'x0' (got {cfg.guidance!r}).")
+    if cfg.steps is not None and cfg.steps < 1:
+        raise SettingsError(f"--steps must be at least 1 (got {cfg.steps}).")
+    if cfg.views < 1:
+        raise SettingsError(f"--views must be at least 1 (got {cfg.views}).")
+    if cfg.zeta < 0 or not math.isfinite(cfg.zeta):
+        raise SettingsError(f"--zeta must be a finite number >= 0 (got {cfg.zeta}).")
+    if cfg.resolution is not None and (cfg.resolution < 16 or cfg.resolution & (cfg.resolution - 1)):
+        raise SettingsError(f"--resolution must be a power of two >= 16 (got {cfg.resolution}).")
+    if cfg.patch is not None and cfg.pad is not None and cfg.pad >= cfg.patch:
+        raise SettingsError(f"--pad ({cfg.pad}) must be smaller than --patch ({cfg.patch}).")
+    if cfg.device not in ("cpu", "cuda"):
+        raise SettingsError(f"--device must be 'cpu' or 'cuda' (got {cfg.device!r}).")
+    if cfg.device == "cuda" and not torch.cuda.is_available():
+        raise SettingsError("--device cuda was asked for, but torch sees no CUDA GPU. Use --device cpu, or install "
+                            "a CUDA build of torch.")
+
+
+def _prepare_output(out: Path, force: bool) -> Path:
+    """Refuse a non-empty output folder without force; return a fresh staging folder inside it."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise SettingsError(f"{out} exists and is not a folder. Choose another --out.")
+    if out.is_dir():
+        existing = [p for p in out.iterdir() if not p.name.startswith(".dora_staging")]
+        if existing and not force:
+            raise SettingsError(f"{out} is not empty ({len(existing)} entries); pass --force to replace the result "
+                                "files in it, or choose another --out.")
+    out.mkdir(parents=True, exist_ok=True)
+    staging = out / f".dora_staging_{os.getpid()}_{threading.get_ident()}"
+    if staging.exists():
+        shutil.rmtree(staging)
+    staging.mkdir()
+    return staging
+
+
+def _publish(staging: Path, out: Path) -> dict[str, Path]:
+    files = {}
+    for p in sorted(staging.iterdir()):
+        dst = out / p.name
+        os.replace(p, dst)
+        files[p.name] = dst
+    staging.rmdir()
+    return files
+
+
+def _select_device_and_threads(cfg: ReconstructConfig) -> torch.device:
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
+    return torch.device(cfg.device)
+
+
+# ============================================================================ lighting
+
+
+def estimate_lighting(px: PixelSet, given: Lighting, steps: int = 300, resolution: int = 64, seed: int = 0,
+                      cancel: threading.Event | None = None) -> tuple[Lighting, dict]:
+    """Estimate what lighting.json lacks (flash intensity and/or SH) by Adam over the frames, jointly with a
+    smooth low-resolution diffuse albedo (specular fixed at 0.4, flat normals, the capture's roughness).
+
+    The flash intensity and the albedo share one global scale (doubling both halves nothing in the
+    images), so when the flash is unknown it is taken white (phone JPEGs are white-balanced) and the scale
+    is fixed by making the median albedo luminance of the observed face 0.25, a typical skin value.
+    """
+    dev = px.normal.device
+    torch.manual_seed(seed)
+    n = resolution
+    sel = torch.nonzero(px.mask).reshape(-1)
+    if len(sel) > 300_000:  # a fixed random subset is plenty for 9 + 3 parameters and a 64^2 map
+        g = torch.Generator().manual_seed(seed)
+        sel = sel[torch.randperm(len(sel), generator=g)[:300_000].to(dev)]
+    sub = px.subset(sel)
+    mr = MapRenderer(sub, n)
+    albedo_logit = torch.full((3, n, n), -0.5, device=dev, requires_grad=True)
+    sh = torch.zeros(9, 3, device=dev)
+    sh[0] = -0.3
+    sh = (torch.as_tensor(given.sh, dtype=torch.float32, device=dev) if given.sh is not None else sh).clone()
+    sh.requires_grad_(given.sh is None)
+    est_flash = given.flash_intensity is None
+    log_flash = torch.tensor(math.log(2500.0), device=dev, requires_grad=est_flash)
+    params = [albedo_logit] + ([sh] if given.sh is None else []) + ([log_flash] if est_flash else [])
+    opt = torch.optim.Adam(params, lr=0.05)
+    const = torch.zeros(5, n, n, device=dev)
+    const[0] = 0.4
+    const[3] = 1.0
+    const[4] = given.roughness
+    history = []
+    for it in range(steps):
+        if cancel is not None and cancel.is_set():
+            raise Cancelled()
+        albedo = torch.sigmoid(albedo_logit)
+        if est_flash:
+            lum = (albedo * torch.tensor([0.2126, 0.7152, 0.0722], device=dev).view(3, 1, 1)).sum(0)
+            albedo = albedo * (0.25 / lum.median().clamp_min(1e-4))
+        maps = torch.cat([albedo.clamp(0, 1), const], 0)
+        flash = torch.exp(log_flash).expand(3) if est_flash else \
+            torch.as_tensor(given.flash_intensity, dtype=torch.float32, device=dev)
+        lights = Lights(flash, sh, given.softplus_beta, given.transfer)
+        pred = mr.render(maps, lights)
+        # smoothness keeps the low-res albedo from explaining shading
+        tv = (albedo_logit[:, 1:] - albedo_logit[:, :-1]).abs().mean() + (albedo_logit[:, :, 1:] - albedo_logit[:, :, :-1]).abs().mean()
+        loss = ((pred - sub.target) ** 2).mean() + 1e-3 * tv
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        history.append(float(loss))
+    flash_v = np.repeat(math.exp(float(log_flash)), 3) if est_flash else np.asarray(given.flash_intensity, float)
+    out = Lighting(flash_intensity=flash_v, sh=sh.detach().cpu().double().numpy(), softplus_beta=given.softplus_beta,
+                   transfer=given.transfer, roughness=given.roughness)
+    return out, {"estimated": [k for k, v in (("flash_intensity", est_flash), ("sh", given.sh is None)) if v],
+                 "loss_first": history[0], "loss_last": history[-1], "steps": steps}
+
+
+# ============================================================================ prior-free baseline
+
+
+def optimize_maps(px: PixelSet, lights: Lights, resolution: int, steps: int, roughness: float, seed: int = 0,
+                  smooth: float = 2e-3, callback=None, cancel: threading.Event | None = None) -> torch.Tensor:
+    """The prior-free comparison point: Adam on full maps through the same renderer, with a mild total-variation
+    regularizer. Returns [7, N, N] in model space (like the sampler)."""
+    dev = px.normal.device
+    torch.manual_seed(seed)
+    n = resolution
+    sel = torch.nonzero(px.mask).reshape(-1)
+    sub = px.subset(sel)
+    mr = MapRenderer(sub, n)
+    x = torch.zeros(7, n, n, device=dev)
+    x[0:3] = 0.0  # sRGB 0.5
+    x[3] = -0.2  # s = 0.4
+    x[6] = 1.0  # flat normals
+    x.requires_grad_(True)
+    opt = torch.optim.Adam([x], lr=0.02)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps, eta_min=0.002)
+    npx = max(len(sub), 1)
+    for it in range(steps):
+        if cancel is not None and cancel.is_set():
+            raise Cancelled()
+        m = model_to_maps(x, roughness)
+        mat = torch.cat([m.diffuse, m.specular, m.normal, m.roughness], 0)
+        err = ((mr.render(mat, lights) - sub.target) ** 2).sum()
+        tv = (x[:, 1:] - x[:, :-1]).abs().sum() + (x[:, :, 1:] - x[:, :, :-1]).abs().sum()
+        loss = err / npx + smooth * tv / (n * n)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        if callback is not None:
+            callback(it, steps, float(err.detach()), x.detach())
+    return x.detach()
+
+
+# ============================================================================ the entry
+
+
+def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
+                cancel: threading.Event | None = None) -> ReconstructResult:
+    """Run a reconstruction (see the module docstring). Raises DoraError subclasses for user mistakes and
+    Cancelled when `cancel` is set; in both cases nothing is left in the output folder but what was there."""
+    _check_settings(cfg)
+    clock = _Clock()
+    emit = progress or (lambda p: None)
+
+    def report_stage(stage: str, message: str) -> None:
+        if cancel is not None and cancel.is_set():
+            raise Cancelled()
+        emit(Progress(stage=stage, message=message, elapsed=clock.elapsed))
+
+    device = _select_device_and_threads(cfg)
+    report_stage("load", f"reading {cfg.capture}")
+    t = time.perf_counter()
+    prior = None
+    resolution = cfg.resolution
+    if cfg.method == "dps":
+        prior = _load_checked_prior(cfg.prior, device)
+        resolution = resolution or int(prior.config.map_resolution)
+    resolution = resolution or 1024
+    capture = load_capture(cfg.capture, require_ict=cfg.method == "dps", views=cfg.views + cfg.holdout,
+                           ict_dir=cfg.ict_dir)
+    train_idx, held_idx = capture.select_views(cfg.views, cfg.holdout)
+    staging = _prepare_output(cfg.out, cfg.force)
+    try:
+        images = [capture.load_image(i) for i in train_idx]
+        masks = [capture.load_mask(i) for i in train_idx]
+        clock.mark("load", t)
+
+        report_stage("raster", f"rasterizing {len(train_idx)} views (once; cached)")
+        t = time.perf_counter()
+        gbs = rasterize_views(capture.mesh, [capture.frames[i].camera for i in train_idx],
+                              default_cache_dir(capture.folder))
+        px = PixelSet.from_gbuffers(gbs, images, masks, device=device)
+        del gbs, images
+        if int(px.mask.sum()) == 0:
+            raise DoraError(f"{capture.folder}: no masked face pixel in the {len(train_idx)} training views; "
+                            "check the masks (white = skin) and that the mesh and cameras are registered.")
+        clock.mark("raster", t)
+
+        t = time.perf_counter()
+        lighting_info: dict = {"source": "lighting.json"}
+        lighting = capture.lighting
+        if not lighting.complete:
+            report_stage("lighting", "estimating the lighting from the frames")
+            lighting, lighting_info = estimate_lighting(px, lighting, seed=cfg.seed, cancel=cancel)
+            lighting_info["source"] = "estimated"
+        lights = Lights.from_lighting(lighting, device=device)
+        clock.mark("lighting", t)
+
+        t = time.perf_counter()
+        losses: list[float] = []
+        step_times: list[dict] = []
+        settings_used: dict
+        if cfg.method == "dps":
+            x, settings_used = _run_dps(cfg, prior, px, lights, resolution, lighting.roughness, losses, step_times,
+                                        emit, clock, cancel, device)
+        else:
+            x, settings_used = _run_optimize(cfg, px, lights, resolution, lighting.roughness, losses, emit, clock,
+                                             cancel)
+        clock.mark("sample", t)
+
+        report_stage("write", f"writing maps to {cfg.out}")
+        t = time.perf_counter()
+        maps = model_to_maps(x.cpu(), lighting.roughness)
+        write_maps(staging, maps)
+        write_json(staging / "lighting.json", lighting.to_json())
+        preview_path = staging / "preview.png"
+        write_preview(preview_path, maps, capture, train_idx, held_idx, lighting)
+        clock.mark("write", t)
+        report = {
+            "dora_face_version": _version(),
+            "capture": str(Path(cfg.capture).resolve()),
+            "method": cfg.method,
+            "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()} | settings_used,
+            "resolution": resolution,
+            "views": {"train": train_idx, "holdout": held_idx,
+                      "train_files": [capture.frames[i].file_path for i in train_idx],
+                      "holdout_files": [capture.frames[i].file_path for i in held_idx]},
+            "lighting": lighting_info,
+            "prior": None if prior is None else {"path": str(cfg.prior or "demo"), "config": prior.config.to_dict()},
+            "loss_curve": losses,
+            "step_timings_s": _mean_timings(step_times),
+            "timings_s": clock.marks | {"total": clock.elapsed},
+            "peak_rss_gb": _peak_rss_gb(),
+            "peak_cuda_gb": (torch.cuda.max_memory_allocated() / 1024**3) if device.type == "cuda" else None,
+            "machine": {"torch": torch.__version__, "threads": torch.get_num_threads(), "device": str(device),
+                        "cpu": platform.processor() or platform.machine()},
+            "texels_observed": int(_observed_texels(px, resolution).sum()),
+        }
+        write_json(staging / "report.json", report)
+        files = _publish(staging, Path(cfg.out))
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    emit(Progress(stage="done", message=f"done in {clock.elapsed:.0f} s", elapsed=clock.elapsed))
+    return ReconstructResult(out_dir=Path(cfg.out), files=files, report=report, lighting=lighting.to_json())
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("dora-face")
+    except Exception:
+        return "unknown"
+
+
+def _mean_timings(step_times: list[dict]) -> dict:
+    if not step_times:
+        return {}
+    keys = step_times[0].keys()
+    return {k: float(np.mean([s[k] for s in step_times])) for k in keys}
+
+
+def _observed_texels(px: PixelSet, resolution: int) -> np.ndarray:
+    """bool [N, N]: texels that some masked training pixel samples (at its footprint centre)."""
+    m = px.mask
+    X = (px.X[m] * resolution).long().clamp(0, resolution - 1)
+    Y = (px.Y[m] * resolution).long().clamp(0, resolution - 1)
+    out = torch.zeros(resolution * resolution, dtype=torch.bool)
+    out[(Y * resolution + X).cpu()] = True
+    return out.reshape(resolution, resolution).numpy()
+
+
+def _load_checked_prior(path: Path | None, device: torch.device):
+    from .prior.checkpoint import load_prior
+
+    prior = load_prior(path, device=device)
+    c = prior.config
+    if getattr(c, "layout", LAYOUT["id"]) != LAYOUT["id"]:
+        raise SettingsError(f"the prior {path or '(demo)'} was trained for the channel layout {c.layout!r}; this "
+                            f"version reconstructs {LAYOUT['id']!r}. Retrain it with `dora train-prior`.")
+    if getattr(c, "template_id", ICT_TEMPLATE_ID) != ICT_TEMPLATE_ID:
+        raise SettingsError(f"the prior {path or '(demo)'} was trained for the UV template {c.template_id!r}, not "
+                            f"{ICT_TEMPLATE_ID!r} (ICT-FaceKit). Use a prior trained on ICT-registered scans.")
+    prior.eval()
+    for p in prior.parameters():
+        p.requires_grad_(False)
+    return prior
+
+
+def _run_dps(cfg, prior, px, lights, resolution, roughness, losses, step_times, emit, clock, cancel, device):
+    from .posterior import DPSSettings, PatchDPS
+
+    p_def, pad_def = default_tiling(resolution, device.type)
+    p = cfg.patch or p_def
+    pad = cfg.pad if cfg.pad is not None else min(pad_def, max(p - 1, 0))
+    if pad >= p:
+        raise SettingsError(f"--pad ({pad}) must be smaller than --patch ({p}).")
+    steps = cfg.steps or DEFAULT_DPS_STEPS
+    s = DPSSettings(steps=steps, p=p, p_pad=pad, zeta=cfg.zeta, guidance=cfg.guidance, no_overlap=cfg.no_overlap,
+                    seed=cfg.seed, roughness=roughness, bf16=_bf16_helps(device),
+                    batch=4 if device.type == "cpu" else 8)
+    dps = PatchDPS(prior, px, lights, resolution, s, device=device)
+    t_start = time.perf_counter()
+
+    def cb(info, x):
+        losses.append(info.loss)
+        step_times.append(info.timings)
+        done = info.i + 1
+        el = time.perf_counter() - t_start
+        preview = None
+        if info.x0 is not None:
+            preview = _diffuse_preview(info.x0)
+        emit(Progress(stage="sample", step=done, total=steps, loss=info.loss, elapsed=clock.elapsed,
+                      eta=el / done * (steps - done), preview=preview,
+                      message=f"step {done}/{steps}, L_pho {info.loss:.4g}"))
+
+    x = dps.run(callback=cb, cancel=cancel, x0_every=cfg.preview_every)
+    used = {"p": p, "p_pad": 0 if cfg.no_overlap else pad, "steps": steps, "n_patches": len(dps.patches),
+            "patch_size": dps.patches[0].size, "sigma_max": s.sigma_max, "sigma_min": s.sigma_min, "rho": s.rho,
+            "bf16": s.bf16, "batch": s.batch}
+    return x, used
+
+
+def _run_optimize(cfg, px, lights, resolution, roughness, losses, emit, clock, cancel):
+    steps = cfg.steps or DEFAULT_OPTIMIZE_STEPS
+    t_start = time.perf_counter()
+
+    def cb(it, total, err, x):
+        losses.append(err)
+        done = it + 1
+        el = time.perf_counter() - t_start
+        every = cfg.preview_every
+        preview = _diffuse_preview(x) if every and (it % max(every, 1) == 0 or done == total) else None
+        emit(Progress(stage="sample", step=done, total=total, loss=err, elapsed=clock.elapsed,
+                      eta=el / done * (total - done), preview=preview, message=f"iteration {done}/{total}"))
+
+    x = optimize_maps(px, lights, resolution, steps, roughness, seed=cfg.seed, callback=cb, cancel=cancel)
+    return x, {"steps": steps, "optimizer": "adam", "lr": 0.02, "smoothness": 2e-3}
+
+
+def _bf16_helps(device: torch.device) -> bool:
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    # bf16 autocast pays off on CPUs with AMX or AVX-512 BF16 (measured 2-3x); elsewhere it is slower than fp32.
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+        return "amx_bf16" in flags or "avx512_bf16" in flags
+    except OSError:
+        return torch.backends.mkldnn.is_available() and platform.machine() in ("x86_64", "AMD64")
+
+
+def _diffuse_preview(x0: torch.Tensor, size: int = 256) -> np.ndarray:
+    """uint8 [h, w, 3] sRGB preview of the diffuse channels of a model-space map."""
+    d = ((x0[0:3].float().cpu() + 1) * 0.5).clamp(0, 1)
+    if d.shape[-1] > size:
+        d = torch.nn.functional.interpolate(d[None], size=(size, size), mode="area")[0]
+    return (d.permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
+
+
+# ============================================================================ preview
+
+
+def render_views(maps: Maps, capture: Capture, indices: list[int], lighting: Lighting) -> list[np.ndarray]:
+    """Re-render frames `indices` of a capture from maps (no cache writes; used for previews and evaluation)."""
+    gbs = rasterize_views(capture.mesh, [capture.frames[i].camera for i in indices], default_cache_dir(capture.folder))
+    px = PixelSet.from_gbuffers(gbs)
+    mat = torch.cat([maps.diffuse, maps.specular, maps.normal, maps.roughness], 0)
+    with torch.no_grad():
+        v = MapRenderer(px, maps.resolution).render(mat, Lights.from_lighting(lighting))
+    return px.to_images(v)
+
+
+def write_preview(path: Path, maps: Maps, capture: Capture, train_idx: list[int], held_idx: list[int],
+                  lighting: Lighting, tile: int = 320) -> None:
+    """One picture: diffuse, specular, normal; then a frame next to its re-render (held-out if any)."""
+    from PIL import Image
+
+    def fit(a: np.ndarray) -> np.ndarray:
+        a = np.clip(a, 0, 1)
+        im = Image.fromarray((a * 255 + 0.5).astype(np.uint8))
+        w, h = im.size
+        s = tile / max(w, h)
+        im = im.resize((max(1, round(w * s)), max(1, round(h * s))), Image.BILINEAR)
+        canvas = np.zeros((tile, tile, 3), np.float32)
+        arr = np.asarray(im, np.float32) / 255
+        if arr.ndim == 2:
+            arr = arr[..., None]
+        arr = np.broadcast_to(arr, arr.shape[:2] + (3,))
+        y0, x0 = (tile - arr.shape[0]) // 2, (tile - arr.shape[1]) // 2
+        canvas[y0:y0 + arr.shape[0], x0:x0 + arr.shape[1]] = arr
+        return canvas
+
+    hwc = lambda t: t.detach().cpu().numpy().transpose(1, 2, 0)
+    row1 = [fit(hwc(linear_to_srgb(maps.diffuse))), fit(np.repeat(hwc(maps.specular), 3, 2)),
+            fit(hwc((maps.normal + 1) / 2))]
+    view = held_idx[0] if held_idx else train_idx[len(train_idx) // 2]
+    frame = capture.load_image(view)
+    rendered = render_views(maps, capture, [view], lighting)[0]
+    row2 = [fit(frame), fit(rendered), fit(np.abs(frame - rendered) * 4)]
+    write_image_8bit(path, np.concatenate([np.concatenate(row1, 1), np.concatenate(row2, 1)], 0))
+
+
+# ============================================================================ CLI
+
+
+def _cmd_reconstruct(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    cfg = ReconstructConfig(capture=args.capture, out=args.out, prior=args.prior, resolution=args.resolution,
+                            method=args.method, guidance=args.guidance, steps=args.steps, patch=args.patch,
+                            pad=args.pad, zeta=args.zeta, views=args.views, holdout=args.holdout,
+                            no_overlap=args.no_overlap, seed=args.seed, device=args.device, threads=args.threads,
+                            force=args.force, ict_dir=args.ict_dir, preview_every=0)
+    bar = None
+
+    def progress(p: Progress) -> None:
+        nonlocal bar
+        if p.stage == "sample":
+            if bar is None:
+                bar = tqdm(total=p.total, desc=cfg.method, unit="step", dynamic_ncols=True)
+            bar.update(p.step - bar.n)
+            if p.loss is not None:
+                bar.set_postfix(L_pho=f"{p.loss:.4g}")
+        elif p.stage != "done":
+            tqdm.write(f"[{p.elapsed:6.1f} s] {p.message}")
+
+    try:
+        res = reconstruct(cfg, progress)
+    finally:
+        if bar is not None:
+            bar.close()
+    rep = res.report
+    print(f"wrote {len(res.files)} files to {res.out_dir} in {rep['timings_s']['total']:.0f} s "
+          f"(peak RSS {rep['peak_rss_gb']:.2f} GB); preview: {res.files.get('preview.png')}")
+    return 0
+
+
+def add_reconstruct_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--prior", type=Path, default=None, help="prior checkpoint (default: the shipped demo prior)")
+    p.add_argument("--resolution", type=int, default=None, help="map resolution N (default: the prior's)")
+    p.add_argument("--method", choices=["dps", "optimize"], default="dps")
+    p.add_argument("--guidance", choices=["dps", "x0"], default="dps")
+    p.add_argument("--steps", type=int, default=None,
+                   help=f"sampling steps (dps, default {DEFAULT_DPS_STEPS}) or iterations (optimize, default "
+                        f"{DEFAULT_OPTIMIZE_STEPS})")
+    p.add_argument("--patch", type=int, default=None, help="tile size p (default: N/4 on CPU)")
+    p.add_argument("--pad", type=int, default=None, help="overlap padding p_pad (default: p/8 on CPU)")
+    p.add_argument("--zeta", type=float, default=1.0, help="guidance strength zeta' (zeta_t = zeta'/sqrt(L_pho))")
+    p.add_argument("--views", type=int, default=20, help="training views V, sampled uniformly")
+    p.add_argument("--holdout", type=int, default=0, help="frames K left out for `dora evaluate`")
+    p.add_argument("--no-overlap", action="store_true", help="independent patches (the paper's baseline)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
+    p.add_argument("--threads", type=int, default=None, help="CPU threads for torch")
+    p.add_argument("--ict-dir", type=Path, default=None, help="ICT template folder (default: $DORA_ICT_DIR)")
+
+
+def add_commands(sub) -> None:
+    p = sub.add_parser("reconstruct", help="reconstruct reflectance maps from a capture folder",
+                       description="Reconstruct diffuse albedo, specular albedo and normal maps (CAPTURE_FORMAT.md).")
+    p.add_argument("capture", type=Path)
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--force", action="store_true", help="replace the result files in a non-empty --out")
+    add_reconstruct_arguments(p)
+    p.set_defaults(func=_cmd_reconstruct)
