@@ -1,7 +1,7 @@
 """Synthetic captures with known truth (`dora synth`).
 
 A subject is the ICT template with a random identity and procedural
-ground-truth reflectance maps, filmed by a handheld phone sweep (yaw about
+ground-truth reflectance maps (core/prior/procedural.py), filmed by a handheld phone sweep (yaw about
 +-70 deg, pitch +-25 deg, 35-45 cm from the face, slight roll, always facing
 the face) with the co-located flash plus a dim, asymmetric SH ambient, then
 sensor noise and 8-bit quantization. Rendering uses the project's renderer,
@@ -122,35 +122,6 @@ def skin_uv_mask(template: Template, resolution: int) -> np.ndarray:
     return mask
 
 
-def simple_skin(template: Template, resolution: int, rng: np.random.Generator) -> Maps:
-    """A simple procedural skin: tone, smooth variation, redder lips; flat-ish normals with bumps."""
-    from .maps import uv_grid
-
-    n = resolution
-    uv = uv_grid(n).numpy()
-    g = torch.Generator().manual_seed(int(rng.integers(2**31)))
-
-    def smooth_noise(scale_texels: int, ch: int = 1) -> np.ndarray:
-        k = max(n // max(scale_texels, 1), 2)
-        z = torch.randn(1, ch, k, k, generator=g)
-        return torch.nn.functional.interpolate(z, size=(n, n), mode="bicubic", align_corners=False)[0].numpy()
-
-    tone = rng.uniform(0.15, 0.75)
-    base = np.array([0.75, 0.52, 0.42]) * (0.35 + tone) ** 1.3
-    diffuse = base[:, None, None] * (1 + 0.08 * smooth_noise(n // 8, 3) + 0.05 * smooth_noise(n // 64, 1))
-    lip_c = template.landmark_uvs[48:68].mean(0)
-    d2 = ((uv[0] - lip_c[0]) / 0.07) ** 2 + ((uv[1] - lip_c[1]) / 0.025) ** 2
-    lips = np.exp(-d2 * 2)
-    diffuse = diffuse * (1 - lips) + lips * (base * np.array([1.05, 0.6, 0.6]))[:, None, None]
-    spec = 0.45 + 0.06 * smooth_noise(n // 16)[0] - 0.25 * lips
-    h = smooth_noise(n // 128)[0] * 0.5 + smooth_noise(n // 32)[0] * 0.5
-    gy, gx = np.gradient(h)
-    normal = np.stack([-gx * 0.8, gy * 0.8, np.ones_like(h)])  # +Y = increasing v = up the rows
-    normal /= np.linalg.norm(normal, axis=0, keepdims=True)
-    t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32)
-    return Maps(t(diffuse.clip(0.01, 0.95)), t(spec[None].clip(0.05, 1)), t(normal), torch.full((1, n, n), 0.4))
-
-
 def render_capture_images(mesh, cameras: list[Camera], maps: Maps, lighting: Lighting,
                           rng: np.random.Generator | None = None, noise: float = 0.0,
                           cache_dir: Path | None = None) -> tuple[list[np.ndarray], list]:
@@ -209,7 +180,12 @@ def make_synthetic_capture(out: str | Path, cfg: SynthConfig | None = None, temp
 
 
 def ground_truth_maps(template: Template, resolution: int, seed: int) -> Maps:
-    return simple_skin(template, resolution, np.random.default_rng([seed, 7]))
+    """The subject's true maps: the procedural Light-Stage-like skin of the prior's training data
+    (core/prior/procedural.py), at seeds the demo prior never saw (training uses seeds from 0 upward;
+    synthetic subjects use 10^6 + seed)."""
+    from .prior.procedural import generate_subject
+
+    return generate_subject(1_000_000 + int(seed), resolution, template)
 
 
 def contact_sheet(images: list[np.ndarray], path: Path, thumb_width: int = 240) -> None:
