@@ -25,7 +25,8 @@ Conventions
   [1, N, N] in [0, 1] (F0 = 0.08 s); normal [3, N, N] unit tangent-space
   (MikkTSpace, OpenGL: +X = increasing u, +Y = increasing v); roughness 0.4.
 - The height field `h` is in UV length units; the normal is
-  normalize(-dh/du, -dh/dv, 1) (a bump's normal leans towards -u on its +u side).
+  normalize(-dh/du, -dh/dv, 1): on the +u side of a bump the normal leans to +u
+  (away from the bump), on the +u side of a pore (a pit) to -u.
 - Randomness: every feature draws from its own numpy stream keyed by
   (seed, name), so adding a feature does not change the others, and nothing
   depends on the resolution.
@@ -137,7 +138,7 @@ def sample_params(seed: int) -> SubjectParams:
         brow_thickness=float(r.uniform(0.75, 1.05) * (1 + 0.25 * masc)),
         hair_color=[float(x) for x in hair],
         lip_blood=float(r.uniform(2.0, 3.5)),
-        lip_melanin=float(r.uniform(0.55, 1.0) if tone < 0.5 else r.uniform(0.8, 1.3)),
+        lip_melanin=float(r.uniform(0.5, 0.9)),
         wrinkles=wr,
     )
 
@@ -307,17 +308,20 @@ def splat(n: int, u: np.ndarray, v: np.ndarray, amp: np.ndarray | float, sigma_u
 
 
 def _resample_polylines(pts: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Points every <= `spacing` (UV) along polylines [S, P, 2]: (u, v, t in [0,1] along the stroke, stroke id)."""
+    """Polylines [S, P, 2] resampled to M points each, evenly along each one's length, M chosen so that the
+    longest is sampled every <= `spacing` (UV). Returns (points [S, M, 2], t [S, M] in 0..1, lengths [S])."""
     seg = np.linalg.norm(np.diff(pts, axis=1), axis=2)          # [S, P-1]
     length = seg.sum(1)
     m = max(2, int(math.ceil(length.max() / spacing)) + 1)
     t = np.linspace(0.0, 1.0, m)
-    cum = np.concatenate([np.zeros((len(pts), 1)), np.cumsum(seg, 1)], 1) / np.maximum(length[:, None], 1e-12)
-    out = np.empty((len(pts), m, 2))
-    for s in range(len(pts)):  # np.interp per stroke; S is at most a few thousand
-        out[s, :, 0] = np.interp(t, cum[s], pts[s, :, 0])
-        out[s, :, 1] = np.interp(t, cum[s], pts[s, :, 1])
-    return out, np.broadcast_to(t, (len(pts), m)), length
+    cum = np.cumsum(seg, 1) / np.maximum(length[:, None], 1e-12)  # [S, P-1], end of each segment
+    k = np.minimum((cum[:, None, :] < t[None, :, None]).sum(-1), seg.shape[1] - 1)   # segment of each sample
+    start = np.take_along_axis(cum, k, 1) - np.take_along_axis(seg / np.maximum(length[:, None], 1e-12), k, 1)
+    frac = (t[None] - start) / np.maximum(np.take_along_axis(seg / np.maximum(length[:, None], 1e-12), k, 1), 1e-12)
+    frac = np.clip(frac, 0.0, 1.0)[..., None]
+    a = np.take_along_axis(pts, k[..., None], 1)
+    b = np.take_along_axis(pts, k[..., None] + 1, 1)
+    return a + (b - a) * frac, np.broadcast_to(t, (len(pts), m)), length
 
 
 def strokes(n: int, pts: np.ndarray, amp: np.ndarray | float, sigma_uv: float,
@@ -495,7 +499,8 @@ def generate(seed: int, resolution: int = 1024, template: Template | None = None
     """Generate subject `seed` with its intermediate fields (see module docstring)."""
     n = int(resolution)
     if n < 16:
-        raise SettingsError(f"resolution {resolution}: procedural maps need at least 16 texels. Fix: pass 256 or more.")
+        raise SettingsError(f"resolution {resolution}: procedural maps need at least 16 texels. "
+                            "Fix: pass 256 or more.")
     template = template or load_template()
     p = params or sample_params(seed)
     L = _Layout(np.asarray(template.landmark_uvs, np.float64))
@@ -729,7 +734,7 @@ class _Generator:
         """
         n, p = self.n, self.p
         r = self.rng("brows")
-        grey = float(np.clip((p.age - 45) / 30, 0, 0.6)) * r.random()
+        grey = float(np.clip((p.age - 45) / 30, 0, 0.4)) * r.random()
         lines_all, amp_all, grey_all = [], [], []
         for pts in self.L.brows:
             curve = _catmull_rom(pts, samples=12)                   # tail -> head
@@ -915,7 +920,9 @@ class _Generator:
         mouth = self.mouth_line()
         lip_var = (1 + 0.06 * self.noise("lip-var", 25, 4)) * (1 + 0.08 * line_c)
         corners = self.up(torch.maximum(*(_blob(self.Ug, self.Vg, mc, (0.04, 0.035)) for mc in L.mouth_corners)))
-        lip_hb = 0.25 * p.lip_blood * p.blood * lip_var * (0.75 + 0.35 * lips_core) * (1 + 0.4 * mouth)
+        # (the lip's thin epidermis shows its blood through dark skin too: more blood for darker tones)
+        lip_hb = (0.25 * p.lip_blood * p.blood * (1 + 0.6 * p.skin_tone) * lip_var * (0.75 + 0.35 * lips_core)
+                  * (1 + 0.4 * mouth))
         lip_mel = p.melanin * p.lip_melanin * (1.2 - 0.35 * lips_core + 0.3 * corners) * lip_var
         hb = hb * (1 - lips) + lips * lip_hb
         mel = mel * (1 - lips) + lips * lip_mel
@@ -933,7 +940,10 @@ class _Generator:
         hair_lum = float(_luminance(hair)[0, 0])
         if hair_lum > 0.55 * skin_lum:  # hair darker than the skin it grows on
             hair = hair * (0.55 * skin_lum / hair_lum)
+        # unpigmented hairs: light grey, but kept within 2x the skin's luminance (a scan's albedo of thin
+        # translucent hairs over dark skin stays dark)
         white = torch.tensor([0.40, 0.37, 0.32], dtype=_TDT).view(3, 1, 1)
+        white = white * min(1.0, 2.0 * skin_lum / float(_luminance(white)[0, 0]))
         brow_cov, brow_grey, brow_dens = self.brow_hairs()
         brow_dens = self.up(brow_dens).clamp(0, 1)
         beard = self.beard_mask()
@@ -995,9 +1005,11 @@ def write_dataset(out_dir: str | Path, n: int, resolution: int = 1024, seed: int
     """
     out = Path(out_dir)
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise SettingsError(f"--procedural {n!r}: the number of subjects must be a positive integer.")
+        raise SettingsError(f"--procedural {n!r}: the number of subjects must be a positive integer. "
+                            "Fix: pass N >= 1.")
     if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or not 16 <= resolution <= 8192:
-        raise SettingsError(f"--resolution {resolution!r}: must be an integer from 16 to 8192 (1024 is the default).")
+        raise SettingsError(f"--resolution {resolution!r}: must be an integer from 16 to 8192. "
+                            "Fix: pass e.g. --resolution 1024 (the default).")
     if out.exists() and not out.is_dir():
         raise SettingsError(f"{out}: exists and is not a folder. Fix: choose another output folder.")
     if out.is_dir() and any(out.iterdir()):
@@ -1048,7 +1060,7 @@ def contact_sheet(subjects: list[Maps], path: str | Path, tile: int = 256, colum
                   gap: int = 6) -> Path:
     """Write a grid PNG: one cell per subject with its diffuse (sRGB), specular and normal side by side."""
     if not subjects:
-        raise SettingsError("contact_sheet: no subjects given.")
+        raise SettingsError("contact_sheet: no subjects given. Fix: pass at least one Maps.")
     cells = [_preview_tiles(m, tile) for m in subjects]
     rows = int(math.ceil(len(cells) / columns))
     h, w = tile, 3 * tile
@@ -1104,9 +1116,11 @@ def _cmd_make_dataset(args: argparse.Namespace) -> int:
     if args.out is None:
         raise SettingsError("make-dataset: no output folder given. Fix: dora make-dataset --procedural N OUT.")
     if not 16 <= args.resolution <= 8192:
-        raise SettingsError(f"--resolution {args.resolution}: must be from 16 to 8192 (1024 is the default).")
+        raise SettingsError(f"--resolution {args.resolution}: must be from 16 to 8192. "
+                            "Fix: pass e.g. --resolution 1024 (the default).")
     if args.procedural < 1:
-        raise SettingsError(f"--procedural {args.procedural}: the number of subjects must be at least 1.")
+        raise SettingsError(f"--procedural {args.procedural}: the number of subjects must be at least 1. "
+                            "Fix: pass N >= 1.")
     if args.contact_sheet is not None and Path(args.contact_sheet).suffix.lower() not in (".png", ".jpg", ".jpeg"):
         raise SettingsError(f"--contact-sheet {args.contact_sheet}: the sheet is an image. "
                             "Fix: give a file name ending in .png or .jpg.")
