@@ -243,8 +243,9 @@ def _show_progress(job: Job, p: Any) -> None:
     if eta is None and total and step:
         eta = elapsed / step * (total - step)
     st.stage = str(getattr(p, "stage", ""))
-    st.step, st.total = step, total
-    st.factor = min(1.0, step / total) if total else 0.0
+    if total:  # stages without steps ("write", "done") keep the sampling's count
+        st.step, st.total = step, total
+        st.factor = min(1.0, step / total)
     st.elapsed = elapsed
     st.eta = -1.0 if eta is None else float(eta)
     loss = getattr(p, "loss", None)

@@ -119,11 +119,13 @@ def status_rows() -> list[tuple[str, str, bool, bool]]:
     return [(s.dist, s.version or "not installed", s.found, s.required) for s in deps.status()]
 
 
+# The path core.prior.checkpoint.DEMO_PRIOR names; mirrored here because that module imports torch.
+DEMO_PRIOR = Path(__file__).resolve().parents[1] / "core" / "prior" / "weights" / "demo_prior.safetensors"
+
+
 def shipped_prior() -> Path | None:
-    """The demo prior inside the extension (core/prior/weights/*.safetensors), if present."""
-    weights = Path(__file__).resolve().parents[1] / "core" / "prior" / "weights"
-    found = sorted(weights.glob("*.safetensors")) if weights.is_dir() else []
-    return found[0] if found else None
+    """The demo prior inside the extension, if present."""
+    return DEMO_PRIOR if DEMO_PRIOR.is_file() else None
 
 
 CLASSES = (DORA_AddonPreferences,)

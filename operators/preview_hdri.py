@@ -19,11 +19,11 @@ class DORA_OT_preview_hdri(bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     render_path: bpy.props.StringProperty(name="Preview PNG", subtype="FILE_PATH", options={"SKIP_SAVE"},
-                                          description="Headless: the preview render; empty: preview.png in the "
+                                          description="Headless: the preview render; empty: hdri_preview.png in the "
                                                       "output folder")
     turntable_path: bpy.props.StringProperty(name="Turntable PNG", subtype="FILE_PATH", options={"SKIP_SAVE"},
                                              description="Headless: the 2x2 sheet under four HDRI rotations; empty: "
-                                                         "turntable.png in the output folder")
+                                                         "hdri_turntable.png in the output folder")
     render: bpy.props.BoolProperty(name="Render", default=True, options={"SKIP_SAVE"},
                                    description="Headless: render the preview PNG and the turntable")
     samples: bpy.props.IntProperty(name="Samples", default=16, min=1)
@@ -52,8 +52,8 @@ class DORA_OT_preview_hdri(bpy.types.Operator):
             if cam is None:
                 raise DoraError("No camera to render from. Fix: Import Capture (it makes one per frame).")
             out = scene.default_output_dir(s)
-            still = abspath(self.render_path) or out / "preview.png"
-            sheet = abspath(self.turntable_path) or out / "turntable.png"
+            still = abspath(self.render_path) or out / "hdri_preview.png"
+            sheet = abspath(self.turntable_path) or out / "hdri_turntable.png"
             scene.render_still(context.scene, cam, still, percentage=self.percentage, samples=self.samples)
             scene.render_turntable(context.scene, cam, sheet, percentage=self.percentage, samples=self.samples)
         except DoraError as e:

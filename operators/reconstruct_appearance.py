@@ -40,14 +40,13 @@ def build_config(settings, prefs):
                             "transforms.json.")
     if not (capture / "transforms.json").is_file():
         raise SettingsError(f"{capture}: no transforms.json. Fix: choose a capture folder (CAPTURE_FORMAT.md).")
-    prior = abspath(settings.prior) or abspath(prefs.prior)
+    prior = abspath(settings.prior) or abspath(prefs.prior)  # None: the core loads the shipped demo prior
     if settings.method == "dps":
-        if prior is None:
-            prior = preferences.shipped_prior()
-            if prior is None:
-                raise SettingsError("No prior checkpoint: the demo prior is not in core/prior/weights. Fix: choose "
-                                    "a prior (.safetensors) in the panel or in the preferences.")
-        elif not prior.is_file():
+        if prior is None and preferences.shipped_prior() is None:
+            raise SettingsError("No prior checkpoint: the demo prior is missing from this installation "
+                                "(core/prior/weights). Fix: choose a prior (.safetensors) in the panel or in the "
+                                "preferences, or use the method Optimize.")
+        if prior is not None and not prior.is_file():
             raise SettingsError(f"{prior}: prior checkpoint not found. Fix: choose an existing .safetensors file.")
     if prefs.device == "cuda" and deps.cuda_state()[0] == "no":
         raise SettingsError(f"Device CUDA is chosen, but {deps.cuda_state()[1]}. Fix: choose CPU in the preferences.")

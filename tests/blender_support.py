@@ -130,6 +130,20 @@ def build_zip(out_dir: Path, tool: str = "auto") -> Path:
     return mod.build(Path(out_dir), tool)
 
 
+def make_tiny_prior(path: Path) -> Path:
+    """A tiny, untrained prior for 64^2 maps (seconds of DPS on the CPU); written with the core's own saver."""
+    from dora_face.core.prior.checkpoint import save_prior
+    from dora_face.core.prior.config import PriorConfig
+    from dora_face.core.prior.edm import Prior
+
+    cfg = PriorConfig(map_resolution=64, patch_size=32, widths=(16, 16), depths=(1, 1), attn=(False, False),
+                      feats=16, group_size=8, head_size=16)
+    path = Path(path)
+    if not path.is_file():
+        save_prior(Prior(cfg), path)
+    return path
+
+
 def leftovers(root: str) -> list[str]:
     """(child side, bpy imported) Everything of ours still registered in Blender: empty means clean."""
     import bpy
