@@ -55,7 +55,7 @@ def _lum(c: torch.Tensor) -> float:
 def _spots(template):
     lm = np.asarray(template.landmark_uvs)
     return {
-        "forehead": lm[27] + [0.0, 0.13],
+        "forehead": np.array([lm[27, 0], lm[17:27, 1].mean() + 0.07]),  # mid forehead, above the glabella
         "nose": 0.5 * (lm[29] + lm[30]),
         "cheek": (lm[2] + lm[31]) / 2 + [0.04, 0.02],
         "upper_lip": 0.5 * (lm[51] + lm[62]),

@@ -680,21 +680,27 @@ class _Generator:
                     fine_a.append(r.uniform(0.5, 1.0) * (0.2 + w))
         # crow's feet: rays from the outer eye corners
         for s, c in zip((-1, 1), L.outer_corner):
-            for ang in r.uniform(-0.9, 0.55, int(r.integers(2, 4) + round(6 * w))):
-                ln = r.uniform(0.015, 0.035) * (0.6 + 0.6 * w)
-                d = np.array([s * math.cos(ang), math.sin(ang)])
+            for ang in r.uniform(-1.0, 0.7, int(r.integers(2, 4) + round(6 * w))):
+                ln = r.uniform(0.010, 0.035) * (0.6 + 0.6 * w)
+                d = np.array([s * math.cos(ang), math.sin(ang) / _ASPECT])
                 t = np.linspace(0, 1, 8)[:, None]
-                start = c + np.array([s * 0.012, -0.002]) + r.normal(0, 0.002, 2)
-                fine.append(start + t * ln * d + r.uniform(-0.15, 0.15) * ln * (t * (1 - t)) * np.array([-d[1], d[0]]))
-                fine_a.append(r.uniform(0.5, 1.0) * (0.08 + w))
+                # rays start spread along the corner, not at one point
+                start = c + np.array([s * r.uniform(0.008, 0.02), r.normal(-0.002, 0.006)])
+                bend = r.uniform(-0.3, 0.3) * ln * (t * (1 - t)) * np.array([-d[1], d[0]])
+                fine.append(start + t * ln * d + bend + r.normal(0, 0.0004, (8, 2)))
+                fine_a.append(r.uniform(0.3, 1.0) * (0.08 + w))
         # under-eye lines follow the lower lid
         for eye in L.eyes:
             lower = eye[[0, 5, 4, 3]]
-            for j in range(int(r.integers(1, 3) + round(w))):
-                line = _catmull_rom(lower + [0, -(0.012 + 0.008 * j + r.uniform(0, 0.004))], samples=6)
+            for j in range(int(r.integers(0, 2) + round(1.5 * w))):
+                line = _catmull_rom(lower + [0, -(0.010 + 0.007 * j + r.uniform(0, 0.004))], samples=6)
+                line[:, 1] -= r.uniform(0.0, 0.006) * np.sin(np.linspace(0, np.pi, len(line)))  # sag
                 mid = line.mean(0)
-                fine.append(mid + (line - mid) * r.uniform(0.6, 1.0))
-                fine_a.append(r.uniform(0.3, 0.8) * (0.1 + w))
+                line = mid + (line - mid) * r.uniform(0.5, 0.95)
+                a, b = sorted(r.uniform(0, 1, 2))
+                seg = line[int(a * 0.4 * len(line)): max(int((0.6 + 0.4 * b) * len(line)), 4)]
+                fine.append(seg + [r.normal(0, 0.004), 0])
+                fine_a.append(r.uniform(0.2, 0.6) * (0.1 + w))
         # nasolabial folds: a broad groove with a crease in it
         for s, ala, mc in zip((-1, 1), L.alae, L.mouth_corners):
             pts = np.array([ala + [s * 0.018, 0.006], 0.5 * (ala + mc) + [s * 0.045, 0.0],
@@ -710,16 +716,19 @@ class _Generator:
                 broad.append(_catmull_rom(np.array([mc + [s * 0.01, -0.008], mc + [s * 0.016, -0.04],
                                                     mc + [s * 0.012, -0.07]]), samples=6))
                 broad_a.append(0.6 * w)
+        soft, soft_a = [], []  # wider, softer creases: neck rings
         for i in range(int(r.integers(1, 3) + round(2 * w))):
             v0 = L.jaw_v(np.array([0.5]))[0] - 0.07 - 0.035 * i + r.uniform(-0.01, 0.01)
-            fine.append(wobbly(0.3 + r.uniform(-0.05, 0.05), 0.7 + r.uniform(-0.05, 0.05),
+            soft.append(wobbly(0.3 + r.uniform(-0.05, 0.05), 0.7 + r.uniform(-0.05, 0.05),
                                lambda x, v0=v0: v0 - 0.2 * (x - 0.5) ** 2, amp=0.003))
-            fine_a.append(r.uniform(0.3, 0.8) * (0.15 + w))
+            soft_a.append(r.uniform(0.3, 0.8) * (0.15 + w))
 
         fine_l = np.stack([_fixed_count(_catmull_rom(ln, samples=4), 40) for ln in fine])
         fine_a = np.asarray(fine_a)
         narrow = strokes(n, fine_l, fine_a, 0.0006, taper=0.3)
         h = -2.5e-4 * narrow - 2.0e-4 * strokes(n, fine_l, fine_a, 0.0022)
+        soft_l = np.stack([_fixed_count(ln, 40) for ln in soft])
+        h -= 1.5e-4 * strokes(n, soft_l, np.asarray(soft_a), 0.0015) + 3.0e-4 * strokes(n, soft_l, np.asarray(soft_a), 0.004)
         broad_l = np.stack([_fixed_count(ln, 40) for ln in broad])
         h += self.up(-8e-4 * strokes(self.ng, broad_l, np.asarray(broad_a), 0.006), "bicubic")
         return h, narrow.clamp(0, 1)
@@ -799,11 +808,11 @@ class _Generator:
         for eye in self.L.eyes:
             ring = _catmull_rom(eye, samples=8, closed=True)
             mid = np.median(ring[:, 1])
-            for sel, dv, a in ((ring[:, 1] >= mid - 1e-4, 0.001, 1.2), (ring[:, 1] < mid, -0.0015, 0.5)):
+            for sel, dv, a in ((ring[:, 1] >= mid - 1e-4, 0.001, 1.0), (ring[:, 1] < mid, -0.0015, 0.25)):
                 part = ring[sel]
                 lines.append(_fixed_count(part[np.argsort(part[:, 0])] + [0, dv], 40))
                 amp.append(a)
-        return strokes(self.n, np.stack(lines), np.asarray(amp), 0.0016).clamp(0, 1)
+        return strokes(self.n, np.stack(lines), np.asarray(amp), 0.0013).clamp(0, 1)
 
     # ---------------------------------------------------------------- pigment spots
     def spots(self, reg, lips_g) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -884,18 +893,21 @@ class _Generator:
         lip_sdf_g = self.lip_sdf()
         lips_g = 1 - _smoothstep(-0.002, 0.002, lip_sdf_g)
         lip_sdf = self.up(lip_sdf_g)
-        lips = 1 - _smoothstep(-0.0012, 0.0012, lip_sdf)                       # sharp vermilion border
+        # vermilion border: sharp on the upper lip, softer on the lower one
+        v_rows = 1.0 - (torch.arange(n, dtype=_TDT)[:, None] + 0.5) / n
+        edge = torch.where(v_rows > float(L.mouth_c[1]), 0.0012, 0.003)
+        lips = 1 - ((lip_sdf + edge) / (2 * edge)).clamp(0, 1) ** 2 * (3 - 2 * ((lip_sdf + edge) / (2 * edge)).clamp(0, 1))
         lips_core = 1 - _smoothstep(-0.014, 0.0, lip_sdf)
 
         # ---- regional modulation, combined at the geometry resolution (smooth), then upsampled once
         g = reg
-        mel_mod = self.up(1.0 + 0.12 * g["eyelid"] + 0.12 * g["under_eye"] * p.under_eye_darkness
+        mel_mod = self.up(1.0 + 0.12 * g["eyelid"] + 0.2 * g["under_eye"] * p.under_eye_darkness
                           + 0.15 * g["perioral"] * p.skin_tone + 0.08 * g["forehead"] + 0.1 * g["nose"]
                           + 0.06 * g["cheeks"] - 0.06 * g["neck"] + 0.05 * g["ears"])
         hb_mod = self.up(1.0 + 2.2 * p.cheek_redness * g["flush"] + 1.8 * p.nose_redness * g["nose_tip"]
                          + 0.4 * g["nose"] + 0.8 * g["ears"] + 0.35 * g["chin"] + 0.2 * g["eyelid"]
                          + 0.3 * g["perioral"] - 0.35 * g["neck"] - 0.2 * g["forehead"] - 0.2 * g["scalp"])
-        deoxy = self.up(0.7 * p.under_eye_darkness * g["under_eye"] + 0.15 * g["eyelid"])
+        deoxy = self.up(0.4 * p.under_eye_darkness * g["under_eye"] + 0.1 * g["eyelid"])
         yel_mod = self.up(1 + 0.3 * g["forehead"] - 0.3 * g["cheeks"])
         spec_base = self.up(0.27 + 0.16 * g["forehead_c"] + 0.05 * g["forehead"] + 0.17 * g["nose"]
                             + 0.04 * g["cheeks"] + 0.06 * g["chin"] - 0.05 * g["under_eye"] - 0.04 * g["eyelid"]
@@ -952,7 +964,9 @@ class _Generator:
         a_brow = 1 - torch.exp(-1.8 * brow_cov)
         a_grey = 1 - torch.exp(-1.8 * brow_grey)
         a_stub = 1 - torch.exp(-1.2 * stub)
-        diffuse *= (1 - 0.10 * pore_cov) * (1 - 0.12 * wr_cov) * (1 - 0.25 * mouth) * (1 - 0.2 * brow_dens)
+        # pores show as slightly darker dots (on the nose, sebaceous filaments: darker still)
+        diffuse *= ((1 - (0.08 + 0.12 * self.up(reg["nose"])) * pore_cov) * (1 - 0.05 * wr_cov) * (1 - 0.25 * mouth)
+                    * (1 - 0.2 * brow_dens))
         if p.has_stubble:  # the shaved beard's grey-blue shadow
             shadow = 0.1 * p.stubble_density * self.up(beard)
             diffuse = diffuse * (1 - shadow) + shadow * hair * torch.tensor([0.9, 1.0, 1.15]).view(3, 1, 1)
@@ -978,7 +992,7 @@ class _Generator:
         spec = spec_base * p.oiliness * torch.exp(0.07 * self.noise("oil", 20, 5, gain=0.6)
                                                   + 0.05 * self.noise("spec-speck", 300, 2, gain=0.6))
         del spec_base
-        spec *= (1 - 0.4 * pore_cov) * (1 - 0.5 * wr_cov) * (1 - 0.5 * a_brow) * (1 - 0.5 * a_grey)
+        spec *= (1 - 0.3 * pore_cov) * (1 - 0.4 * wr_cov) * (1 - 0.5 * a_brow) * (1 - 0.5 * a_grey)
         spec *= (1 - 0.35 * a_stub) * (1 - 0.3 * brow_dens) * (1 - 0.4 * mole_c)
         spec *= 1 - 0.45 * lips * (1 - 0.3 * line_c)
         cav = (h - _gauss_blur(h, 0.002 * n)) / 2e-4               # furrows hold less oil
