@@ -421,6 +421,9 @@ def setup_world(scene: bpy.types.Scene, hdri: str | Path, strength: float = 1.0,
     nt.links.new(mp.outputs["Vector"], env.inputs["Vector"])
     nt.links.new(env.outputs["Color"], bg.inputs["Color"])
     nt.links.new(bg.outputs["Background"], out.inputs["Surface"])
+    # A small importance map: the default one costs seconds per render for a preview.
+    world.cycles.sampling_method = "MANUAL"
+    world.cycles.sample_map_resolution = 256
     world["dora_up"] = list(up)
     world["dora_rotation"] = float(rotation)
     _set_world_values(world, strength, rotation)
@@ -511,6 +514,28 @@ def cycles_settings(samples: int = 16, exr: bool = False, max_bounces: int | Non
     return d
 
 
+@contextlib.contextmanager
+def quiet_stdout(enabled: bool = True):
+    """Silence Cycles' per-tile log lines (written to fd 1 by C code) during a headless render."""
+    if not enabled or not bpy.app.background:
+        yield
+        return
+    import os
+    import sys
+
+    sys.stdout.flush()
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
+
+
 def _save_render_atomic(path: Path, scene) -> None:
     from ..core.fileio import atomic_path
 
@@ -524,7 +549,8 @@ def render_still(scene, camera, path: str | Path, *, percentage: int = 100, samp
     path = Path(path)
     with render_settings(scene, **cycles_settings(samples, exr, max_bounces)), _camera_kept(scene):
         use_camera(scene, camera, percentage)
-        bpy.ops.render.render(write_still=False, scene=scene.name)
+        with quiet_stdout():
+            bpy.ops.render.render(write_still=False, scene=scene.name)
         _save_render_atomic(path, scene)
     return path
 
