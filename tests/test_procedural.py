@@ -191,7 +191,7 @@ def test_wrinkles_deepen_with_age(template):
     # horizontal forehead lines are coherent along u: the row means of the high-passed height keep
     # them and average the pores away
     def lines(h):
-        hp = h - F.avg_pool2d(h[None, None], 9, 1, 4, count_include_pad=False)[0, 0]
+        hp = h - F.avg_pool2d(h[None, None], 5, 1, 2, count_include_pad=False)[0, 0]
         return hp[rows, u0:u1].mean(1).std()
     assert lines(old) > 2.0 * lines(young)
 
@@ -279,7 +279,7 @@ def test_contact_sheet_and_closeups_have_the_expected_layout(tmp_path, subjects,
                                                                     mode="area")[0]).mean())) < 0.01
     path = P.closeups(ms[:2], tmp_path / "close.png", size=24, template=template, gap=2)
     img = read_image(path)
-    assert img.shape[1] == 5 * 24 + 4 * 2
+    assert img.shape[1] == 6 * 24 + 5 * 2
     assert img.shape[0] == 6 * 24 + 5 * 2 + 2 * 2
     with pytest.raises(SettingsError):
         P.contact_sheet([], tmp_path / "empty.png")

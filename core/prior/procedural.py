@@ -733,6 +733,41 @@ class _Generator:
         h += self.up(-8e-4 * strokes(self.ng, broad_l, np.asarray(broad_a), 0.006), "bicubic")
         return h, narrow.clamp(0, 1)
 
+    def anatomy(self) -> torch.Tensor:
+        """Height at the geometry resolution of the shape the template lacks: the residual folds a scan
+        registered to the ICT mesh keeps in its normal map (lid creases, alar groove, mentolabial sulcus,
+        philtrum, chin), with per-subject depth."""
+        L, r, ng = self.L, self.rng("anatomy"), self.ng
+        lines, amp, sig = [], [], []
+        for eye in L.eyes:
+            ring = _catmull_rom(eye, samples=8, closed=True)
+            top = ring[ring[:, 1] >= np.median(ring[:, 1])]
+            top = top[np.argsort(top[:, 0])]
+            c = top.mean(0)
+            lines.append(_fixed_count(c + (top - c) * [1.15, 1.0] + [0, r.uniform(0.011, 0.017)], 24))
+            amp.append(r.uniform(0.5, 1.0)), sig.append(0.0025)                         # upper lid crease
+            bot = ring[ring[:, 1] < np.median(ring[:, 1])]
+            bot = bot[np.argsort(bot[:, 0])]
+            lines.append(_fixed_count(c + (bot - c) * [1.3, 1.0] - [0, r.uniform(0.018, 0.026)], 24))
+            amp.append(r.uniform(0.3, 0.8) * (0.5 + self.p.wrinkles)), sig.append(0.004)  # infraorbital
+        for s, ala in zip((-1, 1), L.alae):                                            # alar groove
+            lines.append(_fixed_count(_catmull_rom(np.array([ala + [s * 0.004, 0.035], ala + [s * 0.016, 0.018],
+                                                             ala + [s * 0.012, -0.002], ala + [0.0, -0.01]]),
+                                                   samples=8), 24))
+            amp.append(r.uniform(0.7, 1.2)), sig.append(0.003)
+        lo = L.lm[57]                                                                   # mentolabial sulcus
+        lines.append(_fixed_count(_catmull_rom(np.array([lo + [-0.07, 0.0], lo + [0.0, -0.032 - r.uniform(0, 0.01)],
+                                                         lo + [0.07, 0.0]]), samples=8), 24))
+        amp.append(r.uniform(0.5, 1.0)), sig.append(0.007)
+        h = torch.zeros(ng, ng, dtype=_TDT)
+        for sg in sorted(set(sig)):
+            k = [i for i, x in enumerate(sig) if x == sg]
+            strokes(ng, np.stack([lines[i] for i in k]), np.asarray([amp[i] for i in k]) * -1.0e-3, sg, out=h)
+        cols = sum(_blob(self.Ug, self.Vg, (L.center_u + s * 0.017, L.lm[51, 1] + 0.017), (0.010, 0.022))
+                   for s in (-1, 1))
+        chin = _blob(self.Ug, self.Vg, (L.center_u, L.lm[8, 1] + 0.05), (0.06, 0.045))
+        return h + 3.0e-4 * cols + r.uniform(0.5, 1.5) * 1.0e-3 * chin
+
     # ---------------------------------------------------------------- hair
     def brow_hairs(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(pigmented coverage, grey coverage, blurred hair density at geometry res) of the eyebrows.
@@ -916,7 +951,7 @@ class _Generator:
         # ---- chromophores
         mel = p.melanin * mel_mod * torch.exp(0.06 * self.noise("mel-low", 3, 3)
                                               + 0.12 * self.noise("mel-mottle", 16, 6, gain=0.62)
-                                              + 0.05 * self.noise("mel-fine", 250, 2, gain=0.6, aniso=(1, _ASPECT)))
+                                              + 0.07 * self.noise("mel-fine", 200, 2, gain=0.6, aniso=(1, _ASPECT)))
         del mel_mod
         hb = 0.22 * p.blood * hb_mod * torch.exp(0.2 * self.noise("hb-blotch", 10, 5, gain=0.6)
                                                   + 0.12 * self.noise("hb-fine", 90, 3, gain=0.6))
@@ -982,10 +1017,8 @@ class _Generator:
         del pore_h, wr_h, line_h, brow_cov, brow_grey
         # vermilion border ridge, lip fullness, philtrum columns, mid-frequency undulation
         h += 2e-4 * torch.exp(-(lip_sdf / 0.0025) ** 2) + 4e-4 * lips_core - 3e-4 * mouth
-        cols = sum(_blob(self.Ug, self.Vg, (L.center_u + s * 0.017, L.lm[51, 1] + 0.017), (0.010, 0.022))
-                   for s in (-1, 1))
-        h += 3.0e-4 * self.up(cols, "bicubic")
-        h += 5.0e-4 * self.noise("undulation", 10, 5, gain=0.5)
+        h += self.up(self.anatomy(), "bicubic")
+        h += 6.0e-4 * self.noise("undulation", 16, 5, gain=0.5)
         normal = height_to_normal(h)
 
         # ---- specular: T-zone high, lips and brows low, pores and creases dark
@@ -1088,15 +1121,15 @@ def contact_sheet(subjects: list[Maps], path: str | Path, tile: int = 256, colum
 
 
 # close-up windows: (name, landmark index or UV, offset) in UV; windows are square, `size` texels at 1:1
-_CLOSEUP_SPOTS = (("forehead", 27, (0.0, 0.20)), ("nose", 30, (0.0, -0.01)), ("lips", 62, (0.0, -0.02)),
-                  ("eyebrow", 19, (0.02, -0.01)), ("cheek", 2, (0.14, 0.02)))
+_CLOSEUP_SPOTS = (("forehead", 27, (0.0, 0.16)), ("nose", 30, (0.0, -0.01)), ("lips", 62, (0.0, -0.02)),
+                  ("eyebrow", 19, (0.02, -0.01)), ("cheek", 2, (0.14, 0.02)), ("chin", 8, (0.0, 0.07)))
 
 
 def closeups(subjects: list[Maps], path: str | Path, size: int = 128, template: Template | None = None,
              gap: int = 4) -> Path:
-    """Write a PNG of 1:1 crops (diffuse, specular, normal) at forehead, nose, lips, eyebrow, cheek.
+    """Write a PNG of 1:1 crops (diffuse, specular, normal) at forehead, nose, lips, eyebrow, cheek, chin.
 
-    One row per subject and map kind; the columns are the five spots.
+    One row per subject and map kind; the columns are the six spots.
     """
     template = template or load_template()
     lm = np.asarray(template.landmark_uvs)
@@ -1118,6 +1151,28 @@ def closeups(subjects: list[Maps], path: str | Path, size: int = 128, template: 
         rows.append(np.ones((2 * gap, rows[-1].shape[1], 3), np.float32))
     write_image_8bit(path, np.concatenate(rows[:-2], 0))
     return Path(path)
+
+
+def write_doc_images(folder: str | Path, resolution: int = 1024, seeds=range(16),
+                     closeup_seeds=None, template: Template | None = None) -> list[Path]:
+    """The pictures of docs/procedural_skin.md: a 16-subject contact sheet and 1:1 close-ups.
+
+    `closeup_seeds` defaults to four varied subjects among `seeds` (lightest,
+    darkest, one with stubble, the oldest).
+    """
+    template = template or load_template()
+    folder = Path(folder)
+    subjects = {s: generate(s, resolution, template) for s in seeds}
+    sheet = contact_sheet([v.maps for v in subjects.values()], folder / "procedural_contact_sheet.png",
+                          tile=224, columns=2)
+    if closeup_seeds is None:
+        ps = {s: v.params for s, v in subjects.items()}
+        pick = [min(ps, key=lambda s: ps[s].skin_tone), max(ps, key=lambda s: ps[s].skin_tone),
+                next((s for s in ps if ps[s].has_stubble), None), max(ps, key=lambda s: ps[s].age)]
+        closeup_seeds = list(dict.fromkeys(s for s in pick if s is not None))
+    close = closeups([subjects[s].maps if s in subjects else generate(s, resolution, template).maps
+                      for s in closeup_seeds], folder / "procedural_closeups.png", size=128, template=template)
+    return [sheet, close]
 
 
 # ============================================================================ CLI
