@@ -6,9 +6,10 @@ returns `Maps` in the ICT UV layout, placed with the template's 68 Multi-PIE
 landmarks.
 
 The model, in one paragraph: per texel, a skin chromophore state (melanin
-optical density `mel`, blood `hb`, a yellow "carotene/pheomelanin" term `yel`)
-goes through an empirical two-pigment absorption model to the linear diffuse
-albedo; hairs (brows, stubble, lashes) are composited over it. A height field
+optical density `mel`, blood `hb`, a yellow "carotene/pheomelanin" term `yel`,
+a venous tint) goes through an empirical absorption model, fitted to measured
+skin albedos from very light to very dark, to the linear diffuse albedo; hairs
+(brows, stubble, lashes) are composited over it. A height field
 (pores, a furrow network, wrinkles and folds whose depth grows with age, lip
 lines, moles, hair) gives the tangent-space normal, and the specular albedo is a
 regional T-zone map modulated by pores, cavities and oil blotches.
@@ -51,7 +52,8 @@ from ..maps import DEFAULT_ROUGHNESS, Maps, uv_grid, write_maps
 from ..mesh import Template, load_template
 
 __all__ = ["SubjectParams", "Subject", "sample_params", "generate", "generate_subject", "height_to_normal",
-           "write_dataset", "contact_sheet", "closeups", "add_commands"]
+           "chromophores_to_albedo", "lattice_noise", "fbm", "splat", "strokes", "write_dataset", "make_dataset",
+           "contact_sheet", "closeups", "write_doc_images", "add_commands"]
 
 # Geometry fields (signed distances, region masks) are smooth, so they are built at
 # most at this resolution and upsampled; fine detail is always drawn at N.
@@ -439,7 +441,6 @@ class _Layout:
         self.eye_c = (lm[36:42].mean(0), lm[42:48].mean(0))
         self.outer_corner = (lm[36], lm[45])
         self.nose_tip = lm[30]
-        self.nose_base = lm[31:36]
         self.alae = (lm[31], lm[35])
         self.mouth_outer = lm[48:60]
         self.mouth_c = 0.5 * (lm[62] + lm[66])
@@ -447,7 +448,6 @@ class _Layout:
         self.upper_lip = lm[48:55]                           # outer contour, corner to corner over the top
         self.lower_lip = np.concatenate([lm[54:60], lm[48:49]])
         self.inner_mid = 0.5 * (lm[60:65] + np.concatenate([lm[60:61], lm[67:63:-1]]))
-        self.eye_dist = float(np.linalg.norm(self.eye_c[1] - self.eye_c[0]))
         self.brow_v = float(lm[17:27, 1].mean())
         self.center_u = float(lm[27:31, 0].mean())
 
@@ -496,7 +496,11 @@ def height_to_normal(h: torch.Tensor, strength: float = 1.0) -> torch.Tensor:
 
 def generate(seed: int, resolution: int = 1024, template: Template | None = None,
              params: SubjectParams | None = None) -> Subject:
-    """Generate subject `seed` with its intermediate fields (see module docstring)."""
+    """Generate subject `seed` with its intermediate fields (see module docstring).
+
+    `params` overrides the sampled parameters (e.g. to vary one of them); its
+    `.seed` keys the random streams.
+    """
     n = int(resolution)
     if n < 16:
         raise SettingsError(f"resolution {resolution}: procedural maps need at least 16 texels. "
@@ -1018,7 +1022,7 @@ class _Generator:
         # vermilion border ridge, lip fullness, philtrum columns, mid-frequency undulation
         h += 2e-4 * torch.exp(-(lip_sdf / 0.0025) ** 2) + 4e-4 * lips_core - 3e-4 * mouth
         h += self.up(self.anatomy(), "bicubic")
-        h += 6.0e-4 * self.noise("undulation", 16, 5, gain=0.5)
+        h += 5.0e-4 * self.noise("undulation", 12, 3, gain=0.5)
         normal = height_to_normal(h)
 
         # ---- specular: T-zone high, lips and brows low, pores and creases dark
