@@ -161,6 +161,38 @@ def core_flash(capture: Path, maps_dir: Path, frame: int):
     return img, mask.reshape(img.shape[:2]), mu.reshape(img.shape[:2])
 
 
+def core_flash_cycles_like(capture: Path, maps_dir: Path, frame: int):
+    """The residual's explanation as a formula: the core's flash term with Cycles' two differences put in,
+    Lambert instead of Burley diffuse, and the diffuse scaled by 1 - F0 (Cycles' coat layering, F0 = 0.08 s)."""
+    import torch
+    import torch.nn.functional as F
+
+    from dora_face.core.capture import load_capture
+    from dora_face.core.fileio import linear_to_srgb
+    from dora_face.core.maps import read_maps
+    from dora_face.core.raster import rasterize_views
+    from dora_face.core.render import Lights, MapRenderer, PixelSet
+
+    cap = load_capture(capture)
+    maps = read_maps(maps_dir)
+    px = PixelSet.from_gbuffers(rasterize_views(cap.mesh, [cap.frames[frame].camera]))
+    mat = torch.cat([maps.diffuse, maps.specular, maps.normal, maps.roughness], 0)
+    lights = Lights.from_lighting(cap.lighting)
+    with torch.no_grad():
+        m = MapRenderer(px, maps.resolution).material(mat)
+        c, sp, t, r = m[:, :3], m[:, 3:4], m[:, 4:7], m[:, 7:8]
+        B = px.sign[:, None] * torch.cross(px.normal, px.tangent, dim=-1)
+        n = F.normalize(t[:, :1] * px.tangent + t[:, 1:2] * B + t[:, 2:3] * px.normal, dim=-1)
+        ndv = (n * px.to_cam).sum(-1, keepdim=True).clamp(1e-4, 1.0)
+        a2 = (r * r) ** 2
+        d = a2 / (math.pi * (ndv**2 * (a2 - 1) + 1) ** 2)
+        g1 = 2.0 / (1.0 + torch.sqrt(1.0 + a2 * (1.0 / ndv**2 - 1.0)))
+        spec = d * g1 * g1 * 0.08 * sp / (4 * ndv**2)
+        radiance = lights.flash * (px.inv_d2[:, None] * ndv) * (c / math.pi * (1 - 0.08 * sp) + spec)
+        v = linear_to_srgb(radiance)
+    return px.to_images(v)[0]
+
+
 def psnr(a, b, sel) -> float:
     return 10 * math.log10(1.0 / float(((a - b)[sel] ** 2).mean()))
 
@@ -198,15 +230,25 @@ def test_cycles_flash_render_matches_the_core_render_and_a_tilted_normal_map_too
     core, mask, mu = core_flash(capture, gt, FRAME)
     core_tilt, _, _ = core_flash(capture, tilt, FRAME)
 
+    front = mask & (mu > 0)  # the surface faces the camera (the masks of a capture never hold anything else)
     p_face = psnr(core, blender[0], mask)
-    p_front = psnr(core, blender[0], mask & (mu > 0.5))
+    p_front = psnr(core, blender[0], front)
+    p_explained = psnr(core_flash_cycles_like(capture, gt, FRAME), blender[0], front)
     p_tilt = psnr(core_tilt, blender[1], mask)
     p_flip = psnr(core_tilt, blender[2], mask)
-    print(f"PSNR face {p_face:.2f} dB (n.v > 0.5: {p_front:.2f}), tilted {p_tilt:.2f} dB, flipped green "
-          f"{p_flip:.2f} dB, mean core {core[mask].mean():.4f} blender {blender[0][mask].mean():.4f}")
+    back = mask & (mu <= 0)
+    print(f"PSNR face {p_face:.2f} dB, front-facing {p_front:.2f} dB, front-facing vs the core formula with "
+          f"Lambert diffuse and coat layering {p_explained:.2f} dB; tilted normal map {p_tilt:.2f} dB, flipped "
+          f"green {p_flip:.2f} dB; back-face pixels {int(back.sum())}; mean core {core[mask].mean():.4f} "
+          f"blender {blender[0][mask].mean():.4f}")
     assert p_face >= 30.0
-    assert p_front > p_face  # the residual sits at grazing angles (Burley's retro-reflection)
-    assert blender[0][mask].mean() < core[mask].mean()  # and in Cycles' coat-darkened diffuse
+    assert p_front >= 35.0
+    # The residual is explained: Burley vs Lambert diffuse and Cycles' coat layering on the front ...
+    assert p_explained > p_front + 4.0
+    assert blender[0][front].mean() < core[front].mean()
+    # ... and back faces seen through the eye openings: black in the core (n.v clamped), two-sided in Cycles.
+    if back.any():
+        assert core[back].max() == 0.0 and blender[0][back].mean() > 0.05
     assert p_tilt >= 30.0
     assert p_flip < p_tilt - 6.0  # a normal-map convention error shows at once
     if os.environ.get("DORA_WRITE_DOCS_IMAGES"):
