@@ -584,11 +584,21 @@ def quiet_stdout(enabled: bool = True):
         os.close(devnull)
 
 
+def _umask_mode(path: Path) -> None:
+    """atomic_path's temporary file is 0600; give the result the mode a plain open() would."""
+    import os
+
+    mask = os.umask(0)
+    os.umask(mask)
+    os.chmod(path, 0o666 & ~mask)
+
+
 def _save_render_atomic(path: Path, scene) -> None:
     from ..core.fileio import atomic_path
 
     with atomic_path(path) as tmp:
         bpy.data.images["Render Result"].save_render(filepath=str(tmp), scene=scene)
+    _umask_mode(path)
 
 
 def render_still(scene, camera, path: str | Path, *, percentage: int = 100, samples: int = 16,
@@ -642,6 +652,7 @@ def write_png_bpy(path: str | Path, rgb: np.ndarray) -> Path:
             img.filepath_raw = str(tmp)
             img.file_format = "PNG"
             img.save()
+        _umask_mode(path)
     finally:
         bpy.data.images.remove(img)
     return path

@@ -212,3 +212,48 @@ def test_importing_the_package_and_core_needs_no_bpy():
             "assert 'bpy' not in sys.modules, 'bpy was imported'\nprint('ok')")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=bs.REPO)
     assert r.returncode == 0 and "ok" in r.stdout, r.stderr[-2000:]
+
+
+# ----------------------------------------------------------------------------- UI code against this Blender's API
+
+
+def _layout_calls():
+    """(function, keyword names, icon) of every UILayout call in panels/ and preferences.py (found with ast)."""
+    layouts = {"layout", "col", "row", "box", "grid", "logbox", "self.layout"}
+    calls = []
+    for path in [*sorted((bs.REPO / "panels").glob("*.py")), bs.REPO / "dora_addon" / "preferences.py"]:
+        for node in ast.walk(ast.parse(path.read_text())):
+            if not (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)):
+                continue
+            owner = ast.unparse(node.func.value)
+            if owner not in layouts:
+                continue
+            kws = [k.arg for k in node.keywords]
+            icon = next((k.value.value for k in node.keywords if k.arg == "icon" and isinstance(k.value, ast.Constant)),
+                        None)
+            calls.append((node.func.attr, kws, icon, f"{path.name}:{node.lineno}"))
+    return calls
+
+
+def child_layout_api(calls) -> dict:
+    import bpy
+
+    fns = bpy.types.UILayout.bl_rna.functions
+    icons = set(fns["label"].parameters["icon"].enum_items.keys())
+    bad = []
+    for fn, kws, icon, where in calls:
+        if fn not in fns:
+            bad.append(f"{where}: UILayout.{fn} does not exist")
+            continue
+        params = set(fns[fn].parameters.keys())
+        bad += [f"{where}: UILayout.{fn} has no parameter {k}" for k in kws if k not in params]
+        if icon is not None and icon not in icons:
+            bad.append(f"{where}: icon {icon} does not exist")
+    return {"bad": bad, "n": len(calls)}
+
+
+def test_panel_and_preferences_layout_calls_exist_in_this_blender(tmp_path):
+    # Headless bpy cannot draw a panel; this checks every layout call against the real RNA API instead.
+    calls = _layout_calls()
+    r = bs.run_child(__file__, "child_layout_api", tmp_path, calls=calls)
+    assert r["n"] >= 30 and r["bad"] == []
