@@ -51,7 +51,7 @@ class PriorConfig:
     # ---- training recipe (defaults of `dora train-prior`)
     batch: int = 32  # global batch (split over processes)
     lr: float = 2e-4
-    warmup_steps: int = 500
+    warmup_steps: int = 200
     weight_decay: float = 1e-3
     betas: tuple[float, float] = (0.95, 0.999)
     grad_clip: float = 1.0

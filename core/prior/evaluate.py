@@ -82,8 +82,8 @@ def real_regions(data: ScanDataset, regions=REGIONS, subjects=None, jitter: int 
     for r in regions:
         row0, col0, _ = pos[r]
         xs = []
-        for s in subjects:
-            for _ in range(per_subject):
+        for _ in range(per_subject):  # subjects in the inner loop: the first len(subjects) are all different
+            for s in subjects:
                 dr, dc = (torch.randint(-jitter, jitter + 1, (2,), generator=g).tolist() if jitter else (0, 0))
                 xs.append(data.crop(s, min(max(row0 + dr, 0), lim), min(max(col0 + dc, 0), lim))[0])
         out[r] = torch.stack(xs)
@@ -170,7 +170,7 @@ def radial_power_spectrum(x: torch.Tensor) -> torch.Tensor:
 def spectrum_distance(a: torch.Tensor, b: torch.Tensor) -> float:
     """Mean |log10 P_a - log10 P_b| over radial bins 1..p/2-1 and channels, for patch sets [n, C, p, p]."""
     pa, pb = radial_power_spectrum(a), radial_power_spectrum(b)
-    eps = 1e-12
+    eps = 1e-8  # a flat channel (e.g. constant specular) should not dominate the mean
     return float((pa[:, 1:] + eps).log10().sub((pb[:, 1:] + eps).log10()).abs().mean())
 
 
