@@ -118,7 +118,6 @@ class PackageStatus:
 
 def package_status(dist: str, module: str, required: bool = True) -> PackageStatus:
     """Version and location of one package without importing it."""
-    importlib.invalidate_caches()
     try:
         spec = importlib.util.find_spec(module)
     except (ImportError, ValueError):
@@ -136,12 +135,23 @@ def package_status(dist: str, module: str, required: bool = True) -> PackageStat
     return PackageStatus(dist, module, required, str(version), str(loc or ""))
 
 
-def status() -> list[PackageStatus]:
-    return [package_status(d, m, r) for d, m, r in PACKAGES]
+_status_cache: dict = {"time": -1e9, "rows": None}
+STATUS_TTL = 5.0  # seconds; panels redraw often, metadata lookups scan sys.path
 
 
-def missing_required() -> list[str]:
-    return [s.dist for s in status() if s.required and not s.found]
+def status(refresh: bool = False) -> list[PackageStatus]:
+    """The status of every package in PACKAGES (cached for STATUS_TTL seconds)."""
+    import time
+
+    now = time.monotonic()
+    if refresh or _status_cache["rows"] is None or now - _status_cache["time"] > STATUS_TTL:
+        importlib.invalidate_caches()
+        _status_cache.update(time=now, rows=[package_status(d, m, r) for d, m, r in PACKAGES])
+    return _status_cache["rows"]
+
+
+def missing_required(refresh: bool = False) -> list[str]:
+    return [s.dist for s in status(refresh) if s.required and not s.found]
 
 
 def torch_available() -> bool:
@@ -282,6 +292,7 @@ class InstallJob:
             self.log.append(f"{type(e).__name__}: {e}")
             self.returncode = -1
         importlib.invalidate_caches()
+        _status_cache["rows"] = None  # show what pip installed
         if self._cancel.is_set():
             self.state, self.message = "cancelled", "cancelled"
         elif self.returncode == 0:

@@ -189,9 +189,11 @@ def _tick() -> float | None:
         return None
     try:
         done = job.drain()
-    except Exception:  # a timer that raises is dropped by Blender: end the job instead
+    except Exception as e:  # a timer that raises is dropped by Blender: end the job as failed instead
         traceback.print_exc()
         job.cancel()
+        job.state, job.message, job.traceback = "failed", f"{type(e).__name__}: {e}", traceback.format_exc()
+        _show_final(job)
         done = True
     _redraw()
     return None if done else TICK_SECONDS

@@ -41,6 +41,7 @@ def register() -> None:
     if _registered:  # registered already (e.g. a second enable without disable)
         return
     deps.add_site_packages()
+    deps.status(refresh=True)
     try:
         for cls in classes():
             bpy.utils.register_class(cls)

@@ -26,7 +26,7 @@ def build_config(settings, prefs):
     """
     from ..core import api
 
-    missing = deps.missing_required()
+    missing = deps.missing_required(refresh=True)
     if missing:
         raise DoraError(f"Missing Python packages: {', '.join(missing)}. Fix: Edit > Preferences > Add-ons > "
                         "DoRA Face Capture > Install Dependencies (needs online access).")
