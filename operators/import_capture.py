@@ -5,7 +5,7 @@ from __future__ import annotations
 import bpy
 
 from ..core.errors import DoraError
-from ..dora_addon import jobs, preferences, scene
+from ..dora_addon import deps, jobs, preferences, scene
 from ._common import abspath
 
 
@@ -33,6 +33,10 @@ class DORA_OT_import_capture(bpy.types.Operator):
         s = context.scene.dora
         folder = abspath(s.capture_dir)
         prefs = preferences.get_prefs(context)
+        if not deps.package_status("pillow", "PIL").found:  # the core reads frame sizes with Pillow
+            self.report({"ERROR"}, "Missing Python package: pillow. Fix: Edit > Preferences > Add-ons > "
+                                   "DoRA Face Capture > Install Dependencies.")
+            return {"CANCELLED"}
         try:
             capture = load_capture(folder, ict_dir=abspath(prefs.ict_dir))
             result = scene.import_capture(context, capture)

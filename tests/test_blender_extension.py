@@ -156,6 +156,12 @@ def child_torch_missing(zip_path: str, capture_dir: str) -> dict:
         r["error"] = None
     except RuntimeError as e:
         r["error"] = str(e)
+    s.capture_dir = str(Path(capture_dir))
+    try:
+        bpy.ops.dora.import_capture()
+        r["import_error"] = None
+    except RuntimeError as e:
+        r["import_error"] = str(e)
     r["install_poll"] = bpy.ops.dora.install_dependencies.poll()
     try:
         bpy.ops.dora.install_dependencies()
@@ -167,19 +173,21 @@ def child_torch_missing(zip_path: str, capture_dir: str) -> dict:
     return r
 
 
-def test_registers_and_reports_clearly_with_torch_missing(built_zip, tmp_path):
+def test_registers_and_reports_clearly_with_torch_and_pillow_missing(built_zip, tmp_path):
     cap = tmp_path / "capture"
     cap.mkdir()
     (cap / "transforms.json").write_text("{}")
-    r = bs.run_child(__file__, "child_torch_missing", tmp_path, block=["torch"], clean_exit=True,
+    r = bs.run_child(__file__, "child_torch_missing", tmp_path, block=["torch", "PIL"], clean_exit=True,
                      zip_path=str(built_zip), capture_dir=str(cap))
-    assert r["torch_importable"] is False  # the blocker works: this is a Blender without torch
+    assert r["torch_importable"] is False  # the blocker works: this is a Blender without torch (and Pillow)
     assert r["registered"]
     rows = {name: [version, found, required] for name, version, found, required in r["rows"]}
     assert rows["torch"] == ["not installed", False, True]
     assert rows["numpy"][1] is True and rows["numpy"][0][0].isdigit()
     assert r["poll"] is True
-    assert "Missing Python packages: torch" in r["error"] and "Install Dependencies" in r["error"]
+    assert "Missing Python packages: torch" in r["error"] and "pillow" in r["error"]
+    assert "Install Dependencies" in r["error"]
+    assert "Missing Python package: pillow" in r["import_error"]
     # bpy's default is offline: the installer refuses and says how to allow it.
     assert r["install_poll"] is True and "Online access is disabled" in r["install_error"]
     assert r["after_disable"] == []
