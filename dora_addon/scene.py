@@ -291,7 +291,9 @@ def build_material(obj: bpy.types.Object, maps_dir: str | Path, roughness: float
     uv_name = me.uv_layers.active.name
 
     mat_name = f"DoRA {obj.name}"
-    mat = next((m for m in bpy.data.materials if m.get("dora_owner") == obj.name), None)
+    mat = bpy.data.materials.get(obj.get("dora_material", ""))  # ours from an earlier run (survives renames)
+    if mat is None or mat.get("dora_owner") is None:
+        mat = next((m for m in bpy.data.materials if m.get("dora_owner") == obj.name), None)
     if mat is None:
         mat = bpy.data.materials.new(mat_name)
         mat["dora_owner"] = obj.name
@@ -359,6 +361,7 @@ def build_material(obj: bpy.types.Object, maps_dir: str | Path, roughness: float
             prev.use_fake_user = True
         me.materials[0] = mat
     mat["dora_maps"] = str(Path(maps_dir).resolve())
+    obj["dora_material"] = mat.name
     return mat
 
 
