@@ -52,7 +52,7 @@ from ..maps import DEFAULT_ROUGHNESS, Maps, uv_grid, write_maps
 from ..mesh import Template, load_template
 
 __all__ = ["SubjectParams", "Subject", "sample_params", "generate", "generate_subject", "height_to_normal",
-           "chromophores_to_albedo", "lattice_noise", "fbm", "splat", "strokes", "write_dataset", "make_dataset",
+           "chromophores_to_albedo", "lattice_noise", "fbm", "voronoi_edges", "splat", "strokes", "write_dataset", "make_dataset",
            "contact_sheet", "closeups", "write_doc_images", "add_commands"]
 
 # Geometry fields (signed distances, region masks) are smooth, so they are built at
@@ -210,8 +210,11 @@ def lattice_noise(n: int, freq: float | tuple[float, float], rng: np.random.Gene
         mu = torch.zeros(n, ku, dtype=_TDT).scatter_add_(1, iu, wu)
         mv = torch.zeros(n, kv, dtype=_TDT).scatter_add_(1, iv, wv)
         return mv @ lat @ mu.T
-    rows = sum(wv[:, k, None] * lat[iv[:, k]] for k in range(4))        # [n, ku]
-    return sum(rows[:, iu[:, k]] * wu[None, :, k] for k in range(4))    # [n, n]
+    rows = sum(wv[:, k, None] * lat.index_select(0, iv[:, k]) for k in range(4))        # [n, ku]
+    out = rows.index_select(1, iu[:, 0]) * wu[None, :, 0]
+    for k in range(1, 4):
+        out.addcmul_(rows.index_select(1, iu[:, k]), wu[None, :, k])
+    return out                                                                           # [n, n]
 
 
 def fbm(n: int, seed: int, name: str, base_freq: float, octaves: int, gain: float = 0.5,
@@ -246,6 +249,39 @@ def fbm(n: int, seed: int, name: str, base_freq: float, octaves: int, gain: floa
     return out / math.sqrt(norm)
 
 
+def voronoi_edges(n: int, cell: float, rng: np.random.Generator, aspect: float = 1.0,
+                  chunk_rows: int = 256) -> torch.Tensor:
+    """[n, n] distance (UV, along u) to the nearest edge of a jittered-grid Voronoi tiling, via F2 - F1.
+
+    Cells are `cell` wide in u and `cell / aspect` in v, with one random feature
+    point each (drawn once, independent of n); distances are measured with v
+    scaled by `aspect`, so the cells are round in the face's own metric.
+    """
+    ku, kv = int(math.ceil(1.0 / cell)) + 3, int(math.ceil(aspect / cell)) + 3
+    pu = torch.from_numpy(rng.random((kv, ku)).astype(np.float32))
+    pv = torch.from_numpy(rng.random((kv, ku)).astype(np.float32))
+    c = (torch.arange(n, dtype=torch.float64) + 0.5) / n
+    xu = (c / cell).float()                               # lattice coordinates, u along columns
+    xv = ((1.0 - c) * aspect / cell).float()              # v along rows (row 0 = top)
+    iu, iv = torch.floor(xu).long(), torch.floor(xv).long()
+    out = torch.empty(n, n, dtype=_TDT)
+    for r0 in range(0, n, chunk_rows):
+        rows = slice(r0, min(r0 + chunk_rows, n))
+        f1 = torch.full((rows.stop - r0, n), 1e9, dtype=_TDT)
+        f2 = f1.clone()
+        for dy in (-1, 0, 1):
+            cy = (iv[rows] + dy + 1)[:, None]                 # +1: the lattice is padded by one cell
+            for dx in (-1, 0, 1):
+                cx = (iu + dx + 1)[None, :]
+                du = (cx - 1).float() + pu[cy, cx] - xu[None, :]
+                dv = (cy - 1).float() + pv[cy, cx] - xv[rows, None]
+                d = du * du + dv * dv                         # squared: one sqrt per texel at the end
+                f2 = torch.minimum(f2, torch.maximum(f1, d))
+                f1 = torch.minimum(f1, d)
+        out[rows] = (f2.sqrt_() - f1.sqrt_()) * (0.5 * cell)  # half the F2-F1 gap ~ distance to the edge
+    return out
+
+
 # ============================================================================ dots and strokes
 
 
@@ -257,8 +293,23 @@ def _gauss_kernel(sigma: float) -> torch.Tensor:
 
 
 def _gauss_blur(img: torch.Tensor, sigma: float, sigma_rows: float | None = None) -> torch.Tensor:
-    """Separable Gaussian blur of [H, W] (zero padding); sigma along columns (u) and rows (v), in texels."""
+    """Separable Gaussian blur of [H, W] (zero padding); sigma along columns (u) and rows (v), in texels.
+
+    Wide blurs (both sigmas >= 4 texels) run on a 2^k-times smaller image and are
+    upsampled: their result is smooth, and 4K maps would otherwise pay for
+    50-tap kernels over 16 M texels.
+    """
     sigma_rows = sigma if sigma_rows is None else sigma_rows
+    f = 1
+    while min(sigma, sigma_rows) / (2 * f) >= 2.0 and min(img.shape) >= 8 * f:
+        f *= 2
+    if f > 1:
+        h, w = img.shape
+        ph, pw = (-h) % f, (-w) % f
+        small = F.avg_pool2d(F.pad(img[None, None], (0, pw, 0, ph)), f)[0, 0]
+        small = _gauss_blur(small, sigma / f, sigma_rows / f)
+        up = F.interpolate(small[None, None], scale_factor=f, mode="bilinear", align_corners=False)[0, 0]
+        return up[:h, :w]
     y = img[None, None]
     if sigma >= 0.05:
         k = _gauss_kernel(sigma)
@@ -631,19 +682,21 @@ class _Generator:
         return h, ((h / 2e-4).clamp(0, 1.5) / 1.5)
 
     def furrows(self, reg) -> torch.Tensor:
-        """Fine furrow network of the skin surface (zero-crossings of two noise fields), <= 0.
+        """Fine furrow network of the skin surface, <= 0: the straight edges of a Voronoi tiling (the
+        polygonal plateaus of skin microrelief) plus the wavier zero-crossings of a noise field.
 
-        A zero-crossing line of unit-variance lattice noise of frequency f is
-        about w / (1.67 f) wide in UV; w is widened to keep the line >= ~0.7
-        texel, with the depth lowered to keep its cross-section (band limit).
+        Line widths are widened to >= ~0.7 texel with the depth lowered to keep
+        the cross-section (band limit). A zero-crossing of unit-variance lattice
+        noise of frequency f is about w / (1.67 f) wide in UV.
         """
         n = self.n
-        g = torch.zeros(n, n, dtype=_TDT)
-        for name, f, wt in (("furrow-a", 260.0, 1.0), ("furrow-b", 380.0, 0.6)):
-            a = self.noise(name, f, 1, aniso=(1.0, _ASPECT))
-            w0 = 0.22
-            w = max(w0, 1.67 * f * 0.7 / n)
-            g += (wt * w0 / w) * torch.exp(-(a / w) ** 2)
+        w0 = 0.00012                                   # half-width of a furrow (UV), ~35 um
+        w = max(w0, 0.7 / n)
+        g = (w0 / w) * torch.exp(-(voronoi_edges(n, 0.0026, self.rng("furrow-cells"), _ASPECT) / w) ** 2)
+        f = 300.0
+        a = self.noise("furrow-a", f, 1, aniso=(1.0, _ASPECT))
+        wa = max(0.2, 1.67 * f * 0.7 / n)
+        g += (0.5 * 0.2 / wa) * torch.exp(-(a / wa) ** 2)
         amt = self.up(1.0 - 0.5 * reg["nose"] - 0.4 * reg["scalp"] + 0.3 * reg["under_eye"] + 0.3 * reg["neck"])
         return -g * amt * (5e-5 * (0.7 + 0.8 * self.p.wrinkles))
 
