@@ -225,8 +225,17 @@ def test_subject_normals_are_the_gradient_of_its_height_field(subjects):
     corr = lambda a, b: float(torch.corrcoef(torch.stack([a.flatten(), b.flatten()]))[0, 1])  # noqa: E731
     assert corr(nx, -dhdu) > 0.95
     assert corr(ny, -dhdv) > 0.95
-    # pores are pits: at a pore's centre the height is a local minimum
-    assert float(h.min()) < 0
+
+
+def test_fine_relief_is_pits_and_creases_not_bumps(subjects):
+    # pores, furrows and wrinkles are depressions: the high-passed height is strongly negatively skewed
+    # (a sign flip anywhere in the height -> normal chain would make skin look pimpled)
+    for s in subjects.values():
+        h = s.height
+        hp = h - F.avg_pool2d(h[None, None], 7, 1, 3, count_include_pad=False)[0, 0]
+        x = hp[40:200, 40:216].flatten()
+        x = x - x.mean()
+        assert float((x ** 3).mean() / (x ** 2).mean() ** 1.5) < -1.0, s.params.seed
 
 
 # ----------------------------------------------------------------------------- datasets and pictures
