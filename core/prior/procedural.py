@@ -796,26 +796,29 @@ class _Generator:
         philtrum, chin), with per-subject depth."""
         L, r, ng = self.L, self.rng("anatomy"), self.ng
         lines, amp, sig = [], [], []
+
+        def add(line, a, sg):
+            lines.append(_fixed_count(line, 24))
+            amp.append(a)
+            sig.append(sg)
+
         for eye in L.eyes:
             ring = _catmull_rom(eye, samples=8, closed=True)
             top = ring[ring[:, 1] >= np.median(ring[:, 1])]
             top = top[np.argsort(top[:, 0])]
             c = top.mean(0)
-            lines.append(_fixed_count(c + (top - c) * [1.15, 1.0] + [0, r.uniform(0.011, 0.017)], 24))
-            amp.append(r.uniform(0.5, 1.0)), sig.append(0.0025)                         # upper lid crease
+            add(c + (top - c) * [1.15, 1.0] + [0, r.uniform(0.011, 0.017)], r.uniform(0.5, 1.0), 0.0025)  # lid crease
             bot = ring[ring[:, 1] < np.median(ring[:, 1])]
             bot = bot[np.argsort(bot[:, 0])]
-            lines.append(_fixed_count(c + (bot - c) * [1.3, 1.0] - [0, r.uniform(0.018, 0.026)], 24))
-            amp.append(r.uniform(0.3, 0.8) * (0.5 + self.p.wrinkles)), sig.append(0.004)  # infraorbital
+            add(c + (bot - c) * [1.3, 1.0] - [0, r.uniform(0.018, 0.026)],             # infraorbital fold
+                r.uniform(0.3, 0.8) * (0.5 + self.p.wrinkles), 0.004)
         for s, ala in zip((-1, 1), L.alae):                                            # alar groove
-            lines.append(_fixed_count(_catmull_rom(np.array([ala + [s * 0.004, 0.035], ala + [s * 0.016, 0.018],
-                                                             ala + [s * 0.012, -0.002], ala + [0.0, -0.01]]),
-                                                   samples=8), 24))
-            amp.append(r.uniform(0.7, 1.2)), sig.append(0.003)
+            add(_catmull_rom(np.array([ala + [s * 0.004, 0.035], ala + [s * 0.016, 0.018],
+                                       ala + [s * 0.012, -0.002], ala + [0.0, -0.01]]), samples=8),
+                r.uniform(0.7, 1.2), 0.003)
         lo = L.lm[57]                                                                   # mentolabial sulcus
-        lines.append(_fixed_count(_catmull_rom(np.array([lo + [-0.07, 0.0], lo + [0.0, -0.032 - r.uniform(0, 0.01)],
-                                                         lo + [0.07, 0.0]]), samples=8), 24))
-        amp.append(r.uniform(0.5, 1.0)), sig.append(0.007)
+        add(_catmull_rom(np.array([lo + [-0.07, 0.0], lo + [0.0, -0.032 - r.uniform(0, 0.01)], lo + [0.07, 0.0]]),
+                         samples=8), r.uniform(0.5, 1.0), 0.007)
         h = torch.zeros(ng, ng, dtype=_TDT)
         for sg in sorted(set(sig)):
             k = [i for i, x in enumerate(sig) if x == sg]
