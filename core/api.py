@@ -17,6 +17,10 @@ from typing import Callable
 
 import numpy as np
 
+# The shipped demo prior (trained by `dora train-prior` on procedural skin; see docs/prior.md). Defined here,
+# in a module without torch, so the Blender preferences can show it without importing torch.
+DEMO_PRIOR = Path(__file__).resolve().parent / "prior" / "weights" / "demo_prior.safetensors"
+
 
 @dataclass
 class ReconstructConfig:

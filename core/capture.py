@@ -296,13 +296,23 @@ def _parse_camera(fr: dict, top: dict, path: Path, label: str, image_size: tuple
 def _image_size(path: Path) -> tuple[int, int]:
     """(w, h) from the file header, without decoding; raises CaptureError when unreadable."""
     try:
+        with open(path, "rb") as f:
+            head = f.read(24)
+        if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
+            return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
         if path.suffix.lower() == ".exr":
             a = read_image(path)
             return a.shape[1], a.shape[0]
-        from PIL import Image
-
+        try:
+            from PIL import Image
+        except ModuleNotFoundError:
+            raise CaptureError(path, "reading JPEG frames needs the Pillow package, which is not installed.",
+                               "install the dependencies (pip install pillow, or the add-on's Install "
+                               "Dependencies button), or convert the frames to PNG.") from None
         with Image.open(path) as im:
             return im.size
+    except CaptureError:
+        raise
     except Exception as e:
         raise CaptureError(path, f"cannot read the image ({type(e).__name__}).",
                            "re-export it as 8/16-bit PNG or JPEG.") from None

@@ -1,0 +1,144 @@
+import json
+import threading
+
+import numpy as np
+import pytest
+import torch
+
+from dora_face.core import api
+from dora_face.core.cli import main as cli_main
+from dora_face.core.errors import Cancelled, CaptureError, SettingsError
+from dora_face.core.evaluate import evaluate
+from dora_face.core.maps import read_maps
+from dora_face.core.reconstruct import OUTPUT_FILES
+
+
+@pytest.fixture(scope="module")
+def tiny_prior(tmp_path_factory):
+    """An untrained tiny prior for 64^2 maps: enough to exercise the DPS plumbing in seconds."""
+    from dora_face.core.prior.checkpoint import save_prior
+    from dora_face.core.prior.config import get_config
+    from dora_face.core.prior.edm import Prior
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("prior") / "tiny.safetensors"
+    save_prior(Prior(get_config("tiny", map_resolution=64)), path)
+    return path
+
+
+def cfg(capture, out, prior, **kw):
+    base = dict(capture=capture, out=out, prior=prior, views=5, holdout=2, steps=3, patch=32, pad=8)
+    base.update(kw)
+    return api.ReconstructConfig(**base)
+
+
+def test_dps_writes_exactly_the_contract_files(tiny_capture_dir, tiny_prior, tmp_path):
+    events = []
+    res = api.reconstruct(cfg(tiny_capture_dir, tmp_path / "out", tiny_prior, preview_every=1), events.append)
+    names = sorted(p.name for p in (tmp_path / "out").iterdir())
+    assert names == sorted(OUTPUT_FILES)
+    maps = read_maps(tmp_path / "out")
+    assert maps.resolution == 64  # the prior's map resolution by default
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert len(rep["loss_curve"]) == 3 and rep["settings"]["p"] == 32 and rep["views"]["holdout"]
+    assert set(rep["views"]["train"]).isdisjoint(rep["views"]["holdout"])
+    assert rep["peak_rss_gb"] > 0 and rep["timings_s"]["total"] > 0
+    stages = [e.stage for e in events]
+    assert stages[0] == "load" and stages[-1] == "done" and stages.count("sample") == 3
+    assert any(e.preview is not None and e.preview.dtype == np.uint8 for e in events)
+    assert res.files["diffuse_albedo.png"].is_file()
+
+
+def test_same_seed_gives_the_same_maps(tiny_capture_dir, tiny_prior, tmp_path):
+    api.reconstruct(cfg(tiny_capture_dir, tmp_path / "a", tiny_prior, seed=1))
+    api.reconstruct(cfg(tiny_capture_dir, tmp_path / "b", tiny_prior, seed=1))
+    for f in ("diffuse_albedo.png", "specular_albedo.png", "normal.png"):
+        assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes()
+
+
+def test_cancel_mid_run_leaves_no_final_files(tiny_capture_dir, tiny_prior, tmp_path):
+    ev = threading.Event()
+
+    def progress(p):
+        if p.stage == "sample" and p.step == 1:
+            ev.set()
+
+    out = tmp_path / "out"
+    with pytest.raises(Cancelled):
+        api.reconstruct(cfg(tiny_capture_dir, out, tiny_prior), progress, ev)
+    assert not out.exists() or list(out.iterdir()) == []
+
+
+def test_existing_results_are_kept_unless_forced(tiny_capture_dir, tiny_prior, tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "mine.txt").write_text("user data")
+    with pytest.raises(SettingsError, match="--force"):
+        api.reconstruct(cfg(tiny_capture_dir, out, tiny_prior))
+    assert (out / "mine.txt").read_text() == "user data"
+    api.reconstruct(cfg(tiny_capture_dir, out, tiny_prior, force=True))
+    assert (out / "mine.txt").read_text() == "user data" and (out / "normal.exr").is_file()
+
+
+def test_optimize_baseline_fits_the_frames(tiny_capture_dir, tmp_path):
+    c = cfg(tiny_capture_dir, tmp_path / "opt", None, method="optimize", steps=60, resolution=64)
+    res = api.reconstruct(c)
+    curve = res.report["loss_curve"]
+    assert curve[-1] < 0.5 * curve[0]
+    m = evaluate(tiny_capture_dir, tmp_path / "opt")
+    assert m["psnr"] > 20 and m["diffuse_psnr"] > 15
+
+
+def test_missing_lighting_is_estimated_and_written(tiny_capture_dir, tmp_path):
+    import shutil
+
+    cap = tmp_path / "cap"
+    shutil.copytree(tiny_capture_dir, cap, ignore=shutil.ignore_patterns(".dora_cache"))
+    truth = json.loads((cap / "lighting.json").read_text())
+    (cap / "lighting.json").write_text(json.dumps({"flash_intensity": truth["flash_intensity"]}))
+    res = api.reconstruct(cfg(cap, tmp_path / "out", None, method="optimize", steps=5, resolution=64))
+    lt = json.loads((tmp_path / "out" / "lighting.json").read_text())
+    assert res.report["lighting"]["source"] == "estimated" and "sh" in res.report["lighting"]["estimated"]
+    sh, sh_true = np.array(lt["sh"]), np.array(truth["sh"])
+    # the dominant terms (constant and the one-sided x term) are recovered
+    assert abs(sh[0] - sh_true[0]).max() < 0.1
+    assert np.sign(sh[3, 0]) == np.sign(sh_true[3, 0])
+
+
+@pytest.mark.parametrize("argv,fragment", [
+    (["--pad", "40", "--patch", "32"], "--pad"),
+    (["--views", "30"], "30 views"),
+    (["--method", "dps", "--zeta", "-1"], "--zeta"),
+    (["--resolution", "100"], "power of two"),
+])
+def test_cli_bad_settings_are_one_line_errors(tiny_capture_dir, tiny_prior, tmp_path, capsys, argv, fragment):
+    rc = cli_main(["reconstruct", str(tiny_capture_dir), "--out", str(tmp_path / "o"), "--prior", str(tiny_prior),
+                   "--steps", "1"] + argv)
+    err = capsys.readouterr().err
+    assert rc == 2 and fragment in err and "Traceback" not in err and err.count("\n") == 1
+
+
+def test_cli_prior_for_another_layout_is_refused(tiny_capture_dir, tmp_path, capsys):
+    from dora_face.core.prior.checkpoint import save_prior
+    from dora_face.core.prior.config import get_config
+    from dora_face.core.prior.edm import Prior
+
+    bad = tmp_path / "other.safetensors"
+    save_prior(Prior(get_config("tiny", map_resolution=64, layout="rgb-only-v0")), bad)
+    rc = cli_main(["reconstruct", str(tiny_capture_dir), "--out", str(tmp_path / "o"), "--prior", str(bad),
+                   "--views", "4"])
+    assert rc == 2 and "channel layout" in capsys.readouterr().err
+
+
+def test_cli_missing_capture(tmp_path, capsys):
+    rc = cli_main(["reconstruct", str(tmp_path / "none"), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "does not exist" in err
+
+
+def test_evaluate_reports_held_out_and_map_metrics(tiny_capture_dir, tiny_prior, tmp_path):
+    api.reconstruct(cfg(tiny_capture_dir, tmp_path / "r", tiny_prior))
+    m = evaluate(tiny_capture_dir, tmp_path / "r")
+    assert m["image_metrics_on"] == "held-out views" and len(m["per_view"]) == 2
+    for k in ("psnr", "ssim", "diffuse_psnr", "specular_psnr", "normal_angle_deg", "seam_score_diffuse"):
+        assert np.isfinite(m[k]), k
