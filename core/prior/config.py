@@ -124,7 +124,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # k-diffusion's image_v1 256^2 configs: 6 levels, attention at 16^2 and 8^2.
     "paper": dict(map_resolution=4096, patch_size=256, widths=(128, 256, 256, 512, 512, 512),
                   depths=(2, 2, 2, 2, 4, 4), attn=(False, False, False, False, True, True), feats=256,
-                  group_size=32, pe_octaves=8, batch=96, lr=1e-4, warmup_steps=2000, ema_max=0.9999),
+                  group_size=32, pe_octaves=8, batch=96, lr=1e-4, warmup_steps=2000, ema_max=0.9999,
+                  data_storage="uint8"),
 }
 
 
