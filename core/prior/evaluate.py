@@ -53,13 +53,18 @@ def region_uv_patches(config, regions=REGIONS, template=None) -> dict[str, tuple
 @torch.no_grad()
 def sample_regions(prior: Prior, n: int, seed: int = 0, steps: int = 32, regions=REGIONS,
                    bf16: bool = True, batch: int = 40, template=None) -> dict[str, torch.Tensor]:
-    """region -> [n, 7, p, p] float32 samples (DDIM from seeded noise; one noise draw per patch)."""
+    """region -> [n, 7, p, p] float32 samples (deterministic DDIM from seeded noise).
+
+    Paired design: sample i of every region starts from the same noise, so
+    differences between regions come from the condition alone (for a
+    `cond=none` prior they are exactly zero) and paired statistics apply.
+    """
     dev = next(prior.parameters()).device
     pos = region_uv_patches(prior.config, regions, template)
     uv = torch.cat([pos[r][2][None].expand(n, -1, -1, -1) for r in regions]).to(dev)
     p = prior.config.patch_size
     sigmas = karras_sigmas(steps, device=dev)
-    x = initial_noise((len(uv), prior.config.channels, p, p), float(sigmas[0]), seed, device=dev)
+    x = initial_noise((n, prior.config.channels, p, p), float(sigmas[0]), seed, device=dev).repeat(len(regions), 1, 1, 1)
     out = []
     was_training = prior.training
     prior.eval()
@@ -186,9 +191,10 @@ def specular(x: torch.Tensor) -> torch.Tensor:
 
 
 def _diff(a: torch.Tensor, b: torch.Tensor) -> tuple[float, float]:
-    """mean(a) - mean(b) and its standard error."""
-    se = math.sqrt(float(a.var(unbiased=True)) / len(a) + float(b.var(unbiased=True)) / len(b)) if min(len(a), len(b)) > 1 else float("nan")
-    return float(a.mean() - b.mean()), se
+    """Paired mean difference mean(a - b) and its standard error (a[i], b[i]: same noise / same subject)."""
+    d = (a - b).double()
+    se = float(d.std(unbiased=True)) / math.sqrt(len(d)) if len(d) > 1 else float("nan")
+    return float(d.mean()), se
 
 
 def evaluate(prior: Prior, data: ScanDataset, n: int = 16, seed: int = 0, steps: int = 32,
@@ -245,15 +251,17 @@ def format_report(res: dict, prior: Prior, data_desc: str) -> str:
     for r, v in res["regions"].items():
         lines.append(f"  {r:9s} {v['mean_abs_err']:9.4f} {v['mean_abs_err_nearest_other_region']:24.4f} "
                      f"{v['psd_sample_vs_real']:9.3f} {v['psd_real_vs_real']:19.3f} {v['psd_other_regions_vs_real']:14.3f}")
-    lines += ["", "UV-conditioning effect (lip minus forehead, +- standard error):"]
+    lines += ["", "UV-conditioning effect (lip minus forehead, paired: same noise for samples, same subject for "
+              "real patches; +- standard error):"]
     for name, label in (("redness", "redness r/(r+g+b)"), ("specular", "specular albedo")):
         (ds, ses), (dr, ser) = res["effect"][name]["samples"], res["effect"][name]["real"]
         lines.append(f"  {label:18s} samples {ds:+.4f} +- {ses:.4f}   real {dr:+.4f} +- {ser:.4f}")
     (dr_s, se_r), (ds_s, se_s) = res["effect"]["redness"]["samples"], res["effect"]["specular"]["samples"]
     shown = dr_s > 2 * se_r and ds_s < -2 * se_s
     if prior.config.cond == "none":
-        lines.append("  cond=none: the samples do not depend on their UV position, so any difference is noise"
-                     f" ({'|z| < 2' if abs(dr_s) < 2 * se_r and abs(ds_s) < 2 * se_s else 'check the seed count'}).")
+        zero = dr_s == 0.0 and ds_s == 0.0
+        lines.append("  cond=none: the samples do not depend on their UV position; from the same noise the lip and "
+                     f"forehead samples are {'identical (difference exactly 0)' if zero else 'NOT identical (unexpected)'}.")
     else:
         lines.append(f"  lip samples {'ARE' if shown else 'are NOT'} redder and less specular than forehead "
                      "samples (both beyond 2 standard errors)" )
@@ -266,13 +274,11 @@ def format_report(res: dict, prior: Prior, data_desc: str) -> str:
 def heldout_procedural(n_subjects: int, resolution: int, seed: int, folder: Path) -> Path:
     """Write n procedural subjects (seeds distinct from training) for evaluation; needs core.prior.procedural."""
     try:
-        from . import procedural
+        from .procedural import write_dataset
     except ImportError:
         raise DoraError("no --data given and the procedural generator (core/prior/procedural.py) is not "
                         "available. Fix: pass --data with held-out subject folders.") from None
-    if not hasattr(procedural, "make_dataset"):
-        raise DoraError("core.prior.procedural has no make_dataset(); pass --data with held-out subject folders.")
-    procedural.make_dataset(folder, n_subjects, resolution=resolution, seed=seed)
+    write_dataset(folder, n_subjects, resolution=resolution, seed=seed, progress=False)
     return folder
 
 
