@@ -123,8 +123,8 @@ def test_guidance_gradient_matches_finite_differences(tiny):
     def tiny_model(x, sigma, uv):
         return torch.tanh(net(torch.cat([x, uv.to(x.dtype)], 1))) * 0.9
 
-    dps = P.PatchDPS(tiny_model, px64, lights64, 64, settings(), patches=[P.Patch(16, 16, 16)])
-    xp = (torch.randn(1, 7, 16, 16, dtype=torch.float64) * 0.3).requires_grad_(True)
+    dps = P.PatchDPS(tiny_model, px64, lights64, 64, settings(), patches=[P.Patch(24, 24, 8)])
+    xp = (torch.randn(1, 7, 8, 8, dtype=torch.float64) * 0.3).requires_grad_(True)
     uv = dps.uv_patches.double()
 
     def f(x):
