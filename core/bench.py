@@ -178,6 +178,151 @@ def bench_render(views: int = 20, threads: int | None = None, big: bool = True) 
     return res
 
 
+# ----------------------------------------------------------------------------- reconstruct
+
+
+def measured_bf16_conv_gflops(device: str = "cpu") -> float:
+    """What this machine does on a UNet-like bf16 3x3 convolution (64 -> 64 channels, 64x64, batch 16)."""
+    import torch
+
+    conv = torch.nn.Conv2d(64, 64, 3, padding=1).to(device).to(memory_format=torch.channels_last)
+    x = torch.randn(16, 64, 64, 64, device=device).to(memory_format=torch.channels_last)
+    flops = 2 * 16 * 64 * 64 * 64 * 64 * 9
+    with torch.no_grad(), torch.autocast(device, dtype=torch.bfloat16):
+        t = _timeit(lambda: conv(x), repeat=5)
+    return flops / t / 1e9
+
+
+def bench_capture(resolution: int, views: int = 20, width: int = 960, height: int = 720) -> Path:
+    """A synthetic capture for benchmarks, written once into the user cache."""
+    import os
+
+    from .synth import SynthConfig, make_synthetic_capture
+
+    base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "dora_face"
+    d = base / f"bench_capture_{views}x{width}x{height}_{min(resolution, 1024)}"
+    if not (d / "transforms.json").is_file():
+        make_synthetic_capture(d, SynthConfig(seed=0, views=views, width=width, height=height,
+                                              map_resolution=min(resolution, 1024)), force=True)
+    return d
+
+
+def _case_reconstruct(q, resolution: int, steps: int, prior_path, patch, pad, views: int, naive: bool):
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from .capture import load_capture
+    from .posterior import DPSSettings, PatchDPS, split_patches
+    from .raster import default_cache_dir, rasterize_views
+    from .reconstruct import _bf16_helps, _load_checked_prior, default_tiling
+    from .render import Lights, MapRenderer, PixelSet
+
+    t0 = time.perf_counter()
+    cap = load_capture(bench_capture(resolution, views))
+    idx = list(range(views))
+    gbs = rasterize_views(cap.mesh, [cap.frames[i].camera for i in idx], default_cache_dir(cap.folder))
+    px = PixelSet.from_gbuffers(gbs, [cap.load_image(i) for i in idx], [cap.load_mask(i) for i in idx])
+    del gbs
+    lights = Lights.from_lighting(cap.lighting)
+    prior = _load_checked_prior(prior_path, torch.device("cpu"))
+    p_def, pad_def = default_tiling(resolution, "cpu")
+    s = DPSSettings(steps=max(steps, 2), p=patch or p_def, p_pad=pad if pad is not None else pad_def,
+                    bf16=_bf16_helps(torch.device("cpu")))
+    dps = PatchDPS(prior, px, lights, resolution, s)
+    setup = time.perf_counter() - t0
+
+    # FLOPs of one denoiser forward on one batch of patches
+    xp = split_patches(dps.initial(), dps.patches[: s.batch])
+    with FlopCounterMode(display=False) as fc, torch.no_grad():
+        prior(xp, torch.full((len(xp),), 1.0), dps.uv_patches[: s.batch])
+    flops_batch = fc.get_total_flops()
+    flops_patch = flops_batch / len(xp)
+
+    x = dps.initial()
+    rows = []
+    for i in range(steps):
+        t = time.perf_counter()
+        x, info = dps.step(x, i)
+        info.timings["total"] = time.perf_counter() - t
+        rows.append(info.timings)
+    # the first step also builds the per-patch sparse transposes: report it apart
+    keep = rows[1:] if len(rows) > 1 else rows
+    mean = {k: float(np.mean([r[k] for r in keep])) for k in keep[0]}
+    n_patches = len(dps.patches)
+    den_flops = flops_patch * n_patches  # forward, per step
+    fwd_bwd_flops = 3 * den_flops  # backward through the network costs about 2 forwards
+    out = {"resolution": resolution, "views": views, "pixels": len(px), "masked_pixels": int(px.mask.sum()),
+           "p": s.p, "p_pad": s.p_pad, "patch_size": dps.patches[0].size, "n_patches": n_patches,
+           "batch": s.batch, "bf16": s.bf16, "setup_s": setup, "first_step_s": rows[0]["total"],
+           "step_s": mean, "denoiser_gflop_per_patch_forward": flops_patch / 1e9,
+           "denoiser_gflop_per_step_forward_backward": fwd_bwd_flops / 1e9,
+           "achieved_gflops": fwd_bwd_flops / 1e9 / max(mean["denoise"] + mean["backward"], 1e-9),
+           "peak_rss_mb": peak_rss_mb(), "threads": torch.get_num_threads()}
+    if naive:
+        # the naive way to render one patch: pad it into a full map and render every pixel of every view
+        import torch.nn.functional as F
+
+        from .posterior import material_from_model
+
+        k = max(range(n_patches), key=lambda j: len(dps.renderer.pixels(j)))
+        qd = dps.patches[k]
+        mr = MapRenderer(px.subset(torch.nonzero(px.mask).reshape(-1)), resolution)
+        xk = split_patches(x, [qd]).requires_grad_(True)
+
+        def ours():
+            xk.grad = None
+            mat = material_from_model(xk, 0.4)[0]
+            pred = dps.renderer.render(k, mat, lights)
+            ((pred - px.target[dps.renderer.pixels(k)]) ** 2).sum().backward()
+
+        tgt = px.target[px.mask]
+
+        def naive_fn():
+            xk.grad = None
+            mat = material_from_model(xk, 0.4)[0]
+            full = F.pad(mat, (qd.col0, resolution - qd.col0 - qd.size, qd.row0, resolution - qd.row0 - qd.size))
+            ((mr.render(full, lights) - tgt) ** 2).sum().backward()
+
+        ours()
+        naive_fn()
+        t_o, t_n = _timeit(ours, 2), _timeit(naive_fn, 2)
+        out.update(naive_patch_s=t_n, ours_patch_s=t_o, naive_ratio=t_n / t_o,
+                   naive_render_per_step_s=t_n * n_patches)
+    q.put(out)
+
+
+def bench_reconstruct(args) -> dict:
+    from .api import DEMO_PRIOR
+
+    res: dict = {}
+    peak = run_case(_peak_case)
+    res["bf16_conv_gflops"] = peak
+    print(f"this machine: bf16 3x3 conv {peak:.0f} GFLOP/s (64 channels, 64x64, batch 16)")
+    prior = args.prior or DEMO_PRIOR
+    n = args.resolution
+    print(f"DPS on a {n}x{n} map, {args.views} views 960x720, prior {prior}: timing {args.steps} steps")
+    r = run_case(_case_reconstruct, n, args.steps, prior, args.patch, args.pad, args.views, n <= 1024)
+    res["reconstruct"] = r
+    st = r["step_s"]
+    print(f"  tiling: p={r['p']} p_pad={r['p_pad']} -> {r['n_patches']} patches of {r['patch_size']}^2, "
+          f"batch {r['batch']}, bf16 {r['bf16']}; setup {r['setup_s']:.1f} s, first step {r['first_step_s']:.1f} s")
+    print(f"  per step: denoiser forward {st['denoise']:.2f} s, rendering {st['render']:.2f} s, "
+          f"backward {st['backward']:.2f} s, blending {st['blend']:.3f} s, total {st['total']:.2f} s")
+    print(f"  denoiser: {r['denoiser_gflop_per_patch_forward']:.1f} GFLOP per patch forward, "
+          f"{r['denoiser_gflop_per_step_forward_backward']:.0f} GFLOP per step forward+backward -> "
+          f"{r['achieved_gflops']:.0f} GFLOP/s = {100 * r['achieved_gflops'] / peak:.0f}% of the bf16 conv rate")
+    print(f"  50 steps would take {50 * st['total'] / 60:.1f} min; peak RSS {r['peak_rss_mb'] / 1024:.2f} GB")
+    if "naive_ratio" in r:
+        print(f"  rendering one patch: ours {1000 * r['ours_patch_s']:.0f} ms vs padding it to the full map "
+              f"{1000 * r['naive_patch_s']:.0f} ms ({r['naive_ratio']:.0f}x); naive rendering alone would cost "
+              f"{r['naive_render_per_step_s']:.0f} s per step")
+    return res
+
+
+def _peak_case(q):
+    q.put(measured_bf16_conv_gflops())
+
+
 # ----------------------------------------------------------------------------- CLI
 
 
