@@ -73,15 +73,11 @@ def split_patches(x: torch.Tensor, patches: list[Patch]) -> torch.Tensor:
 
 def blend_patches(xp: torch.Tensor, patches: list[Patch], resolution: int) -> torch.Tensor:
     """[B, C, p+, p+] -> [C, N, N]: each texel is the mean of the patches covering it (binary masks M^ij)."""
-    c = xp.shape[1]
-    acc = xp.new_zeros(c, resolution, resolution)
-    cnt = xp.new_zeros(1, resolution, resolution)
-    for q, t in zip(patches, xp):
-        acc[:, q.row0:q.row0 + q.size, q.col0:q.col0 + q.size] += t
-        cnt[:, q.row0:q.row0 + q.size, q.col0:q.col0 + q.size] += 1
-    if bool((cnt == 0).any()):
+    b = Blender(xp.shape[1], resolution, xp.dtype, xp.device)
+    b.add(xp, patches)
+    if bool((b.cnt == 0).any()):
         raise ValueError("patches do not cover the map")
-    return acc / cnt
+    return b.result()
 
 
 class Blender:
