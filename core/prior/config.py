@@ -35,6 +35,7 @@ class PriorConfig:
     # ---- condition (paper Sec. 4.2: NeRF positional encoding of the UV patch)
     cond: str = "posenc"  # "posenc" | "raw_uv" (w/o pos. enc.) | "none" (w/o UV cond.)
     pe_octaves: int = 6  # L: sin/cos(2^k pi uv), k < L
+    cond_scale: float = 1.0  # the encoded condition is multiplied by this before the UNet
     # ---- EDM (Karras et al. 2022)
     sigma_data: float = 0.5
     p_mean: float = -1.2

@@ -82,7 +82,10 @@ class Prior(nn.Module):
 
     def _inner(self, x_in: torch.Tensor, sigma: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
         """F_theta(c_in x ++ cond(uv), ln(sigma) / 4) as float32."""
-        net_in = torch.cat([x_in, encode_uv(uv, self.config.cond, self.config.pe_octaves)], dim=1)
+        cond = encode_uv(uv, self.config.cond, self.config.pe_octaves)
+        if self.config.cond_scale != 1.0:
+            cond = cond * self.config.cond_scale
+        net_in = torch.cat([x_in, cond], dim=1)
         net_in = net_in.contiguous(memory_format=torch.channels_last)
         return self.inner(net_in, sigma.log() / 4).float()
 

@@ -60,6 +60,7 @@ class TrainOptions:
     batch: int | None = None  # global batch; None: the config's
     lr: float | None = None  # None: the config's
     cond: str | None = None  # override the preset's condition (ablations: raw_uv, none)
+    overrides: dict | None = None  # any other PriorConfig fields (programmatic use)
     resume: Path | None = None
     device: str = "cpu"
     seed: int = 0
@@ -173,7 +174,7 @@ def train(opts: TrainOptions) -> dict:
     else:
         if opts.preset not in PRESETS:
             raise SettingsError(f"--config {opts.preset!r}: choose one of {', '.join(PRESETS)}.")
-        config = get_config(opts.preset, **({"cond": opts.cond} if opts.cond else {}))
+        config = get_config(opts.preset, **({"cond": opts.cond} if opts.cond else {}), **(opts.overrides or {}))
     batch = opts.batch or config.batch
     lr = opts.lr or config.lr
     if batch % world:
