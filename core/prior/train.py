@@ -171,6 +171,11 @@ def train(opts: TrainOptions) -> dict:
     if opts.resume is not None:
         state = load_train_state(train_state_path(opts.resume))
         config = state["config"]
+        ignored = [f"--cond {opts.cond}"] * bool(opts.cond and opts.cond != config.cond) + \
+            [f"--config {opts.preset}"] * (opts.preset != config.preset and opts.preset != "demo")
+        if ignored and is_main:
+            print(f"train-prior: resuming a {config.preset} prior (cond={config.cond}); ignoring {', '.join(ignored)}",
+                  file=sys.stderr)
     else:
         if opts.preset not in PRESETS:
             raise SettingsError(f"--config {opts.preset!r}: choose one of {', '.join(PRESETS)}.")
