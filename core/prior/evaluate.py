@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import tempfile
 from pathlib import Path
 
@@ -311,7 +312,7 @@ def _cmd_eval(args) -> int:
         data_dir = args.data
         if data_dir is None:
             data_dir = heldout_procedural(8, cfg.map_resolution, 1_000_000 + args.seed, Path(tmp) / "heldout")
-        data = ScanDataset(data_dir, cfg.replace(mirror=0.0), progress=True)
+        data = ScanDataset(data_dir, cfg.replace(mirror=0.0), progress=sys.stderr.isatty())
         res = evaluate(prior, data, n=args.n, seed=args.seed, steps=args.steps, bf16=args.bf16)
     print(format_report(res, prior, f"{len(data)} subjects from {data_dir if args.data else 'procedural (held-out seeds)'}"))
     ckpt = Path(args.ckpt) if args.ckpt else DEMO_PRIOR
