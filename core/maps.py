@@ -193,8 +193,8 @@ def read_maps(folder: str | Path, resolution: int | None = None,
     """Read diffuse, specular, normal (required) and roughness (optional) from a folder."""
     d = read_map(folder, "diffuse", resolution)
     n = resolution or d.shape[-1]
-    s = read_map(folder, "specular", n)
-    nm = read_map(folder, "normal", n)
+    s = read_map(folder, "specular", resolution)
+    nm = read_map(folder, "normal", resolution)
     sizes = {k: v.shape[-1] for k, v in (("diffuse", d), ("specular", s), ("normal", nm))}
     if resolution is None and len(set(sizes.values())) > 1:
         raise DoraError(f"{folder}: the maps have different sizes {sizes}. Fix: export them at one resolution "

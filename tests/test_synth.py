@@ -67,3 +67,17 @@ def test_masks_cover_skin_not_eyes_or_background(tiny_capture_dir):
     assert m.any()
     assert img[m].mean() > 0.1  # masked pixels are lit face
     assert (img[~m].mean(axis=-1) < 0.02).mean() > 0.5  # most unmasked pixels are the dark background
+
+
+def test_read_maps_reports_maps_of_different_sizes(tmp_path):
+    import pytest
+
+    from dora_face.core.errors import DoraError
+    from dora_face.core.maps import Maps, write_maps
+
+    write_maps(tmp_path, Maps.constant(32), exr=False)
+    write_maps(tmp_path / "small", Maps.constant(16), exr=False)
+    (tmp_path / "small" / "normal.png").replace(tmp_path / "normal.png")
+    with pytest.raises(DoraError, match="different sizes"):
+        read_maps(tmp_path)
+    assert read_maps(tmp_path, resolution=32).normal.shape == (3, 32, 32)  # resampled on request
