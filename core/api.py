@@ -37,6 +37,7 @@ class ReconstructConfig:
     views: int = 20  # V training views, sampled uniformly
     holdout: int = 0  # K frames left out for evaluation
     no_overlap: bool = False
+    blend: str = "feather"  # "feather" (weighted overlaps) | "mean" (the paper's binary masks)
     seed: int = 0
     device: str = "cpu"  # "cpu" | "cuda"
     threads: int | None = None  # CPU threads for torch; None: torch's default

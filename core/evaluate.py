@@ -209,7 +209,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         print(f"[demo] reusing the synthetic capture in {cap}")
     ns = argparse.Namespace(capture=cap, out=rec, prior=args.prior, resolution=args.resolution, method=args.method,
                             guidance="dps", steps=args.steps, patch=None, pad=None, zeta=args.zeta, views=args.views,
-                            holdout=args.holdout, no_overlap=False, seed=args.seed, device=args.device,
+                            holdout=args.holdout, no_overlap=False, blend="feather", seed=args.seed, device=args.device,
                             threads=None, force=True, ict_dir=None)
     from .reconstruct import _cmd_reconstruct as run
 

@@ -10,8 +10,14 @@ inside the map so every patch has the same size); each patch takes a DPS step:
     x'_{t-1}    = x0_hat + (sigma_{t-1} / sigma_t) (x_t - x0_hat)                  (DDIM)
     x_{t-1}     = x'_{t-1} - zeta_t * s_t * grad_{x_t} L_pho,   zeta_t = zeta' / sqrt(L_pho)
 
-and the overlapping results are averaged (each texel is the mean of every
-patch that covers it). The paper writes DPS for the variance-preserving
+and the overlapping results are averaged back. The paper's Eq. 17 averages with
+binary masks (each texel the plain mean of the patches covering it,
+`blend="mean"`); we default to `blend="feather"`, the same mean weighted by a
+linear ramp over the 2 p_pad texels next to each inner window edge (weights
+that sum to one across an overlap, as in Mixture of Diffusers, which the paper
+cites): a UNet sees less context near its window edge, and with binary masks
+the window edges showed as seams (measured seam score 1.87 with the demo prior
+at 1K, see README "Results"). The paper writes DPS for the variance-preserving
 parameterization; in EDM's sigma parameterization (x = x0 + sigma eps) the
 same update carries the factor s_t = sqrt((1 + sigma_t^2)(1 + sigma_{t-1}^2)),
 which is what converting x^VP = x^VE / sqrt(1 + sigma^2) on both sides gives.
@@ -80,20 +86,49 @@ def blend_patches(xp: torch.Tensor, patches: list[Patch], resolution: int) -> to
     return b.result()
 
 
+def feather_weights(patch: Patch, resolution: int, p_pad: int) -> torch.Tensor:
+    """[1, s, s] blend weights of a patch window: 1 inside, a linear ramp over the 2 p_pad texels next to
+    every window edge that is not a map edge. Neighbouring windows overlap by 2 p_pad, so their ramps
+    sum to one there (a partition of unity, as in Mixture of Diffusers' weighted tiles)."""
+    s = patch.size
+    d = torch.arange(s, dtype=torch.float64)
+    if p_pad <= 0:
+        return torch.ones(1, s, s)
+    ramp = lambda dist: ((dist + 0.5) / (2 * p_pad)).clamp(max=1.0)
+
+    def profile(start: int) -> torch.Tensor:
+        w = torch.ones(s, dtype=torch.float64)
+        if start > 0:
+            w = torch.minimum(w, ramp(d))
+        if start + s < resolution:
+            w = torch.minimum(w, ramp(s - 1 - d))
+        return w
+
+    return (profile(patch.row0)[:, None] * profile(patch.col0)[None, :]).float()[None]
+
+
 class Blender:
-    """Running blend: add patch results one batch at a time, then `result()`."""
+    """Running blend: add patch results one batch at a time, then `result()`: the (weighted) mean of the
+    patches covering each texel. `weights` (one [1, s, s] tensor per patch) default to the binary masks
+    M^ij of the paper's Eq. 17."""
 
     def __init__(self, channels: int, resolution: int, dtype=torch.float32, device="cpu"):
         self.acc = torch.zeros(channels, resolution, resolution, dtype=dtype, device=device)
         self.cnt = torch.zeros(1, resolution, resolution, dtype=dtype, device=device)
 
-    def add(self, xp: torch.Tensor, patches: list[Patch]) -> None:
-        for q, t in zip(patches, xp):
-            self.acc[:, q.row0:q.row0 + q.size, q.col0:q.col0 + q.size] += t
-            self.cnt[:, q.row0:q.row0 + q.size, q.col0:q.col0 + q.size] += 1
+    def add(self, xp: torch.Tensor, patches: list[Patch], weights: list[torch.Tensor] | None = None) -> None:
+        for j, (q, t) in enumerate(zip(patches, xp)):
+            sl = (slice(None), slice(q.row0, q.row0 + q.size), slice(q.col0, q.col0 + q.size))
+            if weights is None:
+                self.acc[sl] += t
+                self.cnt[sl] += 1
+            else:
+                w = weights[j].to(t.dtype)
+                self.acc[sl] += t * w
+                self.cnt[sl] += w
 
     def result(self) -> torch.Tensor:
-        return self.acc / self.cnt.clamp_min(1)
+        return self.acc / torch.where(self.cnt > 0, self.cnt, torch.ones_like(self.cnt))
 
 
 # ============================================================================ DPS
@@ -107,6 +142,7 @@ class DPSSettings:
     zeta: float = 1.0
     guidance: str = "dps"  # "dps" | "x0"
     no_overlap: bool = False
+    blend: str = "feather"  # "feather" (weighted, no seams) | "mean" (the paper's binary masks)
     batch: int = 4  # patches per denoiser call
     bf16: bool = True  # bf16 autocast for the denoiser (CPU AMX / CUDA)
     seed: int = 0
@@ -158,7 +194,19 @@ class PatchDPS:
             raise SettingsError(f"--no-overlap needs a patch size that divides the map resolution "
                                 f"({settings.p} does not divide {resolution}).")
         self.patches = patches if patches is not None else patch_grid(resolution, settings.p, pad)
-        self.renderer = PatchRenderer(px, resolution, self.patches, only_masked=True)
+        # With overlap, each patch renders only the pixels whose texture footprint lies inside it, so its
+        # render and its guidance gradient are exactly the full map's (no clamped-edge pile-up at patch
+        # borders); every such pixel is inside some patch because p_pad exceeds the footprint.
+        self.renderer = PatchRenderer(px, resolution, self.patches, only_masked=True, interior_only=pad > 0)
+        used = torch.zeros(len(px), dtype=torch.bool, device=px.mask.device)
+        for k in range(len(self.patches)):
+            used[self.renderer.pixels(k)] = True
+        n_masked = int(px.mask.sum())
+        self.pixel_coverage = float(used.sum()) / max(n_masked, 1)  # masked pixels that guide some patch
+        if settings.blend not in ("feather", "mean"):
+            raise SettingsError(f"blend must be 'feather' or 'mean' (got {settings.blend!r}).")
+        self.weights = None if settings.blend == "mean" else [
+            feather_weights(q, resolution, pad).to(self.device) for q in self.patches]
         self.uv = uv_grid(resolution).to(self.device)
         self.uv_patches = split_patches(self.uv, self.patches)
         self.sigmas = karras_sigmas(settings.steps, settings.sigma_min, settings.sigma_max, settings.rho)
@@ -221,9 +269,10 @@ class PatchDPS:
                     zeta_t = torch.where(losses > 0, s.zeta / losses.detach().clamp_min(1e-12).sqrt(),
                                          torch.zeros_like(losses))
                     nxt = nxt - (zeta_t * scale).view(-1, 1, 1, 1) * grad
-                out.add(nxt, [self.patches[k] for k in ids])
+                w = None if self.weights is None else [self.weights[k] for k in ids]
+                out.add(nxt, [self.patches[k] for k in ids], w)
                 if x0_blend is not None:
-                    x0_blend.add(x0d, [self.patches[k] for k in ids])
+                    x0_blend.add(x0d, [self.patches[k] for k in ids], w)
             total += float(losses.detach().sum())
             tm["denoise"] += t1 - t0
             tm["render"] += t2 - t1

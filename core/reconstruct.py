@@ -420,7 +420,7 @@ def _run_dps(cfg, prior, px, lights, resolution, roughness, losses, step_times, 
         raise SettingsError(f"--pad ({pad}) must be smaller than --patch ({p}).")
     steps = cfg.steps or DEFAULT_DPS_STEPS
     s = DPSSettings(steps=steps, p=p, p_pad=pad, zeta=cfg.zeta, guidance=cfg.guidance, no_overlap=cfg.no_overlap,
-                    seed=cfg.seed, roughness=roughness, bf16=_bf16_helps(device),
+                    blend=cfg.blend, seed=cfg.seed, roughness=roughness, bf16=_bf16_helps(device),
                     batch=4 if device.type == "cpu" else 8)
     dps = PatchDPS(prior, px, lights, resolution, s, device=device)
     t_start = time.perf_counter()
@@ -439,6 +439,7 @@ def _run_dps(cfg, prior, px, lights, resolution, roughness, losses, step_times, 
 
     x = dps.run(callback=cb, cancel=cancel, x0_every=cfg.preview_every)
     used = {"p": p, "p_pad": 0 if cfg.no_overlap else pad, "steps": steps, "n_patches": len(dps.patches),
+            "pixel_coverage": dps.pixel_coverage,
             "patch_size": dps.patches[0].size, "sigma_max": s.sigma_max, "sigma_min": s.sigma_min, "rho": s.rho,
             "bf16": s.bf16, "batch": s.batch}
     return x, used
@@ -532,8 +533,8 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
     cfg = ReconstructConfig(capture=args.capture, out=args.out, prior=args.prior, resolution=args.resolution,
                             method=args.method, guidance=args.guidance, steps=args.steps, patch=args.patch,
                             pad=args.pad, zeta=args.zeta, views=args.views, holdout=args.holdout,
-                            no_overlap=args.no_overlap, seed=args.seed, device=args.device, threads=args.threads,
-                            force=args.force, ict_dir=args.ict_dir, preview_every=0)
+                            no_overlap=args.no_overlap, blend=args.blend, seed=args.seed, device=args.device,
+                            threads=args.threads, force=args.force, ict_dir=args.ict_dir, preview_every=0)
     bar = None
 
     def progress(p: Progress) -> None:
@@ -572,6 +573,8 @@ def add_reconstruct_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--views", type=int, default=20, help="training views V, sampled uniformly")
     p.add_argument("--holdout", type=int, default=0, help="frames K left out for `dora evaluate`")
     p.add_argument("--no-overlap", action="store_true", help="independent patches (the paper's baseline)")
+    p.add_argument("--blend", choices=["feather", "mean"], default="feather",
+                   help="overlap blending: feathered weights (default) or the paper's plain mean")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     p.add_argument("--threads", type=int, default=None, help="CPU threads for torch")

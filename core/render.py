@@ -410,7 +410,7 @@ class PatchRenderer:
     """
 
     def __init__(self, px: PixelSet, resolution: int, patches: list[Patch], max_level: int | None = None,
-                 dtype=torch.float32, only_masked: bool = False):
+                 dtype=torch.float32, only_masked: bool = False, interior_only: bool = False):
         self.px = px
         self.resolution = resolution
         self.patches = patches
@@ -421,18 +421,41 @@ class PatchRenderer:
         self.index: list[torch.Tensor] = []
         self.samplers: list[MipSampler] = []
         self.levels: list[int] = []
+        sels, margins = [], []
         for p in patches:
             sel = (X >= p.col0) & (X < p.col0 + p.size) & (Y >= p.row0) & (Y < p.row0 + p.size)
             if only_masked:
                 sel &= px.mask
-            idx = torch.nonzero(sel).reshape(-1)
             # levels are aligned with the full map's only while the patch origin is a multiple of 2^l
             lv = min(mip_levels_possible(p.size, p.size), _alignment_levels(p.row0, p.col0))
             if max_level is not None:
                 lv = min(lv, max_level)
             self.levels.append(lv)
+            sels.append(sel)
+            if interior_only:
+                # distance to the nearest patch edge that is not a map edge (there the full map clamps too)
+                inf = torch.full_like(X, float("inf"))
+                d = torch.stack([inf if p.col0 == 0 else X - p.col0, inf if p.row0 == 0 else Y - p.row0,
+                                 inf if p.col0 + p.size >= n else p.col0 + p.size - X,
+                                 inf if p.row0 + p.size >= n else p.row0 + p.size - Y]).amin(0)
+                margins.append(torch.where(sel, d - footprint_reach(lod, lv), torch.full_like(d, -float("inf"))).float())
+        if interior_only:
+            # Keep pixels whose texture footprint lies inside the patch: their render (and gradient) is exactly
+            # the full map's. With overlapping patches the others are inside a neighbour; the rare pixel whose
+            # footprint fits no patch (grazing views) goes to the patch where it is deepest inside.
+            m = torch.stack(margins)  # [P, K]
+            best = m.argmax(0)
+            fits = m >= 0
+            orphan = ~fits.any(0) & torch.stack(sels).any(0)
+            for k in range(len(patches)):
+                sels[k] = fits[k] | (orphan & (best == k))
+        self.exact: list[torch.Tensor] = []  # per patch, over pixels(k): the render equals the full map's
+        for k, p in enumerate(patches):
+            idx = torch.nonzero(sels[k]).reshape(-1)
+            self.exact.append(margins[k][idx] >= 0 if interior_only else torch.ones(len(idx), dtype=torch.bool))
             self.index.append(idx)
-            self.samplers.append(MipSampler(X[idx] - p.col0, Y[idx] - p.row0, lod[idx], p.size, p.size, lv).to(dtype))
+            self.samplers.append(MipSampler(X[idx] - p.col0, Y[idx] - p.row0, lod[idx], p.size, p.size,
+                                            self.levels[k]).to(dtype))
 
     def pixels(self, k: int) -> torch.Tensor:
         return self.index[k]
@@ -441,6 +464,14 @@ class PatchRenderer:
         """[K_k, 3] encoded values for patch k's pixels from its material [8, size, size]."""
         mat = self.samplers[k].sample(mip_table(patch_maps, self.levels[k]))
         return shade(mat, self.px.subset(self.index[k]), lights, flash_only)
+
+
+def footprint_reach(lod: torch.Tensor, max_level: int) -> torch.Tensor:
+    """Texels (at level 0) from a lookup's centre to the far edge of the texels it reads: at level l the 2x2
+    taps span 2 texels of size 2^l around a centre at least half a texel inside, so 1.5 * 2^l; the coarser
+    trilinear level l1 = floor(lod) + 1 decides."""
+    l1 = (torch.floor(lod.clamp(0, max_level)) + 1).clamp(max=max_level)
+    return 1.5 * torch.pow(2.0, l1.double())
 
 
 def _alignment_levels(row0: int, col0: int) -> int:

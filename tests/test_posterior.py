@@ -43,6 +43,21 @@ def test_blend_of_split_is_identity(n, p, pad):
     torch.testing.assert_close(P.blend_patches(P.split_patches(x, patches), patches, n), x)
 
 
+@pytest.mark.parametrize("n,p,pad", [(64, 16, 4), (96, 40, 12), (128, 32, 8)])
+def test_feather_weights_blend_to_identity_and_ramp_at_inner_edges(n, p, pad):
+    patches = P.patch_grid(n, p, pad)
+    w = [P.feather_weights(q, n, pad) for q in patches]
+    x = torch.randn(2, n, n, generator=torch.Generator().manual_seed(1))
+    b = P.Blender(2, n)
+    b.add(P.split_patches(x, patches), patches, w)
+    torch.testing.assert_close(b.result(), x)
+    assert all(float(t.min()) > 0 for t in w)
+    # the weight ramps down toward inner window edges only
+    q = patches[len(patches) // 2]
+    t = w[len(patches) // 2][0]
+    assert float(t[q.size // 2, q.size // 2]) == 1.0 and float(t[0, q.size // 2]) < 0.2
+
+
 def test_patches_overlap_by_the_padding():
     patches = P.patch_grid(128, 32, 8)
     assert patches[0].size == 48
@@ -110,6 +125,13 @@ def test_one_dps_step_lowers_the_photometric_loss(tiny):
 
     assert loss_at(x_g) < 0.9 * loss_at(x_f)
     assert info.loss > 0
+
+
+def test_every_masked_pixel_guides_some_patch(tiny):
+    c, px, lights, gt, mu = tiny
+    for kw in (dict(p=32, p_pad=8), dict(p=16, p_pad=4), dict(p=32, no_overlap=True)):
+        dps = P.PatchDPS(GaussianDenoiser(mu), px, lights, 64, settings(**kw))
+        assert dps.pixel_coverage == 1.0, kw
 
 
 def test_guidance_gradient_matches_finite_differences(tiny):

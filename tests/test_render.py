@@ -223,3 +223,28 @@ def test_minified_checkerboard_is_filtered_by_mipmaps():
     mat = mr.material(maps)
     assert float(RD.lod_of(px, n).min()) > 4
     np.testing.assert_allclose(mat[:, 0].numpy(), 0.5, atol=1e-6)
+
+
+def test_interior_only_patch_pixels_render_exactly_as_the_full_map(template):
+    from dora_face.core.synth import face_centre
+
+    n = 128
+    target = face_centre(template)
+    cam = Camera(w=200, h=150, fl_x=230, fl_y=230, cx=100, cy=75,
+                 c2w=look_at(target + 40 * np.array([0.3, 0.1, 0.95]), target))
+    px = RD.PixelSet.from_gbuffers(R.rasterize_views(template.mesh, [cam]))
+    g = torch.Generator().manual_seed(2)
+    maps = torch.nn.functional.interpolate(torch.rand(1, 8, 32, 32, generator=g), size=(n, n), mode="bilinear")[0]
+    maps[6] += 1
+    lights = RD.Lights(torch.tensor([2500.0] * 3), torch.tensor(sh_coeffs(4), dtype=torch.float32))
+    full = RD.MapRenderer(px, n).render(maps, lights)
+    patches = [RD.Patch(32, 32, 64), RD.Patch(0, 64, 64)]
+    everything = RD.PatchRenderer(px, n, patches)
+    inner = RD.PatchRenderer(px, n, patches, interior_only=True)
+    for k, p in enumerate(patches):
+        sub = maps[:, p.row0:p.row0 + p.size, p.col0:p.col0 + p.size]
+        out = inner.render(k, sub, lights)
+        assert 0.6 * len(everything.pixels(k)) < len(inner.pixels(k)) <= len(everything.pixels(k))
+        ex = inner.exact[k]
+        assert ex.float().mean() > 0.6
+        assert float((out - full[inner.pixels(k)])[ex].abs().max()) < 1e-5
