@@ -13,6 +13,7 @@ from pathlib import Path
 import bpy
 from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 
+from ..core.api import DEMO_PRIOR  # core.api imports no torch: the preferences stay light
 from . import ROOT_PACKAGE, deps
 
 
@@ -117,10 +118,6 @@ def cuda_text(state: str, detail: str) -> str:
 def status_rows() -> list[tuple[str, str, bool, bool]]:
     """(name, version text, found, required) per dependency: what draw() shows."""
     return [(s.dist, s.version or "not installed", s.found, s.required) for s in deps.status()]
-
-
-# The path core.prior.checkpoint.DEMO_PRIOR names; mirrored here because that module imports torch.
-DEMO_PRIOR = Path(__file__).resolve().parents[1] / "core" / "prior" / "weights" / "demo_prior.safetensors"
 
 
 def shipped_prior() -> Path | None:

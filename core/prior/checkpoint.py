@@ -23,6 +23,7 @@ from typing import Any
 
 import torch
 
+from ..api import DEMO_PRIOR  # one definition, importable without torch
 from ..errors import DoraError
 from ..fileio import atomic_path
 from ..maps import LAYOUT
@@ -31,7 +32,7 @@ from .edm import Prior
 
 FORMAT = "dora-prior-v1"
 STATE_FORMAT = "dora-prior-train-state-v1"
-DEMO_PRIOR = Path(__file__).resolve().parent / "weights" / "demo_prior.safetensors"
+
 
 __all__ = ["Prior", "load_prior", "save_prior", "read_metadata", "DEMO_PRIOR", "train_state_path",
            "save_train_state", "load_train_state"]
