@@ -43,12 +43,11 @@ DEFAULT_OPTIMIZE_STEPS = 300
 
 
 def default_tiling(resolution: int, device: str) -> tuple[int, int]:
-    """(p, p_pad). CPU: 4x4 tiles with 1/8 padding (measured, see README "Speed"); CUDA: the paper's
-    448 + 2 * 64 = 576 at 4K, scaled with the resolution."""
+    """(p, p_pad). CPU: 256 + 2 * 32 = 320^2 windows (at 1K a 4 x 4 grid; at 4K 16 x 16, so memory is set by
+    the window and the batch, not by the map), N/4 for smaller maps. CUDA: the paper's 448 + 2 * 64 = 576."""
     if device == "cuda":
-        p = max(64, int(round(resolution * 448 / 4096 / 16)) * 16)
-        return p, max(8, p // 7 // 8 * 8)
-    p = max(32, resolution // 4)
+        return (448, 64) if resolution >= 2048 else (max(32, resolution // 4), max(4, resolution // 32))
+    p = min(256, max(32, resolution // 4))
     return p, max(4, p // 8)
 
 
@@ -567,8 +566,9 @@ def add_reconstruct_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=None,
                    help=f"sampling steps (dps, default {DEFAULT_DPS_STEPS}) or iterations (optimize, default "
                         f"{DEFAULT_OPTIMIZE_STEPS})")
-    p.add_argument("--patch", type=int, default=None, help="tile size p (default: N/4 on CPU)")
-    p.add_argument("--pad", type=int, default=None, help="overlap padding p_pad (default: p/8 on CPU)")
+    p.add_argument("--patch", type=int, default=None,
+                   help="tile size p (default on CPU: 256, N/4 for smaller maps; CUDA: 448)")
+    p.add_argument("--pad", type=int, default=None, help="overlap padding p_pad (default on CPU: p/8; CUDA: 64)")
     p.add_argument("--zeta", type=float, default=1.0, help="guidance strength zeta' (zeta_t = zeta'/sqrt(L_pho))")
     p.add_argument("--views", type=int, default=20, help="training views V, sampled uniformly")
     p.add_argument("--holdout", type=int, default=0, help="frames K left out for `dora evaluate`")
