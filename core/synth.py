@@ -10,7 +10,7 @@ deterministic for a seed.
 
 Written as a capture folder (transforms.json, image/, mask/, mesh.obj,
 lighting.json) with gt/ maps and a contact sheet of all frames
-(`contact_sheet.jpg`).
+(`contact_sheet.png`).
 """
 
 from __future__ import annotations
@@ -175,7 +175,7 @@ def make_synthetic_capture(out: str | Path, cfg: SynthConfig | None = None, temp
     write_capture(out, cams, images, mesh, masks, stored,
                   extra={"dora_synthetic": {"seed": cfg.seed, "map_resolution": cfg.map_resolution,
                                             "noise": cfg.noise}})
-    contact_sheet(images, out / "contact_sheet.jpg")
+    contact_sheet(images, out / "contact_sheet.png")
     return out
 
 

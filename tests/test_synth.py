@@ -15,7 +15,7 @@ def test_synthetic_capture_is_a_valid_capture_with_truth(tiny_capture_dir):
     assert len(c) == 8 and c.lighting.complete and c.gt_dir is not None
     gt = read_maps(c.gt_dir)
     assert gt.resolution == 64
-    assert (tiny_capture_dir / "contact_sheet.jpg").is_file()
+    assert (tiny_capture_dir / "contact_sheet.png").is_file()
     # cameras: 35-45 cm from the face, facing it, yaw spanning both sides
     from dora_face.core.synth import face_centre
     from dora_face.core.mesh import load_template
