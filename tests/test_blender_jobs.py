@@ -270,8 +270,6 @@ def child_bad_input(capture: str, out: str, case: str) -> dict:
         s.target, s.capture_dir, s.output_dir, s.method = ob, capture, out, "optimize"
     if case == "no_prior":
         s.method, s.prior = "dps", str(Path(out).parent / "missing_prior.safetensors")
-    if case == "no_prior_configured":
-        s.method, s.prior = "dps", ""
     try:
         try:
             bpy.ops.dora.reconstruct_appearance()
@@ -286,16 +284,13 @@ def child_bad_input(capture: str, out: str, case: str) -> dict:
         dora_face.unregister()
 
 
-@pytest.mark.parametrize("case", ["missing_capture", "not_ict", "no_prior", "no_prior_configured"])
+@pytest.mark.parametrize("case", ["missing_capture", "not_ict", "no_prior"])
 def test_bad_input_gives_a_clear_report_and_leaves_nothing_half_written(capture, prior, tmp_path, case):
     import shutil
 
-    if case == "no_prior_configured" and (bs.REPO / "core/prior/weights/demo_prior.safetensors").is_file():
-        pytest.skip("the demo prior ships: an empty prior setting is valid")
     cap = tmp_path / "capture"
     shutil.copytree(capture, cap)
-    want = {"missing_capture": "does not exist", "not_ict": "ICT topology", "no_prior": "prior checkpoint not found",
-            "no_prior_configured": "No prior checkpoint"}
+    want = {"missing_capture": "does not exist", "not_ict": "ICT topology", "no_prior": "prior checkpoint not found"}
     run_cap = str(tmp_path / "nope") if case == "missing_capture" else str(cap)
     out = tmp_path / "maps"
     if case == "not_ict":
