@@ -77,7 +77,8 @@ def observed_texels(capture: Capture, frames: list[int], resolution: int) -> np.
 
 
 def patch_borders(resolution: int, report: dict) -> list[int]:
-    """Row/column indices where a patch window starts or ends (excluding the map edges)."""
+    """Row/column indices where a patch window starts or ends, and the tile boundaries between them
+    (excluding the map edges): wherever two patches' estimates can meet."""
     from .posterior import patch_grid
     from .reconstruct import default_tiling
 
@@ -87,7 +88,7 @@ def patch_borders(resolution: int, report: dict) -> list[int]:
     if pad is None:
         pad = default_tiling(resolution, "cpu")[1]
     lines = set()
-    for q in patch_grid(resolution, p, pad):
+    for q in patch_grid(resolution, p, pad) + patch_grid(resolution, p, 0):
         lines.update({q.row0, q.row0 + q.size})
     return sorted(l for l in lines if 0 < l < resolution)
 

@@ -86,15 +86,18 @@ def blend_patches(xp: torch.Tensor, patches: list[Patch], resolution: int) -> to
     return b.result()
 
 
-def feather_weights(patch: Patch, resolution: int, p_pad: int) -> torch.Tensor:
-    """[1, s, s] blend weights of a patch window: 1 inside, a linear ramp over the 2 p_pad texels next to
-    every window edge that is not a map edge. Neighbouring windows overlap by 2 p_pad, so their ramps
-    sum to one there (a partition of unity, as in Mixture of Diffusers' weighted tiles)."""
+def feather_weights(patch: Patch, resolution: int, p_pad: int, margin: int | None = None) -> torch.Tensor:
+    """[1, s, s] blend weights of a patch window: 1 inside; next to every window edge that is not a map edge,
+    0 over the outer `margin` texels (where the UNet saw the least context), then a linear ramp up to the
+    2 p_pad - margin mark. Neighbouring windows overlap by at least 2 p_pad, and two ramps that meet there
+    sum to one (a partition of unity, as in Mixture of Diffusers' weighted tiles, which the paper cites)."""
     s = patch.size
-    d = torch.arange(s, dtype=torch.float64)
     if p_pad <= 0:
         return torch.ones(1, s, s)
-    ramp = lambda dist: ((dist + 0.5) / (2 * p_pad)).clamp(max=1.0)
+    m = p_pad // 4 if margin is None else margin
+    m = min(m, p_pad - 1)
+    d = torch.arange(s, dtype=torch.float64)
+    ramp = lambda dist: ((dist - m + 0.5) / (2 * (p_pad - m))).clamp(0.0, 1.0)
 
     def profile(start: int) -> torch.Tensor:
         w = torch.ones(s, dtype=torch.float64)
@@ -143,6 +146,7 @@ class DPSSettings:
     guidance: str = "dps"  # "dps" | "x0"
     no_overlap: bool = False
     blend: str = "feather"  # "feather" (weighted, no seams) | "mean" (the paper's binary masks)
+    feather_margin: int | None = None  # texels of zero weight at inner window edges (None: p_pad // 4)
     batch: int = 4  # patches per denoiser call
     bf16: bool = True  # bf16 autocast for the denoiser (CPU AMX / CUDA)
     seed: int = 0
@@ -206,7 +210,7 @@ class PatchDPS:
         if settings.blend not in ("feather", "mean"):
             raise SettingsError(f"blend must be 'feather' or 'mean' (got {settings.blend!r}).")
         self.weights = None if settings.blend == "mean" else [
-            feather_weights(q, resolution, pad).to(self.device) for q in self.patches]
+            feather_weights(q, resolution, pad, settings.feather_margin).to(self.device) for q in self.patches]
         self.uv = uv_grid(resolution).to(self.device)
         self.uv_patches = split_patches(self.uv, self.patches)
         self.sigmas = karras_sigmas(settings.steps, settings.sigma_min, settings.sigma_max, settings.rho)

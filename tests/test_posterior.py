@@ -51,11 +51,14 @@ def test_feather_weights_blend_to_identity_and_ramp_at_inner_edges(n, p, pad):
     b = P.Blender(2, n)
     b.add(P.split_patches(x, patches), patches, w)
     torch.testing.assert_close(b.result(), x)
-    assert all(float(t.min()) > 0 for t in w)
+    total = torch.zeros(1, n, n)
+    for q, t in zip(patches, w):
+        total[:, q.row0:q.row0 + q.size, q.col0:q.col0 + q.size] += t
+    assert float(total.min()) > 0  # every texel keeps some weight
     # the weight ramps down toward inner window edges only
     q = patches[len(patches) // 2]
     t = w[len(patches) // 2][0]
-    assert float(t[q.size // 2, q.size // 2]) == 1.0 and float(t[0, q.size // 2]) < 0.2
+    assert float(t[q.size // 2, q.size // 2]) == 1.0 and float(t[0, q.size // 2]) == 0.0
 
 
 def test_patches_overlap_by_the_padding():

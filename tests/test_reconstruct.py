@@ -142,3 +142,25 @@ def test_evaluate_reports_held_out_and_map_metrics(tiny_capture_dir, tiny_prior,
     assert m["image_metrics_on"] == "held-out views" and len(m["per_view"]) == 2
     for k in ("psnr", "ssim", "diffuse_psnr", "specular_psnr", "normal_angle_deg", "seam_score_diffuse"):
         assert np.isfinite(m[k]), k
+
+
+def test_seam_score_sees_a_step_at_a_patch_border_and_not_in_smooth_noise():
+    from dora_face.core.evaluate import patch_borders, seam_score
+
+    n = 256
+    report = {"settings": {"p": 64, "p_pad": 8}}
+    borders = patch_borders(n, report)
+    assert {120, 128, 136} <= set(borders)  # an inner tile boundary and the window edges around it
+    g = torch.Generator().manual_seed(0)
+    smooth = torch.nn.functional.avg_pool2d(torch.rand(3, n + 6, n + 6, generator=g)[None], 7, 1)[0]
+    mask = np.ones((n, n), bool)
+    s0 = seam_score(smooth, borders, mask)
+    assert 0.8 < s0 < 1.2
+    # independent patches: every 64x64 tile carries its own small offset
+    tiles = 0.05 * torch.randn(3, n // 64, n // 64, generator=g)
+    stepped = smooth + tiles.repeat_interleave(64, 1).repeat_interleave(64, 2)
+    assert seam_score(stepped, borders, mask) > 1.3  # the 10% target would flag it
+    # unobserved texels do not count
+    mask[:, :] = False
+    mask[4:60, 4:60] = True
+    assert seam_score(stepped, borders, mask) == pytest.approx(seam_score(smooth, borders, mask), rel=1e-6)

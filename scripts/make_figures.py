@@ -1,0 +1,102 @@
+"""Make the comparison pictures in docs/images from reconstruction folders.
+
+    python scripts/make_figures.py maps OUT.png CAPTURE DIR[:LABEL] ... [--crop ROW COL SIZE]
+        one row per folder (truth first): diffuse (sRGB), specular, normal, each full and a 1:1 crop
+
+    python scripts/make_figures.py seams OUT.png DIR_A DIR_B --labels A B [--crop ROW COL SIZE]
+        diffuse crops around a patch corner, side by side, with the patch-window borders marked
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+from PIL import Image, ImageDraw
+
+from dora_face.core.evaluate import patch_borders
+from dora_face.core.fileio import linear_to_srgb, read_json
+from dora_face.core.maps import read_maps
+
+
+def _tiles(folder: Path, crop: tuple[int, int, int], tile: int) -> list[np.ndarray]:
+    m = read_maps(folder)
+    hwc = lambda t: t.numpy().transpose(1, 2, 0)
+    imgs = [hwc(linear_to_srgb(m.diffuse)), np.repeat(hwc(m.specular), 3, 2), hwc((m.normal + 1) / 2)]
+    r, c, s = crop
+    out = []
+    for a in imgs:
+        out.append(_fit(a, tile))
+        out.append(_fit(a[r:r + s, c:c + s], tile, nearest=True))
+    return out
+
+
+def _fit(a: np.ndarray, tile: int, nearest: bool = False) -> np.ndarray:
+    im = Image.fromarray((np.clip(a, 0, 1) * 255 + 0.5).astype(np.uint8))
+    im = im.resize((tile, tile), Image.NEAREST if nearest else Image.LANCZOS)
+    return np.asarray(im)
+
+
+def _label(img: np.ndarray, text: str) -> np.ndarray:
+    im = Image.fromarray(img)
+    d = ImageDraw.Draw(im)
+    d.rectangle([0, 0, 8 + 7 * len(text), 16], fill=(0, 0, 0))
+    d.text((4, 2), text, fill=(255, 255, 255))
+    return np.asarray(im)
+
+
+def maps_figure(out: Path, capture: Path, dirs: list[str], crop, tile: int = 256) -> None:
+    rows = []
+    entries = [(capture / "gt", "truth")] + [(Path(d.split(":")[0]), d.split(":")[1] if ":" in d else Path(d).name)
+                                            for d in dirs]
+    for folder, label in entries:
+        t = _tiles(folder, crop, tile)
+        t[0] = _label(t[0], label)
+        rows.append(np.concatenate(t, 1))
+    Image.fromarray(np.concatenate(rows, 0)).save(out)
+
+
+def seams_figure(out: Path, dirs: list[Path], labels: list[str], crop, tile: int = 384) -> None:
+    panels = []
+    for folder, label in zip(dirs, labels):
+        m = read_maps(folder)
+        rep = read_json(folder / "report.json") if (folder / "report.json").is_file() else {}
+        d = linear_to_srgb(m.diffuse).numpy().transpose(1, 2, 0)
+        r, c, s = crop
+        img = _fit(d[r:r + s, c:c + s], tile, nearest=True).copy()
+        scale = tile / s
+        for b in patch_borders(m.resolution, rep):
+            for lo, axis in ((r, 0), (c, 1)):
+                if lo <= b < lo + s:
+                    k = int((b - lo) * scale)
+                    if axis == 0:
+                        img[k, ::6] = (255, 255, 0)
+                    else:
+                        img[::6, k] = (255, 255, 0)
+        panels.append(_label(img, label))
+    Image.fromarray(np.concatenate(panels, 1)).save(out)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    sub = ap.add_subparsers(dest="what", required=True)
+    a = sub.add_parser("maps")
+    a.add_argument("out", type=Path)
+    a.add_argument("capture", type=Path)
+    a.add_argument("dirs", nargs="+")
+    a.add_argument("--crop", type=int, nargs=3, default=(300, 380, 128))
+    b = sub.add_parser("seams")
+    b.add_argument("out", type=Path)
+    b.add_argument("dirs", type=Path, nargs="+")
+    b.add_argument("--labels", nargs="+", required=True)
+    b.add_argument("--crop", type=int, nargs=3, default=(160, 160, 192))
+    args = ap.parse_args()
+    if args.what == "maps":
+        maps_figure(args.out, args.capture, args.dirs, tuple(args.crop))
+    else:
+        seams_figure(args.out, args.dirs, args.labels, tuple(args.crop))
+
+
+if __name__ == "__main__":
+    main()
