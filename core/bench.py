@@ -20,7 +20,7 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def _timeit(fn, repeat: int = 3) -> float:
+def best_time(fn, repeat: int = 3) -> float:
     """Best of `repeat` wall times (s) after one warm-up call."""
     fn()
     best = float("inf")
@@ -107,7 +107,7 @@ def _case_full(q, views: int, resolution: int, threads: int | None):
 
     step()  # builds the backward CSR once
     q.put({"resolution": resolution, "views": views, "pixels": len(px), "setup_s": setup,
-           "forward_s": _timeit(fwd), "forward_backward_s": _timeit(step), "peak_rss_mb": peak_rss_mb()})
+           "forward_s": best_time(fwd), "forward_backward_s": best_time(step), "peak_rss_mb": peak_rss_mb()})
 
 
 def _case_patch(q, views: int, resolution: int, patch: int, threads: int | None):
@@ -142,8 +142,8 @@ def _case_patch(q, views: int, resolution: int, patch: int, threads: int | None)
 
     ours()
     naive()
-    t_ours = _timeit(ours)
-    t_naive = _timeit(naive)
+    t_ours = best_time(ours)
+    t_naive = best_time(naive)
     q.put({"resolution": resolution, "patch": patch, "patch_pixels": len(idx), "setup_s": setup,
            "patch_forward_backward_s": t_ours, "naive_forward_backward_s": t_naive, "speedup": t_naive / t_ours,
            "peak_rss_mb": peak_rss_mb()})
@@ -189,7 +189,7 @@ def measured_bf16_conv_gflops(device: str = "cpu") -> float:
     x = torch.randn(16, 64, 64, 64, device=device).to(memory_format=torch.channels_last)
     flops = 2 * 16 * 64 * 64 * 64 * 64 * 9
     with torch.no_grad(), torch.autocast(device, dtype=torch.bfloat16):
-        t = _timeit(lambda: conv(x), repeat=5)
+        t = best_time(lambda: conv(x), repeat=5)
     return flops / t / 1e9
 
 
@@ -285,7 +285,7 @@ def _case_reconstruct(q, resolution: int, steps: int, prior_path, patch, pad, vi
 
         ours()
         naive_fn()
-        t_o, t_n = _timeit(ours, 2), _timeit(naive_fn, 2)
+        t_o, t_n = best_time(ours, 2), best_time(naive_fn, 2)
         out.update(naive_patch_s=t_n, ours_patch_s=t_o, naive_ratio=t_n / t_o,
                    naive_render_per_step_s=t_n * n_patches)
     q.put(out)

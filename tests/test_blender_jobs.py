@@ -271,17 +271,22 @@ def child_bad_input(capture: str, out: str, case: str) -> dict:
     if case == "no_prior":
         s.method, s.prior = "dps", str(Path(out).parent / "missing_prior.safetensors")
     try:
-        try:
-            bpy.ops.dora.reconstruct_appearance()
-            err = None
-        except RuntimeError as e:
-            err = str(e)
-        files = sorted(str(p.relative_to(out)) for p in Path(out).rglob("*")) if Path(out).exists() else []
-        mats = len(bpy.data.materials)
-        return {"error": err, "files": files, "materials": mats,
-                "state": bpy.context.window_manager.dora_job.state}
+        return _try_reconstruct(out) | {"materials": len(bpy.data.materials)}
     finally:
         dora_face.unregister()
+
+
+def _try_reconstruct(out: str) -> dict:
+    """Press "Reconstruct Appearance" and report the operator's error, the files under `out` and the job state."""
+    import bpy
+
+    try:
+        bpy.ops.dora.reconstruct_appearance()
+        err = None
+    except RuntimeError as e:
+        err = str(e)
+    files = sorted(str(p.relative_to(out)) for p in Path(out).rglob("*")) if Path(out).exists() else []
+    return {"error": err, "files": files, "state": bpy.context.window_manager.dora_job.state}
 
 
 @pytest.mark.parametrize("case", ["missing_capture", "not_ict", "no_prior"])
@@ -314,13 +319,6 @@ def child_bad_input_after_import(capture: str, out: str, prior: str) -> dict:
     (Path(capture) / "mesh.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 0 1\nf 1/1 2/2 3/3\n")
     n_mat = len(bpy.data.materials)
     try:
-        try:
-            bpy.ops.dora.reconstruct_appearance()
-            err = None
-        except RuntimeError as e:
-            err = str(e)
-        files = sorted(str(p.relative_to(out)) for p in Path(out).rglob("*")) if Path(out).exists() else []
-        return {"error": err, "files": files, "new_materials": len(bpy.data.materials) - n_mat,
-                "state": bpy.context.window_manager.dora_job.state}
+        return _try_reconstruct(out) | {"new_materials": len(bpy.data.materials) - n_mat}
     finally:
         dora_face.unregister()

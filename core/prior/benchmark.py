@@ -16,11 +16,11 @@ the fastest of `--reps` runs after one warm-up run.
 from __future__ import annotations
 
 import argparse
-import time
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from ..bench import best_time
 from ..maps import uv_grid
 from .config import PRESETS, get_config
 from .edm import Prior
@@ -53,13 +53,7 @@ def time_pass(prior: Prior, batch: int, size: int, mode: str, bf16: bool, reps: 
         y.square().sum().backward()
         prior.zero_grad(set_to_none=True)
 
-    run()
-    best = float("inf")
-    for _ in range(reps):
-        t = time.perf_counter()
-        run()
-        best = min(best, time.perf_counter() - t)
-    return best
+    return best_time(run, reps)
 
 
 def main(argv: list[str] | None = None) -> int:
