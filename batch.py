@@ -74,7 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--resolution", type=int)
     g.add_argument("--patch", type=int)
     g.add_argument("--pad", type=int)
-    g.add_argument("--zeta", type=float, default=1.0)
+    g.add_argument("--zeta", type=float, help="guidance strength zeta' (default: the core's)")
     g.add_argument("--views", type=int, default=20)
     g.add_argument("--holdout", type=int, default=0)
     g.add_argument("--seed", type=int, default=0)
@@ -133,9 +133,9 @@ def run(args: argparse.Namespace) -> dict:
     else:
         cfg = core_api.ReconstructConfig(
             capture=args.capture, out=out, prior=args.prior, resolution=args.resolution, method=args.method,
-            guidance=args.guidance, steps=args.steps, patch=args.patch, pad=args.pad, zeta=args.zeta,
+            guidance=args.guidance, steps=args.steps, patch=args.patch, pad=args.pad,
             views=args.views, holdout=args.holdout, seed=args.seed, device=args.device, threads=args.threads,
-            force=args.force, ict_dir=args.ict_dir)
+            force=args.force, ict_dir=args.ict_dir, **({} if args.zeta is None else {"zeta": args.zeta}))
         last = [0.0]
 
         def show(job, p):

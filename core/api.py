@@ -21,6 +21,10 @@ import numpy as np
 # in a module without torch, so the Blender preferences can show it without importing torch.
 DEMO_PRIOR = Path(__file__).resolve().parent / "prior" / "weights" / "demo_prior.safetensors"
 
+# zeta', the guidance strength (zeta_t = zeta' / sqrt(L_pho)), for every front end. The paper's 1 goes with its
+# 1000 sampling steps; with our 50 the guidance must act about as strongly in total (README, "Results").
+DEFAULT_ZETA = 1.0
+
 
 @dataclass
 class ReconstructConfig:
@@ -33,7 +37,7 @@ class ReconstructConfig:
     steps: int | None = None  # None: the method's default
     patch: int | None = None  # p; None: chosen default
     pad: int | None = None  # p_pad; None: chosen default
-    zeta: float = 1.0  # zeta' (step size zeta_t = zeta' / sqrt(L_pho))
+    zeta: float = DEFAULT_ZETA  # zeta' (step size zeta_t = zeta' / sqrt(L_pho))
     views: int = 20  # V training views, sampled uniformly
     holdout: int = 0  # K frames left out for evaluation
     no_overlap: bool = False

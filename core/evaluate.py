@@ -24,6 +24,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from .api import DEFAULT_ZETA
 from .capture import Capture, Lighting, load_capture
 from .errors import DoraError
 from .fileio import linear_to_srgb, read_json, write_json
@@ -238,7 +239,7 @@ def add_commands(sub) -> None:
     d.add_argument("--resolution", type=int, default=None)
     d.add_argument("--map-resolution", type=int, default=1024, help="resolution of the synthetic truth maps")
     d.add_argument("--steps", type=int, default=None)
-    d.add_argument("--zeta", type=float, default=1.0)
+    d.add_argument("--zeta", type=float, default=DEFAULT_ZETA)
     d.add_argument("--views", type=int, default=20)
     d.add_argument("--holdout", type=int, default=4)
     d.add_argument("--width", type=int, default=960)

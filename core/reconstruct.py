@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .api import Progress, ProgressFn, ReconstructConfig, ReconstructResult
+from .api import DEFAULT_ZETA, Progress, ProgressFn, ReconstructConfig, ReconstructResult
 from .capture import Capture, Lighting, load_capture
 from .errors import Cancelled, DoraError, SettingsError
 from .fileio import linear_to_srgb, write_image_8bit, write_json
@@ -569,7 +569,7 @@ def add_reconstruct_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--patch", type=int, default=None,
                    help="tile size p (default on CPU: 256, N/4 for smaller maps; CUDA: 448)")
     p.add_argument("--pad", type=int, default=None, help="overlap padding p_pad (default on CPU: p/8; CUDA: 64)")
-    p.add_argument("--zeta", type=float, default=1.0, help="guidance strength zeta' (zeta_t = zeta'/sqrt(L_pho))")
+    p.add_argument("--zeta", type=float, default=DEFAULT_ZETA, help="guidance strength zeta' (zeta_t = zeta'/sqrt(L_pho))")
     p.add_argument("--views", type=int, default=20, help="training views V, sampled uniformly")
     p.add_argument("--holdout", type=int, default=0, help="frames K left out for `dora evaluate`")
     p.add_argument("--no-overlap", action="store_true", help="independent patches (the paper's baseline)")

@@ -9,6 +9,8 @@ from __future__ import annotations
 import bpy
 from bpy.props import (BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty)
 
+from ..core.api import DEFAULT_ZETA  # core.api imports no torch
+
 STUDIO_HDRIS = ["forest", "city", "courtyard", "interior", "night", "studio", "sunrise", "sunset"]
 
 
@@ -47,7 +49,7 @@ class DORA_PG_settings(bpy.types.PropertyGroup):
     steps: IntProperty(name="Steps", default=0, min=0, soft_max=1000, description="Sampling steps; 0: the method's default")
     patch: IntProperty(name="Patch", default=0, min=0, description="Patch size p; 0: default")
     pad: IntProperty(name="Pad", default=-1, min=-1, description="Patch padding p_pad; -1: default")
-    zeta: FloatProperty(name="Zeta'", default=1.0, min=0.0, soft_max=10.0,
+    zeta: FloatProperty(name="Zeta'", default=DEFAULT_ZETA, min=0.0, soft_max=100.0,
                         description="Guidance step size zeta' (zeta_t = zeta' / sqrt(L_pho))")
     views: IntProperty(name="Views", default=20, min=1, description="Training views V, sampled uniformly")
     seed: IntProperty(name="Seed", default=0, min=0)
