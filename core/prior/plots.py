@@ -19,7 +19,10 @@ from ..fileio import write_image_8bit
 
 
 def read_log(path: str | Path) -> dict[str, np.ndarray]:
-    rows = list(csv.DictReader(open(path)))
+    """The loss log by step. A resumed run logs again the steps after its last checkpoint: the later rows win."""
+    with open(path, newline="") as f:
+        by_step = {int(float(r["step"])): r for r in csv.DictReader(f)}
+    rows = [by_step[k] for k in sorted(by_step)]
     step = np.array([float(r["step"]) for r in rows])
     loss = np.array([float(r["loss"]) for r in rows])
     vs = np.array([float(r["step"]) for r in rows if r.get("val_loss")])
