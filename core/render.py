@@ -167,6 +167,14 @@ class PixelSet:
     def __len__(self) -> int:
         return len(self.pix)
 
+    def frame(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The MikkTSpace frame (T, B = sign N x T, N), [K, 3] each; B is computed once (geometry is fixed)."""
+        b = self.__dict__.get("_bitangent")
+        if b is None:
+            b = self.sign[:, None] * torch.cross(self.normal, self.tangent, dim=-1)
+            self.__dict__["_bitangent"] = b
+        return self.tangent, b, self.normal
+
     @staticmethod
     def from_gbuffers(gbuffers, images: list[np.ndarray] | None = None, masks: list[np.ndarray | None] | None = None,
                       device="cpu", dtype=torch.float32) -> "PixelSet":
@@ -235,21 +243,23 @@ def shade(material: torch.Tensor, px: PixelSet, lights: Lights, flash_only: bool
     F_D90 = 0.5 + 2 r, both Burley factors are equal, and Schlick's F = F0.
     `disney_brdf` is the general form; a test checks that both agree.
     """
-    c = material[:, 0:3]
-    s = material[:, 3:4]
-    t = material[:, 4:7]
-    r = material[:, 7:8]
-    N, T = px.normal, px.tangent
-    B = px.sign[:, None] * torch.cross(N, T, dim=-1)
-    n = F.normalize(t[:, 0:1] * T + t[:, 1:2] * B + t[:, 2:3] * N, dim=-1, eps=1e-12)
+    # split, not four slices: one cat in backward instead of a zero-filled [K, 8] gradient per slice
+    c, s, t, r = material.split([3, 1, 3, 1], dim=1)
+    T, B, N = px.frame()
+    t0, t1, t2 = t.split(1, dim=1)
+    n = t0 * T + t1 * B + t2 * N
+    n = n * torch.rsqrt((n * n).sum(-1, keepdim=True).clamp_min(1e-24))
     n_dot_v = (n * px.to_cam).sum(-1, keepdim=True)
     ndv = n_dot_v.clamp(1e-4, 1.0)
-    one_minus5 = (1 - ndv) ** 5
-    fd = 1 + (2 * r - 0.5) * one_minus5
+    om = 1 - ndv
+    om2 = om * om
+    fd = 1 + (2 * r - 0.5) * (om2 * om2 * om)  # products, not pow: cheaper forward and backward
     diffuse = fd * fd * (1 / math.pi)  # times c
-    a2 = (r * r) ** 2
+    r2 = r * r
+    a2 = r2 * r2
     ndv2 = ndv * ndv
-    d = a2 / (math.pi * (ndv2 * (a2 - 1) + 1) ** 2)
+    q = ndv2 * (a2 - 1) + 1
+    d = a2 / (math.pi * (q * q))
     g1 = 2.0 / (1.0 + torch.sqrt(1.0 + a2 * (1.0 / ndv2 - 1.0)))
     spec = d * g1 * g1 * (0.08 * s) / (4 * ndv2)
     k = lights.flash * (px.inv_d2[:, None] * n_dot_v.clamp_min(0.0))  # [K, 3]
