@@ -94,9 +94,14 @@ def patch_borders(resolution: int, report: dict) -> list[int]:
     return sorted(l for l in lines if 0 < l < resolution)
 
 
-def seam_score(x: torch.Tensor, borders: list[int], mask: np.ndarray, offsets=(3, 4, 5, 6)) -> float:
-    """Mean |finite difference| across the patch-window border lines divided by the same on lines a few texels
-    to either side (which see the same kind of content), over observed texel pairs. 1.0 = no seam."""
+def seam_score(x: torch.Tensor, borders: list[int], mask: np.ndarray, offsets=(8, 16)) -> float:
+    """Mean |finite difference| across the patch-window border lines divided by the same on lines 8 and 16
+    texels to either side (which see the same kind of content), over observed texel pairs. 1.0 = no seam.
+
+    The reference lines keep the borders' alignment to powers of two: where a frame has fewer pixels than
+    the map has texels, mipmapped lookups put gradient into 2^k-texel blocks, so a map fitted without a
+    prior differs about 3x more across lines at multiples of 8 than across odd ones (measured on the demo
+    subject), and the borders (multiples of 32 with the default tiling) must not be compared with odd lines."""
     x = x.double()
     m = torch.as_tensor(mask)
     dx = (x[:, :, 1:] - x[:, :, :-1]).abs().sum(0)  # difference between columns j and j+1 at index j
