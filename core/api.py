@@ -22,8 +22,9 @@ import numpy as np
 DEMO_PRIOR = Path(__file__).resolve().parent / "prior" / "weights" / "demo_prior.safetensors"
 
 # zeta', the guidance strength (zeta_t = zeta' / sqrt(L_pho)), for every front end. The paper's 1 goes with its
-# 1000 sampling steps; with our 50 the guidance must act about as strongly in total (README, "Results").
-DEFAULT_ZETA = 1.0
+# 1000 sampling steps; at our 50, the sweep 1 / 3 / 10 / 30 on the demo subject gave held-out PSNR 39.4 / 40.2 /
+# 37.1 / 30.8 dB (docs/reconstruction.md), so 3.
+DEFAULT_ZETA = 3.0
 
 
 @dataclass

@@ -38,6 +38,7 @@ from typing import Callable
 
 import torch
 
+from .api import DEFAULT_ZETA
 from .errors import Cancelled, SettingsError
 from .maps import model_to_maps, uv_grid
 from .render import Lights, Patch, PatchRenderer, PixelSet
@@ -142,7 +143,7 @@ class DPSSettings:
     steps: int = 50
     p: int = 256
     p_pad: int = 32
-    zeta: float = 1.0
+    zeta: float = DEFAULT_ZETA
     guidance: str = "dps"  # "dps" | "x0"
     no_overlap: bool = False
     blend: str = "feather"  # "feather" (weighted, no seams) | "mean" (the paper's binary masks)

@@ -49,7 +49,7 @@ class DORA_PG_settings(bpy.types.PropertyGroup):
     steps: IntProperty(name="Steps", default=0, min=0, soft_max=1000, description="Sampling steps; 0: the method's default")
     patch: IntProperty(name="Patch", default=0, min=0, description="Patch size p; 0: default")
     pad: IntProperty(name="Pad", default=-1, min=-1, description="Patch padding p_pad; -1: default")
-    zeta: FloatProperty(name="Zeta'", default=DEFAULT_ZETA, min=0.0, soft_max=100.0,
+    zeta: FloatProperty(name="Zeta'", default=DEFAULT_ZETA, min=0.0, soft_max=30.0,
                         description="Guidance step size zeta' (zeta_t = zeta' / sqrt(L_pho))")
     views: IntProperty(name="Views", default=20, min=1, description="Training views V, sampled uniformly")
     seed: IntProperty(name="Seed", default=0, min=0)

@@ -123,6 +123,15 @@ def _child_main(argv: list[str]) -> None:
 # ----------------------------------------------------------------------------- shared fixtures' work
 
 
+def op_error(op, *args, **kwargs) -> str | None:
+    """Call a bpy operator; its error report (bpy raises RuntimeError with it), or None when it ran."""
+    try:
+        op(*args, **kwargs)
+        return None
+    except RuntimeError as e:
+        return str(e)
+
+
 def build_zip(out_dir: Path, tool: str = "auto") -> Path:
     spec = importlib.util.spec_from_file_location("_dora_build_extension", REPO / "scripts" / "build_extension.py")
     mod = importlib.util.module_from_spec(spec)

@@ -151,23 +151,11 @@ def child_torch_missing(zip_path: str, capture_dir: str) -> dict:
     s = bpy.context.scene.dora
     s.target, s.capture_dir = ob, capture_dir
     r["poll"] = bpy.ops.dora.reconstruct_appearance.poll()
-    try:
-        bpy.ops.dora.reconstruct_appearance()
-        r["error"] = None
-    except RuntimeError as e:
-        r["error"] = str(e)
+    r["error"] = bs.op_error(bpy.ops.dora.reconstruct_appearance)
     s.capture_dir = str(Path(capture_dir))
-    try:
-        bpy.ops.dora.import_capture()
-        r["import_error"] = None
-    except RuntimeError as e:
-        r["import_error"] = str(e)
+    r["import_error"] = bs.op_error(bpy.ops.dora.import_capture)
     r["install_poll"] = bpy.ops.dora.install_dependencies.poll()
-    try:
-        bpy.ops.dora.install_dependencies()
-        r["install_error"] = None
-    except RuntimeError as e:
-        r["install_error"] = str(e)
+    r["install_error"] = bs.op_error(bpy.ops.dora.install_dependencies)
     addon_utils.disable(MODULE)
     r["after_disable"] = bs.leftovers(MODULE)
     return r

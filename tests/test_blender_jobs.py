@@ -280,11 +280,7 @@ def _try_reconstruct(out: str) -> dict:
     """Press "Reconstruct Appearance" and report the operator's error, the files under `out` and the job state."""
     import bpy
 
-    try:
-        bpy.ops.dora.reconstruct_appearance()
-        err = None
-    except RuntimeError as e:
-        err = str(e)
+    err = bs.op_error(bpy.ops.dora.reconstruct_appearance)
     files = sorted(str(p.relative_to(out)) for p in Path(out).rglob("*")) if Path(out).exists() else []
     return {"error": err, "files": files, "state": bpy.context.window_manager.dora_job.state}
 

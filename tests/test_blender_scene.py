@@ -216,11 +216,7 @@ def child_import_error(capture: str) -> dict:
     try:
         s = bpy.context.scene.dora
         s.capture_dir = capture
-        try:
-            bpy.ops.dora.import_capture()
-            err = None
-        except RuntimeError as e:
-            err = str(e)
+        err = bs.op_error(bpy.ops.dora.import_capture)
         n_objects = len(bpy.data.objects)
         s.capture_dir = ""
         poll = bpy.ops.dora.import_capture.poll()
