@@ -4,7 +4,7 @@
         one row per folder (truth first): diffuse (sRGB), specular, normal, each full and a 1:1 crop
 
     python scripts/make_figures.py seams OUT.png DIR_A DIR_B --labels A B [--crop ROW COL SIZE]
-        diffuse crops around a patch corner, side by side, with the patch-window borders marked
+        crops around a patch corner (diffuse, specular, normal), side by side, patch-window borders marked
 """
 
 from __future__ import annotations
@@ -57,25 +57,31 @@ def maps_figure(out: Path, capture: Path, dirs: list[str], crop, tile: int = 256
     Image.fromarray(np.concatenate(rows, 0)).save(out)
 
 
-def seams_figure(out: Path, dirs: list[Path], labels: list[str], crop, tile: int = 384) -> None:
-    panels = []
+def seams_figure(out: Path, dirs: list[Path], labels: list[str], crop, tile: int = 320) -> None:
+    """One column per folder, one row per map (diffuse sRGB, specular, normal), patch-window borders dotted."""
+    cols = []
     for folder, label in zip(dirs, labels):
         m = read_maps(folder)
         rep = read_json(folder / "report.json") if (folder / "report.json").is_file() else {}
-        d = linear_to_srgb(m.diffuse).numpy().transpose(1, 2, 0)
+        hwc = lambda t: t.numpy().transpose(1, 2, 0)
+        imgs = [hwc(linear_to_srgb(m.diffuse)), np.repeat(hwc(m.specular), 3, 2), hwc((m.normal + 1) / 2)]
         r, c, s = crop
-        img = _fit(d[r:r + s, c:c + s], tile, nearest=True).copy()
         scale = tile / s
-        for b in patch_borders(m.resolution, rep):
-            for lo, axis in ((r, 0), (c, 1)):
-                if lo <= b < lo + s:
-                    k = int((b - lo) * scale)
-                    if axis == 0:
-                        img[k, ::6] = (255, 255, 0)
-                    else:
-                        img[::6, k] = (255, 255, 0)
-        panels.append(_label(img, label))
-    Image.fromarray(np.concatenate(panels, 1)).save(out)
+        rows = []
+        for a in imgs:
+            img = _fit(a[r:r + s, c:c + s], tile, nearest=True).copy()
+            for b in patch_borders(m.resolution, rep):
+                for lo, axis in ((r, 0), (c, 1)):
+                    if lo <= b < lo + s:
+                        k = int((b - lo) * scale)
+                        if axis == 0:
+                            img[k, ::6] = (255, 255, 0)
+                        else:
+                            img[::6, k] = (255, 255, 0)
+            rows.append(img)
+        rows[0] = _label(rows[0], label)
+        cols.append(np.concatenate(rows, 0))
+    Image.fromarray(np.concatenate(cols, 1)).save(out)
 
 
 def main() -> None:
