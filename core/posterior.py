@@ -13,11 +13,12 @@ inside the map so every patch has the same size); each patch takes a DPS step:
 and the overlapping results are averaged back. The paper's Eq. 17 averages with
 binary masks (each texel the plain mean of the patches covering it,
 `blend="mean"`); we default to `blend="feather"`, the same mean weighted by a
-linear ramp over the 2 p_pad texels next to each inner window edge (weights
-that sum to one across an overlap, as in Mixture of Diffusers, which the paper
-cites): a UNet sees less context near its window edge, and with binary masks
-the window edges showed as seams (measured seam score 1.87 with the demo prior
-at 1K, see README "Results"). The paper writes DPS for the variance-preserving
+ramp next to each inner window edge (zero over its outer p_pad / 4 texels,
+then linear; weights that sum to one across an overlap, as in Mixture of
+Diffusers, which the paper cites): a UNet sees less context near its window
+edge, and with binary masks the window edges showed as seams (seam score 1.19
+vs 0.95 feathered, the truth's own 0.94, on the demo subject at 1K, with the
+same map quality otherwise; docs/reconstruction.md). The paper writes DPS for the variance-preserving
 parameterization; in EDM's sigma parameterization (x = x0 + sigma eps) the
 same update carries the factor s_t = sqrt((1 + sigma_t^2)(1 + sigma_{t-1}^2)),
 which is what converting x^VP = x^VE / sqrt(1 + sigma^2) on both sides gives.
