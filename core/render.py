@@ -431,41 +431,51 @@ class PatchRenderer:
         self.index: list[torch.Tensor] = []
         self.samplers: list[MipSampler] = []
         self.levels: list[int] = []
-        sels, margins = [], []
-        for p in patches:
+        # Per patch only the pixels inside its window (their indices and margins): memory grows with the
+        # pixels, not with pixels x patches (a dense [patches, pixels] table was 12 GB at 4K).
+        cand, margins = [], []
+        best_m = torch.full_like(X, -float("inf"), dtype=torch.float32)  # the deepest margin of a pixel so far
+        best_k = torch.full(X.shape, -1, dtype=torch.long, device=X.device)
+        for k, p in enumerate(patches):
             sel = (X >= p.col0) & (X < p.col0 + p.size) & (Y >= p.row0) & (Y < p.row0 + p.size)
             if only_masked:
                 sel &= px.mask
+            idx = torch.nonzero(sel).reshape(-1)
             # levels are aligned with the full map's only while the patch origin is a multiple of 2^l
             lv = min(mip_levels_possible(p.size, p.size), _alignment_levels(p.row0, p.col0))
             if max_level is not None:
                 lv = min(lv, max_level)
             self.levels.append(lv)
-            sels.append(sel)
+            cand.append(idx)
             if interior_only:
                 # distance to the nearest patch edge that is not a map edge (there the full map clamps too)
-                inf = torch.full_like(X, float("inf"))
-                d = torch.stack([inf if p.col0 == 0 else X - p.col0, inf if p.row0 == 0 else Y - p.row0,
-                                 inf if p.col0 + p.size >= n else p.col0 + p.size - X,
-                                 inf if p.row0 + p.size >= n else p.row0 + p.size - Y]).amin(0)
-                margins.append(torch.where(sel, d - footprint_reach(lod, lv), torch.full_like(d, -float("inf"))).float())
-        if interior_only:
-            # Keep pixels whose texture footprint lies inside the patch: their render (and gradient) is exactly
-            # the full map's. With overlapping patches the others are inside a neighbour; the rare pixel whose
-            # footprint fits no patch (grazing views) goes to the patch where it is deepest inside.
-            m = torch.stack(margins)  # [P, K]
-            best = m.argmax(0)
-            fits = m >= 0
-            orphan = ~fits.any(0) & torch.stack(sels).any(0)
-            for k in range(len(patches)):
-                sels[k] = fits[k] | (orphan & (best == k))
+                x, y = X[idx], Y[idx]
+                inf = torch.full_like(x, float("inf"))
+                d = torch.stack([inf if p.col0 == 0 else x - p.col0, inf if p.row0 == 0 else y - p.row0,
+                                 inf if p.col0 + p.size >= n else p.col0 + p.size - x,
+                                 inf if p.row0 + p.size >= n else p.row0 + p.size - y]).amin(0)
+                m = (d - footprint_reach(lod[idx], lv)).float()
+                margins.append(m)
+                deeper = m > best_m[idx]  # strict: ties stay with the first patch (as argmax does)
+                best_m[idx[deeper]] = m[deeper]
+                best_k[idx[deeper]] = k
+        # Keep pixels whose texture footprint lies inside the patch: their render (and gradient) is exactly
+        # the full map's. With overlapping patches the others are inside a neighbour; the rare pixel whose
+        # footprint fits no patch (grazing views) goes to the patch where it is deepest inside.
+        orphan = (best_m < 0) & (best_k >= 0)
         self.exact: list[torch.Tensor] = []  # per patch, over pixels(k): the render equals the full map's
         for k, p in enumerate(patches):
-            idx = torch.nonzero(sels[k]).reshape(-1)
-            self.exact.append(margins[k][idx] >= 0 if interior_only else torch.ones(len(idx), dtype=torch.bool))
+            idx = cand[k]
+            if interior_only:
+                keep = (margins[k] >= 0) | (orphan[idx] & (best_k[idx] == k))
+                idx, exact = idx[keep], margins[k][keep] >= 0
+            else:
+                exact = torch.ones(len(idx), dtype=torch.bool)
+            self.exact.append(exact)
             self.index.append(idx)
             self.samplers.append(MipSampler(X[idx] - p.col0, Y[idx] - p.row0, lod[idx], p.size, p.size,
                                             self.levels[k]).to(dtype))
+        del cand, margins, best_m, best_k
 
     def pixels(self, k: int) -> torch.Tensor:
         return self.index[k]

@@ -48,11 +48,11 @@ def row(rec: Path) -> list[str]:
             f"{r['timings_s']['total'] / 60:.1f} min", f"{r['peak_rss_gb']:.2f} GB"]
 
 
-def table(out: Path, names: list[str]) -> str:
-    lines = ["| run | " + " | ".join(COLUMNS) + " |", "| --- |" + " --- |" * len(COLUMNS)]
-    for name in names:
+def table(out: Path, runs: list[tuple[str, str]]) -> str:
+    lines = ["| run | options | " + " | ".join(COLUMNS) + " |", "| --- | --- |" + " --- |" * len(COLUMNS)]
+    for name, opts in runs:
         if (out / name / "metrics.json").is_file():
-            lines.append(f"| {name} | " + " | ".join(row(out / name)) + " |")
+            lines.append(f"| {name} | `{opts}` | " + " | ".join(row(out / name)) + " |")
     return "\n".join(lines)
 
 
@@ -65,13 +65,13 @@ def main() -> int:
     ap.add_argument("--table-only", action="store_true")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    names = []
+    runs = []
     for spec in args.runs:
         name, _, opts = spec.partition("=")
-        names.append(name)
+        runs.append((name, opts))
         if not args.table_only:
             run_one(args.capture, args.out, name, shlex.split(opts), args.holdout)
-    print(table(args.out, names))
+    print(table(args.out, runs))
     return 0
 
 
