@@ -195,6 +195,8 @@ class PatchDPS:
         self.device = torch.device(device)
         if settings.guidance not in ("dps", "x0"):
             raise SettingsError(f"guidance must be 'dps' or 'x0' (got {settings.guidance!r}).")
+        if settings.blend not in ("feather", "mean"):
+            raise SettingsError(f"blend must be 'feather' or 'mean' (got {settings.blend!r}).")
         pad = 0 if settings.no_overlap else settings.p_pad
         if settings.no_overlap and resolution % settings.p:
             raise SettingsError(f"--no-overlap needs a patch size that divides the map resolution "
@@ -209,8 +211,6 @@ class PatchDPS:
             used[self.renderer.pixels(k)] = True
         n_masked = int(px.mask.sum())
         self.pixel_coverage = float(used.sum()) / max(n_masked, 1)  # masked pixels that guide some patch
-        if settings.blend not in ("feather", "mean"):
-            raise SettingsError(f"blend must be 'feather' or 'mean' (got {settings.blend!r}).")
         self.weights = None if settings.blend == "mean" else [
             feather_weights(q, resolution, pad, settings.feather_margin).to(self.device) for q in self.patches]
         self.uv = uv_grid(resolution).to(self.device)

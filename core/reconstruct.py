@@ -78,6 +78,8 @@ def _check_settings(cfg: ReconstructConfig) -> None:
         raise SettingsError(f"--method must be 'dps' or 'optimize' (got {cfg.method!r}).")
     if cfg.guidance not in ("dps", "x0"):
         raise SettingsError(f"--guidance must be 'dps' or 'x0' (got {cfg.guidance!r}).")
+    if cfg.blend not in ("feather", "mean"):
+        raise SettingsError(f"--blend must be 'feather' or 'mean' (got {cfg.blend!r}).")
     if cfg.steps is not None and cfg.steps < 1:
         raise SettingsError(f"--steps must be at least 1 (got {cfg.steps}).")
     if cfg.views < 1:

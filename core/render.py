@@ -475,7 +475,7 @@ class PatchRenderer:
             self.index.append(idx)
             self.samplers.append(MipSampler(X[idx] - p.col0, Y[idx] - p.row0, lod[idx], p.size, p.size,
                                             self.levels[k]).to(dtype))
-        del cand, margins, best_m, best_k
+        self._subsets: dict[int, PixelSet] = {}
 
     def pixels(self, k: int) -> torch.Tensor:
         return self.index[k]
@@ -483,7 +483,15 @@ class PatchRenderer:
     def render(self, k: int, patch_maps: torch.Tensor, lights: Lights, flash_only: bool = False) -> torch.Tensor:
         """[K_k, 3] encoded values for patch k's pixels from its material [8, size, size]."""
         mat = self.samplers[k].sample(mip_table(patch_maps, self.levels[k]))
-        return shade(mat, self.px.subset(self.index[k]), lights, flash_only)
+        return shade(mat, self._subset(k), lights, flash_only)
+
+    def _subset(self, k: int) -> PixelSet:
+        """Patch k's pixels, gathered once (with their bitangents) rather than at every render: the geometry
+        is fixed, and re-gathering cost 0.35 s per DPS step at 1K."""
+        sub = self._subsets.get(k)
+        if sub is None:
+            sub = self._subsets[k] = self.px.subset(self.index[k])
+        return sub
 
 
 def footprint_reach(lod: torch.Tensor, max_level: int) -> torch.Tensor:
