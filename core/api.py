@@ -49,6 +49,12 @@ class ReconstructConfig:
     force: bool = False  # overwrite a non-empty output folder
     ict_dir: Path | None = None  # None: $DORA_ICT_DIR or ../shared/ict
     preview_every: int = 5  # steps between live previews (0: none)
+    # fidelity levers (docs/reconstruction.md, "Data consistency")
+    zeta_taper: float = 0.0  # sigma below which zeta_t tapers linearly to 0 (0: the paper's fixed-length step)
+    warm_start: float = 0.0  # start at this sigma from a quick prior-free fit (0: from pure noise at 80)
+    samples: int = 1  # posterior samples averaged (1: a single sample)
+    refine: int = 0  # Adam iterations of the final data-consistency phase (0: none)
+    fill_smooth: bool = False  # low-pass the prior's fill where the frames hardly see the skin
 
 
 @dataclass

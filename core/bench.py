@@ -212,10 +212,11 @@ def _case_reconstruct(q, resolution: int, steps: int, prior_path, patch, pad, vi
     from torch.utils.flop_counter import FlopCounterMode
 
     from .capture import load_capture
-    from .posterior import DPSSettings, PatchDPS, split_patches
+    from .posterior import Guide, build_context, dps_step, split_patches
     from .raster import default_cache_dir, rasterize_views
     from .reconstruct import _bf16_helps, _load_checked_prior, default_tiling
     from .render import Lights, MapRenderer, PixelSet
+    from .sampling import initial_noise, karras_sigmas
 
     t0 = time.perf_counter()
     cap = load_capture(bench_capture(resolution, views))
@@ -226,25 +227,28 @@ def _case_reconstruct(q, resolution: int, steps: int, prior_path, patch, pad, vi
     lights = Lights.from_lighting(cap.lighting)
     prior = _load_checked_prior(prior_path, torch.device("cpu"))
     p_def, pad_def = default_tiling(resolution, "cpu")
-    s = DPSSettings(steps=max(steps, 2), p=patch or p_def, p_pad=pad if pad is not None else pad_def,
-                    bf16=_bf16_helps(torch.device("cpu")))
-    dps = PatchDPS(prior, px, lights, resolution, s)
+    p_used, pad_used = patch or p_def, pad if pad is not None else pad_def
+    dps = build_context(px, lights, resolution, p_used, pad_used, bf16=_bf16_helps(torch.device("cpu")))
+    s = dps  # batch and bf16 below
+    sigmas = karras_sigmas(max(steps, 2))
+    guide = Guide()
     setup = time.perf_counter() - t0
 
     # FLOPs of one denoiser forward on one batch of patches
-    xp = split_patches(dps.initial(), dps.patches[: s.batch])
+    x = initial_noise((7, resolution, resolution), float(sigmas[0]), 0)
+    xp = split_patches(x, dps.patches[: s.batch])
     with FlopCounterMode(display=False) as fc, torch.no_grad():
         prior(xp, torch.full((len(xp),), 1.0), dps.uv_patches[: s.batch])
     flops_batch = fc.get_total_flops()
     flops_patch = flops_batch / len(xp)
 
-    x = dps.initial()
     rows = []
     for i in range(steps):
         t = time.perf_counter()
-        x, info = dps.step(x, i)
-        info.timings["total"] = time.perf_counter() - t
-        rows.append(info.timings)
+        r = dps_step(prior, x, float(sigmas[i]), float(sigmas[i + 1]), dps, guide)
+        x = r["x"]
+        r["timings"]["total"] = time.perf_counter() - t
+        rows.append(r["timings"])
     # the first step also builds the per-patch sparse transposes: report it apart
     keep = rows[1:] if len(rows) > 1 else rows
     mean = {k: float(np.mean([r[k] for r in keep])) for k in keep[0]}
@@ -252,7 +256,7 @@ def _case_reconstruct(q, resolution: int, steps: int, prior_path, patch, pad, vi
     den_flops = flops_patch * n_patches  # forward, per step
     fwd_bwd_flops = 3 * den_flops  # backward through the network costs about 2 forwards
     out = {"resolution": resolution, "views": views, "pixels": len(px), "masked_pixels": int(px.mask.sum()),
-           "p": s.p, "p_pad": s.p_pad, "patch_size": dps.patches[0].size, "n_patches": n_patches,
+           "p": p_used, "p_pad": pad_used, "patch_size": dps.patches[0].size, "n_patches": n_patches,
            "batch": s.batch, "bf16": s.bf16, "setup_s": setup, "first_step_s": rows[0]["total"],
            "step_s": mean, "denoiser_gflop_per_patch_forward": flops_patch / 1e9,
            "denoiser_gflop_per_step_forward_backward": fwd_bwd_flops / 1e9,

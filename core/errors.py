@@ -37,3 +37,10 @@ class TemplateError(DoraError, FileNotFoundError):
 
 class Cancelled(DoraError):
     """Raised from a progress callback when the user cancelled a job."""
+
+
+def check_cancel(cancel) -> None:
+    """The one cancellation check (a threading.Event or None), called between units of work: per batch of patches
+    while sampling, per iteration in the fits, per stage in the pipeline."""
+    if cancel is not None and cancel.is_set():
+        raise Cancelled()

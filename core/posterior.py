@@ -34,16 +34,17 @@ from __future__ import annotations
 import math
 import threading
 import time
-from dataclasses import dataclass, field
-from typing import Callable
+from dataclasses import dataclass
+from typing import Any, Callable
 
 import torch
+import torch.nn.functional as F
 
 from .api import DEFAULT_ZETA
-from .errors import Cancelled, SettingsError
+from .errors import SettingsError, check_cancel
 from .maps import model_to_maps, uv_grid
-from .render import Lights, Patch, PatchRenderer, PixelSet
-from .sampling import ddim_step, initial_noise, karras_sigmas
+from .render import Lights, MapRenderer, Patch, PatchRenderer, PixelSet
+from .sampling import ddim_step
 
 
 # ============================================================================ tiling
@@ -136,36 +137,92 @@ class Blender:
         return self.acc / torch.where(self.cnt > 0, self.cnt, torch.ones_like(self.cnt))
 
 
+# ============================================================================ the patch context
+
+
+@dataclass
+class PatchContext:
+    """The patch setup of one capture at one map resolution: built once (`build_context`), then reused by every
+    step, every sample and the refinement, as nvdiffrast's RasterizeContext is by every render. Nothing in it
+    changes while sampling."""
+
+    px: PixelSet
+    lights: Lights
+    resolution: int
+    roughness: float
+    patches: list[Patch]
+    renderer: PatchRenderer  # each patch's pixels (the masked pixels whose footprint lies inside it)
+    weights: list[torch.Tensor] | None  # [1, s, s] blend weight per patch; None: binary masks (the mean)
+    uv_patches: torch.Tensor  # [B, 2, s, s] the prior's UV condition per patch
+    pixel_coverage: float  # fraction of masked pixels that guide some patch (1.0 by construction)
+    batch: int = 4  # patches per denoiser call
+    bf16: bool = True  # bf16 autocast for the denoiser (CPU AMX / CUDA)
+    device: torch.device = torch.device("cpu")
+
+    def patch_losses(self, x0p: torch.Tensor, ids: list[int]) -> torch.Tensor:
+        """[B] L_pho of each patch's clean estimate (sum of squared errors over its masked pixels)."""
+        mat = material_from_model(x0p.to(self.px.normal.dtype), self.roughness)
+        out = []
+        for b, k in enumerate(ids):
+            idx = self.renderer.pixels(k)
+            if len(idx) == 0:
+                out.append(mat.sum() * 0.0)
+                continue
+            pred = self.renderer.render(k, mat[b], self.lights)
+            out.append(((pred - self.px.target[idx]) ** 2).sum())
+        return torch.stack(out)
+
+
+def build_context(px: PixelSet, lights: Lights, resolution: int, p: int, p_pad: int, *, roughness: float = 0.4,
+                  blend: str = "feather", no_overlap: bool = False, feather_margin: int | None = None,
+                  batch: int = 4, bf16: bool = True, device="cpu", patches: list[Patch] | None = None) -> PatchContext:
+    if px.target is None:
+        raise ValueError("the PixelSet needs targets (frames)")
+    if blend not in ("feather", "mean"):
+        raise SettingsError(f"blend must be 'feather' or 'mean' (got {blend!r}).")
+    pad = 0 if no_overlap else p_pad
+    if no_overlap and resolution % p:
+        raise SettingsError(f"--no-overlap needs a patch size that divides the map resolution "
+                            f"({p} does not divide {resolution}).")
+    device = torch.device(device)
+    patches = patches if patches is not None else patch_grid(resolution, p, pad)
+    # With overlap, each patch renders only the pixels whose texture footprint lies inside it, so its render and
+    # its guidance gradient are exactly the full map's (no clamped-edge pile-up at patch borders); every such
+    # pixel is inside some patch because p_pad exceeds the footprint.
+    renderer = PatchRenderer(px, resolution, patches, only_masked=True, interior_only=pad > 0)
+    used = torch.zeros(len(px), dtype=torch.bool, device=px.mask.device)
+    for k in range(len(patches)):
+        used[renderer.pixels(k)] = True
+    coverage = float(used.sum()) / max(int(px.mask.sum()), 1)
+    weights = None if blend == "mean" else [
+        feather_weights(q, resolution, pad, feather_margin).to(device) for q in patches]
+    uv_patches = split_patches(uv_grid(resolution).to(device), patches)
+    return PatchContext(px, lights, resolution, roughness, patches, renderer, weights, uv_patches, coverage,
+                        batch, bf16, device)
+
+
 # ============================================================================ DPS
 
 
 @dataclass
-class DPSSettings:
-    steps: int = 50
-    p: int = 256
-    p_pad: int = 32
+class Guide:
+    """How the frames steer the sampler. zeta_t = zeta' / sqrt(L_pho) per patch (the paper's normalized step),
+    times the taper below `taper_sigma`: the normalized step has a fixed length, so near the end, where the
+    denoiser no longer pulls back, it overshoots the minimum and L_pho oscillates; a linear taper
+    (zeta_t * sigma / taper_sigma) lets the steps shrink with the noise level. 0: no taper (the paper)."""
+
     zeta: float = DEFAULT_ZETA
-    guidance: str = "dps"  # "dps" | "x0"
-    no_overlap: bool = False
-    blend: str = "feather"  # "feather" (weighted, no seams) | "mean" (the paper's binary masks)
-    feather_margin: int | None = None  # texels of zero weight at inner window edges (None: p_pad // 4)
-    batch: int = 4  # patches per denoiser call
-    bf16: bool = True  # bf16 autocast for the denoiser (CPU AMX / CUDA)
-    seed: int = 0
-    sigma_min: float = 0.002
-    sigma_max: float = 80.0
-    rho: float = 7.0
-    roughness: float = 0.4
+    mode: str = "dps"  # "dps" (grad w.r.t. x_t, through the denoiser) | "x0" (grad w.r.t. x0_hat)
+    taper_sigma: float = 0.0
 
+    def __post_init__(self):
+        if self.mode not in ("dps", "x0"):
+            raise SettingsError(f"guidance must be 'dps' or 'x0' (got {self.mode!r}).")
 
-@dataclass
-class StepInfo:
-    i: int
-    steps: int
-    sigma: float
-    loss: float  # sum of L_pho over patches at this step (before the update)
-    x0: torch.Tensor | None  # blended clean estimate [7, N, N] (model space), when asked for
-    timings: dict = field(default_factory=dict)
+    def zeta_at(self, sigma: float) -> float:
+        if self.taper_sigma > 0 and sigma < self.taper_sigma:
+            return self.zeta * sigma / self.taper_sigma
+        return self.zeta
 
 
 def guidance_scale(sigma: float, sigma_next: float, guidance: str) -> float:
@@ -180,127 +237,223 @@ def material_from_model(x0: torch.Tensor, roughness: float) -> torch.Tensor:
     return torch.cat([m.diffuse, m.specular, m.normal, m.roughness], dim=-3)
 
 
-class PatchDPS:
-    """The sampler state that does not change between steps: patches, their pixels, the condition."""
+def dps_step(denoiser: Callable, x: torch.Tensor, sigma: float, sigma_next: float, ctx: PatchContext,
+             guide: Guide, want_x0: bool = False, cancel: threading.Event | None = None,
+             extra_args: dict[str, Any] | None = None) -> dict[str, Any]:
+    """One guided DDIM step of the full map [C, N, N], patch batch by patch batch. Returns {"x": x_{t-1},
+    "loss": sum of L_pho over patches, "denoised": blended x0_hat or None, "timings": seconds per part}."""
+    extra_args = extra_args or {}
+    zeta = guide.zeta_at(sigma)
+    scale = guidance_scale(sigma, sigma_next, guide.mode)
+    guided = zeta > 0
+    through = guided and guide.mode == "dps"
+    xp_all = split_patches(x, ctx.patches)
+    out = Blender(x.shape[0], ctx.resolution, x.dtype, x.device)
+    x0_blend = Blender(x.shape[0], ctx.resolution, x.dtype, x.device) if want_x0 else None
+    total = 0.0
+    tm = {"denoise": 0.0, "render": 0.0, "backward": 0.0, "blend": 0.0}
+    for b0 in range(0, len(ctx.patches), ctx.batch):
+        check_cancel(cancel)  # per batch of patches, so that a 4K step stops within seconds
+        ids = list(range(b0, min(b0 + ctx.batch, len(ctx.patches))))
+        xp = xp_all[ids].clone()
+        sig = torch.full((len(ids),), sigma, device=x.device)
+        t0 = time.perf_counter()
+        if through:
+            xp.requires_grad_(True)
+        with torch.set_grad_enabled(through):
+            with torch.autocast(ctx.device.type, dtype=torch.bfloat16, enabled=ctx.bf16):
+                x0 = denoiser(xp, sig, ctx.uv_patches[ids], **extra_args)
+            x0 = x0.to(x.dtype)
+        t1 = time.perf_counter()
+        if guided and guide.mode == "x0":
+            x0 = x0.detach().requires_grad_(True)
+        with torch.set_grad_enabled(guided):
+            losses = ctx.patch_losses(x0, ids)
+        t2 = time.perf_counter()
+        grad = None
+        if guided and bool((losses > 0).any()):
+            grad, = torch.autograd.grad(losses.sum(), xp if through else x0)
+        t3 = time.perf_counter()
+        with torch.no_grad():
+            x0d = x0.detach()
+            nxt = ddim_step(xp.detach(), x0d, sigma, sigma_next)
+            if grad is not None:
+                zeta_t = torch.where(losses > 0, zeta / losses.detach().clamp_min(1e-12).sqrt(),
+                                     torch.zeros_like(losses))
+                nxt = nxt - (zeta_t * scale).view(-1, 1, 1, 1) * grad
+            w = None if ctx.weights is None else [ctx.weights[k] for k in ids]
+            out.add(nxt, [ctx.patches[k] for k in ids], w)
+            if x0_blend is not None:
+                x0_blend.add(x0d, [ctx.patches[k] for k in ids], w)
+        total += float(losses.detach().sum())
+        tm["denoise"] += t1 - t0
+        tm["render"] += t2 - t1
+        tm["backward"] += t3 - t2
+        tm["blend"] += time.perf_counter() - t3
+    t4 = time.perf_counter()
+    x_next = out.result()
+    tm["blend"] += time.perf_counter() - t4
+    return {"x": x_next, "loss": total, "denoised": x0_blend.result() if want_x0 else None, "timings": tm}
 
-    def __init__(self, denoiser: Callable, px: PixelSet, lights: Lights, resolution: int, settings: DPSSettings,
-                 device="cpu", patches: list[Patch] | None = None):
-        if px.target is None:
-            raise ValueError("the PixelSet needs targets (frames)")
-        self.denoiser = denoiser
-        self.px = px
-        self.lights = lights
-        self.n = resolution
-        self.s = settings
-        self.device = torch.device(device)
-        if settings.guidance not in ("dps", "x0"):
-            raise SettingsError(f"guidance must be 'dps' or 'x0' (got {settings.guidance!r}).")
-        if settings.blend not in ("feather", "mean"):
-            raise SettingsError(f"blend must be 'feather' or 'mean' (got {settings.blend!r}).")
-        pad = 0 if settings.no_overlap else settings.p_pad
-        if settings.no_overlap and resolution % settings.p:
-            raise SettingsError(f"--no-overlap needs a patch size that divides the map resolution "
-                                f"({settings.p} does not divide {resolution}).")
-        self.patches = patches if patches is not None else patch_grid(resolution, settings.p, pad)
-        # With overlap, each patch renders only the pixels whose texture footprint lies inside it, so its
-        # render and its guidance gradient are exactly the full map's (no clamped-edge pile-up at patch
-        # borders); every such pixel is inside some patch because p_pad exceeds the footprint.
-        self.renderer = PatchRenderer(px, resolution, self.patches, only_masked=True, interior_only=pad > 0)
-        used = torch.zeros(len(px), dtype=torch.bool, device=px.mask.device)
-        for k in range(len(self.patches)):
-            used[self.renderer.pixels(k)] = True
-        n_masked = int(px.mask.sum())
-        self.pixel_coverage = float(used.sum()) / max(n_masked, 1)  # masked pixels that guide some patch
-        self.weights = None if settings.blend == "mean" else [
-            feather_weights(q, resolution, pad, settings.feather_margin).to(self.device) for q in self.patches]
-        self.uv = uv_grid(resolution).to(self.device)
-        self.uv_patches = split_patches(self.uv, self.patches)
-        self.sigmas = karras_sigmas(settings.steps, settings.sigma_min, settings.sigma_max, settings.rho)
 
-    def patch_losses(self, x0p: torch.Tensor, ids: list[int]) -> torch.Tensor:
-        """[B] L_pho of each patch's clean estimate (sum of squared errors over its masked pixels)."""
-        mat = material_from_model(x0p.to(self.px.normal.dtype), self.s.roughness)
-        out = []
-        for b, k in enumerate(ids):
-            idx = self.renderer.pixels(k)
-            if len(idx) == 0:
-                out.append(mat.sum() * 0.0)
-                continue
-            pred = self.renderer.render(k, mat[b], self.lights)
-            out.append(((pred - self.px.target[idx]) ** 2).sum())
-        return torch.stack(out)
+def sample_dps(denoiser: Callable, x: torch.Tensor, sigmas: torch.Tensor, extra_args: dict[str, Any] | None = None,
+               callback: Callable[[dict[str, Any]], None] | None = None, *, ctx: PatchContext,
+               guide: Guide | None = None, x0_every: int = 0, cancel: threading.Event | None = None) -> torch.Tensor:
+    """Patch-level DPS in core/sampling.py's shape: `x` [C, N, N] is the start already at sigmas[0] (noise, or a
+    warm start plus noise); returns the map at sigmas[-1] (0: the clean estimate). The callback gets
+    sample_ddim's dict plus "loss", "steps" and "timings"; "denoised" is the blended x0_hat every `x0_every`
+    steps and at the last (else None)."""
+    guide = guide or Guide()
+    steps = len(sigmas) - 1
+    for i in range(steps):
+        sigma, sigma_next = float(sigmas[i]), float(sigmas[i + 1])
+        want = x0_every > 0 and (i % x0_every == 0 or i == steps - 1)
+        r = dps_step(denoiser, x, sigma, sigma_next, ctx, guide, want, cancel, extra_args)
+        x = r["x"]
+        if callback is not None:
+            callback({"i": i, "steps": steps, "x": x, "sigma": sigma, "sigma_next": sigma_next,
+                      "denoised": r["denoised"], "loss": r["loss"], "timings": r["timings"]})
+    return x
 
-    def step(self, x: torch.Tensor, i: int, want_x0: bool = False,
-             cancel: threading.Event | None = None) -> tuple[torch.Tensor, StepInfo]:
-        s = self.s
-        sigma = float(self.sigmas[i])
-        sigma_next = float(self.sigmas[i + 1])
-        scale = guidance_scale(sigma, sigma_next, s.guidance)
-        xp_all = split_patches(x, self.patches)
-        out = Blender(x.shape[0], self.n, x.dtype, x.device)
-        x0_blend = Blender(x.shape[0], self.n, x.dtype, x.device) if want_x0 else None
-        total = 0.0
-        tm = {"denoise": 0.0, "render": 0.0, "backward": 0.0, "blend": 0.0}
-        for b0 in range(0, len(self.patches), s.batch):
-            if cancel is not None and cancel.is_set():
-                raise Cancelled()
-            ids = list(range(b0, min(b0 + s.batch, len(self.patches))))
-            xp = xp_all[ids].clone()
-            up = self.uv_patches[ids]
-            sig = torch.full((len(ids),), sigma, device=x.device)
-            t0 = time.perf_counter()
-            guided = s.zeta > 0
-            if guided and s.guidance == "dps":
-                xp.requires_grad_(True)
-            with torch.set_grad_enabled(guided and s.guidance == "dps"):
-                with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=s.bf16):
-                    x0 = self.denoiser(xp, sig, up)
-                x0 = x0.to(x.dtype)
-            t1 = time.perf_counter()
-            if guided and s.guidance == "x0":
-                x0 = x0.detach().requires_grad_(True)
-            with torch.set_grad_enabled(guided):
-                losses = self.patch_losses(x0, ids)
-            t2 = time.perf_counter()
-            if guided and bool((losses > 0).any()):
-                wrt = xp if s.guidance == "dps" else x0
-                grad, = torch.autograd.grad(losses.sum(), wrt)
-            else:
-                grad = None
-            t3 = time.perf_counter()
-            with torch.no_grad():
-                x0d = x0.detach()
-                nxt = ddim_step(xp.detach(), x0d, sigma, sigma_next)
-                if grad is not None:
-                    zeta_t = torch.where(losses > 0, s.zeta / losses.detach().clamp_min(1e-12).sqrt(),
-                                         torch.zeros_like(losses))
-                    nxt = nxt - (zeta_t * scale).view(-1, 1, 1, 1) * grad
-                w = None if self.weights is None else [self.weights[k] for k in ids]
-                out.add(nxt, [self.patches[k] for k in ids], w)
-                if x0_blend is not None:
-                    x0_blend.add(x0d, [self.patches[k] for k in ids], w)
-            total += float(losses.detach().sum())
-            tm["denoise"] += t1 - t0
-            tm["render"] += t2 - t1
-            tm["backward"] += t3 - t2
-            tm["blend"] += time.perf_counter() - t3
-        t4 = time.perf_counter()
-        x_next = out.result()
-        tm["blend"] += time.perf_counter() - t4
-        return x_next, StepInfo(i, len(self.sigmas) - 1, sigma, total, x0_blend.result() if want_x0 else None, tm)
 
-    def initial(self, channels: int = 7) -> torch.Tensor:
-        return initial_noise((channels, self.n, self.n), float(self.sigmas[0]), self.s.seed, self.device)
+def warm_sigmas(steps: int, sigma_start: float, sigma_min: float, rho: float) -> torch.Tensor:
+    """The Karras schedule of `steps` steps from sigma_start (a warm start's noise level) down to sigma_min."""
+    from .sampling import karras_sigmas
 
-    def run(self, callback: Callable[[StepInfo, torch.Tensor], None] | None = None,
-            cancel: threading.Event | None = None, x0_every: int = 0) -> torch.Tensor:
-        """Sample the posterior; returns the final map [7, N, N] in model space."""
-        x = self.initial()
-        steps = len(self.sigmas) - 1
-        for i in range(steps):
-            want = x0_every > 0 and (i % x0_every == 0 or i == steps - 1)
-            x, info = self.step(x, i, want_x0=want, cancel=cancel)
-            if callback is not None:
-                callback(info, x)
-        return x
+    return karras_sigmas(steps, sigma_min, sigma_start, rho)
 
+
+# ============================================================================ data consistency
+
+
+def residual_stats(x: torch.Tensor, px: PixelSet, lights: Lights, roughness: float,
+                   renderer: MapRenderer | None = None) -> dict[str, float]:
+    """Mean square residual over the masked pixels' values (3 per pixel) of a model-space map [7, N, N]."""
+    sub = px if renderer is not None else px.subset(torch.nonzero(px.mask).reshape(-1))
+    mr = renderer or MapRenderer(sub, x.shape[-1])
+    with torch.no_grad():
+        pred = mr.render(material_from_model(x, roughness), lights)
+        r2 = ((pred - mr.px.target) ** 2)
+    return {"residual_ms": float(r2.mean()), "n_values": int(r2.numel())}
+
+
+@dataclass
+class Refine:
+    """The final data-consistency phase: a proximal step in DiffPIR's sense, solved by Adam on the full maps,
+
+        min_x  sum |R(x) - I|^2 / sigma_n^2  +  sum_c |x_c - x_dps,c|^2 / tau_c^2  +  smooth term,
+
+    started from and anchored to the sampler's estimate x_dps (the prior's answer). The anchor lets the data
+    move a texel only as far as they can tell (tau: per channel group, diffuse / specular / normal, model units);
+    specular and normals get tighter anchors because under a co-located flash the frames only weakly separate
+    them from diffuse shading. The smooth term (squared gradient, weighted by 1 - confidence) acts on texels the
+    frames hardly see, so what the prior guessed there cannot turn into speckle."""
+
+    iters: int = 0  # 0: off
+    lr: float = 0.01
+    tau: tuple[float, float, float] = (0.05, 0.02, 0.02)  # diffuse, specular, normal
+    smooth: float = 1.0
+
+
+def refine_maps(x_dps: torch.Tensor, px: PixelSet, lights: Lights, roughness: float, settings: Refine,
+                noise_var: float, confidence: torch.Tensor | None = None, cancel: threading.Event | None = None,
+                callback: Callable[[dict[str, Any]], None] | None = None) -> torch.Tensor:
+    """Run `settings.iters` Adam iterations (cosine learning rate) of the proximal problem above; returns the
+    refined map [7, N, N]. The callback gets {"i", "steps", "x", "chi2"} (chi2 before the update)."""
+    n = x_dps.shape[-1]
+    sub = px.subset(torch.nonzero(px.mask).reshape(-1))
+    mr = MapRenderer(sub, n)
+    n_val = max(sub.target.numel(), 1)
+    dev = x_dps.device
+    tau = torch.tensor([settings.tau[0]] * 3 + [settings.tau[1]] + [settings.tau[2]] * 3, device=dev).view(7, 1, 1)
+    inv_tau2 = 1.0 / tau**2
+    anchor = x_dps.detach().clone()
+    x = anchor.clone().requires_grad_(True)
+    opt = torch.optim.Adam([x], lr=settings.lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(settings.iters, 1), eta_min=settings.lr * 0.05)
+    w_smooth = None
+    if confidence is not None and settings.smooth > 0:
+        w_smooth = (settings.smooth * (1 - confidence.to(dev).clamp(0, 1)))[None] * inv_tau2
+    for it in range(settings.iters):
+        check_cancel(cancel)
+        pred = mr.render(material_from_model(x, roughness), lights)
+        data = ((pred - sub.target) ** 2).sum() / noise_var
+        prox = ((x - anchor) ** 2 * inv_tau2).sum()
+        loss = data + prox
+        if w_smooth is not None:
+            gx = (x[:, :, 1:] - x[:, :, :-1]) ** 2
+            gy = (x[:, 1:, :] - x[:, :-1, :]) ** 2
+            loss = loss + (gx * w_smooth[:, :, 1:]).sum() + (gy * w_smooth[:, 1:, :]).sum()
+        opt.zero_grad()
+        (loss / n_val).backward()
+        opt.step()
+        sched.step()
+        if callback is not None:
+            callback({"i": it, "steps": settings.iters, "x": x.detach(), "chi2": float(data.detach()) / n_val})
+    return x.detach()
+
+
+def estimate_noise_var(px: PixelSet) -> float:
+    """A robust estimate of the frames' noise variance (code values^2, per value) from the frames alone:
+    the median absolute Laplacian (Immerkaer's mask, whose response to white noise has variance 36 sigma^2)
+    over masked pixels whose whole 3x3 neighbourhood is masked, converted with the Gaussian MAD factor.
+    Texture and shading add to the Laplacian too, but the median keeps to the smooth majority."""
+    vals = []
+    k = torch.tensor([[1., -2., 1.], [-2., 4., -2.], [1., -2., 1.]]).view(1, 1, 3, 3)
+    for v, (h, w) in enumerate(px.sizes):
+        sel = px.view == v
+        img = torch.zeros(h * w, 3)
+        m = torch.zeros(h * w)
+        img[px.pix[sel]] = px.target[sel].float().cpu()
+        m[px.pix[sel]] = px.mask[sel].float().cpu()
+        img = img.T.reshape(3, 1, h, w)
+        m = m.reshape(1, 1, h, w)
+        inner = F.conv2d(m, torch.ones(1, 1, 3, 3)) > 8.5
+        lap = F.conv2d(img, k)[:, 0]
+        vals.append(lap[:, inner[0, 0]].reshape(-1))
+    a = torch.cat(vals).abs()
+    if len(a) == 0:
+        return 1e-4
+    sigma = 1.4826 * float(a.median()) / 6.0
+    return max(sigma**2, 1e-8)
+
+
+# ============================================================================ confidence
+
+
+def confidence_map(px: PixelSet, resolution: int, cell: int = 4, scale: float = 1.0) -> torch.Tensor:
+    """[N, N] in [0, 1]: how strongly the training frames constrain each texel.
+
+    Per texel the number of masked pixel observations, each weighted by its foreshortening (n . v: a grazing
+    pixel says little about the normal and mixes several texels), averaged over cells of `cell` x `cell` texels
+    (a pixel's footprint spans a few texels, and a per-texel count would show the sampling grid) and turned into
+    1 - exp(-density / scale): 0 where no frame sees the skin, 0.63 at one full-on observation per texel, near
+    1 at several. Deterministic and free, unlike the spread of several posterior samples, which costs a whole
+    sampling run per sample."""
+    n = resolution
+    m = px.mask
+    cos = (px.normal[m] * px.to_cam[m]).sum(-1).clamp(0, 1).float().cpu()
+    nc = max(1, n // cell)
+    X = (px.X[m] * nc).long().clamp(0, nc - 1).cpu()
+    Y = (px.Y[m] * nc).long().clamp(0, nc - 1).cpu()
+    acc = torch.zeros(nc * nc).index_add_(0, Y * nc + X, cos)
+    density = acc.reshape(1, 1, nc, nc) / float((n / nc) ** 2)
+    up = F.interpolate(density, size=(n, n), mode="bilinear", align_corners=False)[0, 0]
+    return (1 - torch.exp(-up / scale)).clamp(0, 1)
+
+
+def smooth_unobserved(x: torch.Tensor, confidence: torch.Tensor, c0: float = 0.2, blur_sigma: float | None = None
+                      ) -> torch.Tensor:
+    """Where the frames hardly see the skin (confidence below c0), replace the sample by a low-pass of it: the
+    prior's layout (colour, the lips' and nostrils' shapes) stays, its invented speckle and small saturated
+    blobs go. Observed texels are untouched."""
+    n = x.shape[-1]
+    s = blur_sigma if blur_sigma is not None else max(1.0, n / 128)
+    r = int(3 * s)
+    g = torch.exp(-torch.arange(-r, r + 1, dtype=x.dtype) ** 2 / (2 * s * s))
+    g = (g / g.sum()).to(x.device)
+    c = x.shape[0]
+    lp = F.conv2d(F.pad(x[None], (r, r, 0, 0), mode="replicate"), g.view(1, 1, 1, -1).expand(c, 1, 1, -1), groups=c)
+    lp = F.conv2d(F.pad(lp, (0, 0, r, r), mode="replicate"), g.view(1, 1, -1, 1).expand(c, 1, -1, 1), groups=c)[0]
+    w = (confidence.to(x.device) / c0).clamp(0, 1)[None]
+    return w * x + (1 - w) * lp

@@ -28,15 +28,15 @@ import torch
 
 from .api import DEFAULT_ZETA, Progress, ProgressFn, ReconstructConfig, ReconstructResult
 from .capture import Capture, Lighting, load_capture
-from .errors import Cancelled, DoraError, SettingsError
-from .fileio import linear_to_srgb, write_image_8bit, write_json
+from .errors import DoraError, SettingsError, check_cancel
+from .fileio import linear_to_srgb, write_image_8bit, write_json, write_png
 from .maps import LAYOUT, Maps, model_to_maps, write_maps
 from .mesh import ICT_TEMPLATE_ID
 from .raster import default_cache_dir, rasterize_views
 from .render import Lights, MapRenderer, PixelSet
 
 OUTPUT_FILES = ("diffuse_albedo.png", "diffuse_albedo.exr", "specular_albedo.png", "normal.png", "normal.exr",
-                "roughness.png", "lighting.json", "report.json", "preview.png")
+                "roughness.png", "confidence.png", "lighting.json", "report.json", "preview.png")
 
 DEFAULT_DPS_STEPS = 50
 DEFAULT_OPTIMIZE_STEPS = 300
@@ -84,6 +84,9 @@ def _check_settings(cfg: ReconstructConfig) -> None:
         raise SettingsError(f"--steps must be at least 1 (got {cfg.steps}).")
     if cfg.views < 1:
         raise SettingsError(f"--views must be at least 1 (got {cfg.views}).")
+    if cfg.samples < 1 or cfg.refine < 0 or cfg.warm_start < 0 or cfg.zeta_taper < 0:
+        raise SettingsError("--samples must be >= 1, and --refine, --warm-start, --zeta-taper >= 0 (got "
+                            f"{cfg.samples}, {cfg.refine}, {cfg.warm_start}, {cfg.zeta_taper}).")
     if cfg.zeta < 0 or not math.isfinite(cfg.zeta):
         raise SettingsError(f"--zeta must be a finite number >= 0 (got {cfg.zeta}).")
     if cfg.resolution is not None and (cfg.resolution < 16 or cfg.resolution & (cfg.resolution - 1)):
@@ -175,8 +178,7 @@ def estimate_lighting(px: PixelSet, given: Lighting, steps: int = 400, resolutio
     tv = lambda t: (t[:, 1:] - t[:, :-1]).abs().mean() + (t[:, :, 1:] - t[:, :, :-1]).abs().mean()
     history = []
     for it in range(steps):
-        if cancel is not None and cancel.is_set():
-            raise Cancelled()
+        check_cancel(cancel)
         albedo = torch.sigmoid(albedo_logit)
         if est_flash:
             albedo = albedo * (0.25 / (albedo * lum_w).sum(0).median().clamp_min(1e-4))
@@ -248,8 +250,7 @@ def optimize_maps(px: PixelSet, lights: Lights, resolution: int, steps: int, rou
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps, eta_min=0.002)
     npx = max(len(sub), 1)
     for it in range(steps):
-        if cancel is not None and cancel.is_set():
-            raise Cancelled()
+        check_cancel(cancel)
         m = model_to_maps(x, roughness)
         mat = torch.cat([m.diffuse, m.specular, m.normal, m.roughness], 0)
         err = ((mr.render(mat, lights) - sub.target) ** 2).sum()
@@ -276,8 +277,7 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
     emit = progress or (lambda p: None)
 
     def report_stage(stage: str, message: str) -> None:
-        if cancel is not None and cancel.is_set():
-            raise Cancelled()
+        check_cancel(cancel)
         emit(Progress(stage=stage, message=message, elapsed=clock.elapsed))
 
     device = _select_device_and_threads(cfg)
@@ -323,21 +323,28 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
         losses: list[float] = []
         step_times: list[dict] = []
         settings_used: dict
+        fit: dict = {}
         if cfg.method == "dps":
-            x, settings_used = _run_dps(cfg, prior, px, lights, resolution, lighting.roughness, losses, step_times,
-                                        emit, clock, cancel, device)
+            run = _run_dps(cfg, prior, px, lights, resolution, lighting.roughness, emit, clock, cancel, device)
+            x, settings_used, losses, step_times = run["x"], run["settings"], run["losses"], run["step_timings"]
+            confidence, fit = run["confidence"], run["fit"]
         else:
             x, settings_used = _run_optimize(cfg, px, lights, resolution, lighting.roughness, losses, emit, clock,
                                              cancel)
+            from .posterior import confidence_map
+
+            confidence = confidence_map(px, resolution)
+            fit = _fit_stats(x, px, lights, lighting.roughness)
         clock.mark("sample", t)
 
         report_stage("write", f"writing maps to {cfg.out}")
         t = time.perf_counter()
         maps = model_to_maps(x.cpu(), lighting.roughness)
         write_maps(staging, maps)
+        write_png(staging / "confidence.png", confidence.cpu().numpy(), bits=16)
         write_json(staging / "lighting.json", lighting.to_json())
         preview_path = staging / "preview.png"
-        write_preview(preview_path, maps, capture, train_idx, held_idx, lighting)
+        write_preview(preview_path, maps, capture, train_idx, held_idx, lighting, confidence=confidence)
         clock.mark("write", t)
         report = {
             "dora_face_version": _version(),
@@ -358,6 +365,9 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
             "machine": {"torch": torch.__version__, "threads": torch.get_num_threads(), "device": str(device),
                         "cpu": platform.processor() or platform.machine()},
             "texels_observed": int(_observed_texels(px, resolution).sum()),
+            # chi^2 = L_pho / (n sigma_n^2) over the n masked training pixel values (3 per pixel); sigma_n^2
+            # estimated from the frames. ~1 when the maps explain the frames down to the noise.
+            "fit": fit,
         }
         write_json(staging / "report.json", report)
         files = _publish(staging, Path(cfg.out))
@@ -411,8 +421,11 @@ def _load_checked_prior(path: Path | None, device: torch.device):
     return prior
 
 
-def _run_dps(cfg, prior, px, lights, resolution, roughness, losses, step_times, emit, clock, cancel, device):
-    from .posterior import DPSSettings, PatchDPS
+def _run_dps(cfg, prior, px, lights, resolution, roughness, emit, clock, cancel, device) -> dict:
+    """Sampling, refinement and the fill of unobserved texels. Returns {"x" [7, N, N] model space, "settings"
+    (what was used, for report.json), "losses" (L_pho per step), "step_timings", "confidence" [N, N], "fit"}."""
+    from . import posterior as P
+    from .sampling import RHO, SIGMA_MAX, SIGMA_MIN, initial_noise, karras_sigmas
 
     p_def, pad_def = default_tiling(resolution, device.type)
     p = cfg.patch or p_def
@@ -420,30 +433,98 @@ def _run_dps(cfg, prior, px, lights, resolution, roughness, losses, step_times, 
     if pad >= p:
         raise SettingsError(f"--pad ({pad}) must be smaller than --patch ({p}).")
     steps = cfg.steps or DEFAULT_DPS_STEPS
-    s = DPSSettings(steps=steps, p=p, p_pad=pad, zeta=cfg.zeta, guidance=cfg.guidance, no_overlap=cfg.no_overlap,
-                    blend=cfg.blend, seed=cfg.seed, roughness=roughness, bf16=_bf16_helps(device),
-                    batch=4 if device.type == "cpu" else 8)
-    dps = PatchDPS(prior, px, lights, resolution, s, device=device)
+    batch = 4 if device.type == "cpu" else 8
+    ctx = P.build_context(px, lights, resolution, p, pad, roughness=roughness, blend=cfg.blend,
+                          no_overlap=cfg.no_overlap, batch=batch, bf16=_bf16_helps(device), device=device)
+    guide = P.Guide(zeta=cfg.zeta, mode=cfg.guidance, taper_sigma=cfg.zeta_taper)
+    noise_var = P.estimate_noise_var(px)
+    confidence = P.confidence_map(px, resolution).to(device)
+    samples = max(1, cfg.samples)
+    refine = P.Refine(iters=cfg.refine)
+    total = samples * steps + refine.iters
+    losses: list[float] = []
+    step_times: list[dict] = []
     t_start = time.perf_counter()
+    done = 0
 
-    def cb(info, x):
-        losses.append(info.loss)
-        step_times.append(info.timings)
-        done = info.i + 1
+    def tick(loss: float, message: str, denoised=None) -> None:
+        nonlocal done
+        done += 1
         el = time.perf_counter() - t_start
-        preview = None
-        if info.x0 is not None:
-            preview = _diffuse_preview(info.x0)
-        emit(Progress(stage="sample", step=done, total=steps, loss=info.loss, elapsed=clock.elapsed,
-                      eta=el / done * (steps - done), preview=preview,
-                      message=f"step {done}/{steps}, L_pho {info.loss:.4g}"))
+        emit(Progress(stage="sample", step=done, total=total, loss=loss, elapsed=clock.elapsed,
+                      eta=el / done * (total - done), message=message,
+                      preview=None if denoised is None else _diffuse_preview(denoised)))
 
-    x = dps.run(callback=cb, cancel=cancel, x0_every=cfg.preview_every)
-    used = {"p": p, "p_pad": 0 if cfg.no_overlap else pad, "steps": steps, "n_patches": len(dps.patches),
-            "pixel_coverage": dps.pixel_coverage,
-            "patch_size": dps.patches[0].size, "sigma_max": s.sigma_max, "sigma_min": s.sigma_min, "rho": s.rho,
-            "bf16": s.bf16, "batch": s.batch}
-    return x, used
+    def on_step(d: dict) -> None:
+        losses.append(d["loss"])
+        step_times.append(d["timings"])
+        tick(d["loss"], f"step {d['i'] + 1}/{d['steps']}, L_pho {d['loss']:.4g}", d["denoised"])
+
+    if cfg.warm_start > 0:
+        # WildCap-style: a quick prior-free fit, noised to an intermediate sigma, replaces the pure-noise start
+        # and the steps above that sigma (where the frames cannot be seen through the noise anyway).
+        t = time.perf_counter()
+        x_init = _quick_fit(px, lights, resolution, roughness, cfg.seed, cancel).to(device)
+        clock.mark("warm_start", t)
+        sigmas = karras_sigmas(steps, SIGMA_MIN, cfg.warm_start, RHO)
+    else:
+        x_init = None
+        sigmas = karras_sigmas(steps, SIGMA_MIN, SIGMA_MAX, RHO)
+    xs = []
+    for k in range(samples):
+        x = initial_noise((7, resolution, resolution), float(sigmas[0]), cfg.seed + k, device)
+        if x_init is not None:
+            x = x + x_init
+        xs.append(P.sample_dps(prior, x, sigmas, callback=on_step, ctx=ctx, guide=guide,
+                               x0_every=cfg.preview_every, cancel=cancel))
+    x = torch.stack(xs).mean(0)  # the posterior mean of `samples` samples (one: the sample itself)
+    fit = {"noise_sigma": math.sqrt(noise_var), "noise_source": "estimated from the frames (MAD of the Laplacian)"}
+    after_dps = P.residual_stats(x, px, lights, roughness)
+    fit["chi2_dps"] = after_dps["residual_ms"] / noise_var
+    if samples > 1:
+        fit["sample_spread"] = float(torch.stack(xs).std(0).mean())
+    del xs
+    if refine.iters:
+        t = time.perf_counter()
+        x = P.refine_maps(x, px, lights, roughness, refine, noise_var, confidence, cancel,
+                          callback=lambda d: tick(d["chi2"], f"refine {d['i'] + 1}/{d['steps']}, chi2 {d['chi2']:.3f}"))
+        clock.mark("refine", t)
+    if cfg.fill_smooth:
+        x = P.smooth_unobserved(x, confidence)
+    final = P.residual_stats(x, px, lights, roughness)
+    fit |= {"residual_ms": final["residual_ms"], "n_values": final["n_values"],
+            "chi2": final["residual_ms"] / noise_var}
+    used = {"p": p, "p_pad": 0 if cfg.no_overlap else pad, "steps": steps, "n_patches": len(ctx.patches),
+            "pixel_coverage": ctx.pixel_coverage, "patch_size": ctx.patches[0].size,
+            "sigma_max": float(sigmas[0]), "sigma_min": SIGMA_MIN, "rho": RHO, "bf16": ctx.bf16, "batch": ctx.batch,
+            "zeta_taper": cfg.zeta_taper, "warm_start": cfg.warm_start, "samples": samples,
+            "refine": refine.iters, "refine_lr": refine.lr, "refine_tau": list(refine.tau),
+            "fill_smooth": cfg.fill_smooth}
+    return {"x": x, "settings": used, "losses": losses, "step_timings": step_times, "confidence": confidence,
+            "fit": fit}
+
+
+def _quick_fit(px, lights, resolution, roughness, seed, cancel) -> torch.Tensor:
+    """The warm start's prior-free fit: optimize_maps at N/4 on a fixed random 300k-pixel subset (seconds, not
+    minutes), resampled to N. Model space [7, N, N]."""
+    from .maps import resample
+
+    sel = torch.nonzero(px.mask).reshape(-1)
+    if len(sel) > 300_000:
+        g = torch.Generator().manual_seed(seed)
+        sel = sel[torch.randperm(len(sel), generator=g)[:300_000].to(sel.device)]
+    n = max(16, resolution // 4)
+    x = optimize_maps(px.subset(sel), lights, n, 150, roughness, seed=seed, cancel=cancel)
+    return resample(x, resolution)
+
+
+def _fit_stats(x, px, lights, roughness) -> dict:
+    from .posterior import estimate_noise_var, residual_stats
+
+    noise_var = estimate_noise_var(px)
+    r = residual_stats(x, px, lights, roughness)
+    return {"noise_sigma": math.sqrt(noise_var), "noise_source": "estimated from the frames (MAD of the Laplacian)",
+            "residual_ms": r["residual_ms"], "n_values": r["n_values"], "chi2": r["residual_ms"] / noise_var}
 
 
 def _run_optimize(cfg, px, lights, resolution, roughness, losses, emit, clock, cancel):
@@ -496,8 +577,9 @@ def render_views(maps: Maps, capture: Capture, indices: list[int], lighting: Lig
 
 
 def write_preview(path: Path, maps: Maps, capture: Capture, train_idx: list[int], held_idx: list[int],
-                  lighting: Lighting, tile: int = 320) -> None:
-    """One picture: diffuse, specular, normal; then a frame next to its re-render (held-out if any)."""
+                  lighting: Lighting, tile: int = 320, confidence: torch.Tensor | None = None) -> None:
+    """One picture: diffuse, specular, normal (and the confidence map); then a frame next to its re-render
+    (held-out if any) and the error x 4."""
     from PIL import Image
 
     def fit(a: np.ndarray) -> np.ndarray:
@@ -518,10 +600,13 @@ def write_preview(path: Path, maps: Maps, capture: Capture, train_idx: list[int]
     hwc = lambda t: t.detach().cpu().numpy().transpose(1, 2, 0)
     row1 = [fit(hwc(linear_to_srgb(maps.diffuse))), fit(np.repeat(hwc(maps.specular), 3, 2)),
             fit(hwc((maps.normal + 1) / 2))]
+    if confidence is not None:
+        row1.append(fit(np.repeat(confidence.detach().cpu().numpy()[..., None], 3, 2)))
     view = held_idx[0] if held_idx else train_idx[len(train_idx) // 2]
     frame = capture.load_image(view)
     rendered = render_views(maps, capture, [view], lighting)[0]
     row2 = [fit(frame), fit(rendered), fit(np.abs(frame - rendered) * 4)]
+    row2 += [np.zeros_like(row2[0])] * (len(row1) - len(row2))
     write_image_8bit(path, np.concatenate([np.concatenate(row1, 1), np.concatenate(row2, 1)], 0))
 
 
@@ -535,7 +620,9 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
                             method=args.method, guidance=args.guidance, steps=args.steps, patch=args.patch,
                             pad=args.pad, zeta=args.zeta, views=args.views, holdout=args.holdout,
                             no_overlap=args.no_overlap, blend=args.blend, seed=args.seed, device=args.device,
-                            threads=args.threads, force=args.force, ict_dir=args.ict_dir, preview_every=0)
+                            threads=args.threads, force=args.force, ict_dir=args.ict_dir, preview_every=0,
+                            zeta_taper=args.zeta_taper, warm_start=args.warm_start, samples=args.samples,
+                            refine=args.refine, fill_smooth=args.fill_smooth)
     bar = None
 
     def progress(p: Progress) -> None:
@@ -577,6 +664,15 @@ def add_reconstruct_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-overlap", action="store_true", help="independent patches (the paper's baseline)")
     p.add_argument("--blend", choices=["feather", "mean"], default="feather",
                    help="overlap blending: feathered weights (default) or the paper's plain mean")
+    p.add_argument("--zeta-taper", type=float, default=0.0,
+                   help="sigma below which the guidance step tapers linearly to 0 (0: off)")
+    p.add_argument("--warm-start", type=float, default=0.0,
+                   help="start sampling at this sigma from a quick prior-free fit (0: from noise)")
+    p.add_argument("--samples", type=int, default=1, help="posterior samples averaged into the result")
+    p.add_argument("--refine", type=int, default=0,
+                   help="iterations of the final data-consistency phase (0: none)")
+    p.add_argument("--fill-smooth", action="store_true",
+                   help="low-pass the prior's fill where the frames hardly see the skin")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     p.add_argument("--threads", type=int, default=None, help="CPU threads for torch")

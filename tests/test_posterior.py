@@ -11,7 +11,7 @@ from dora_face.core.errors import Cancelled, SettingsError
 from dora_face.core.maps import maps_to_model, read_maps
 from dora_face.core.raster import rasterize_views
 from dora_face.core.render import Lights, PixelSet
-from dora_face.core.sampling import karras_sigmas, sample_ddim
+from dora_face.core.sampling import RHO, SIGMA_MIN, initial_noise, karras_sigmas, sample_ddim
 
 
 class GaussianDenoiser(torch.nn.Module):
@@ -103,17 +103,43 @@ def tiny(tiny_capture_dir):
     return c, px, Lights.from_lighting(c.lighting), gt, mu
 
 
-def settings(**kw):
-    base = dict(steps=6, p=32, p_pad=8, batch=4, bf16=False, sigma_max=10.0)
-    base.update(kw)
-    return P.DPSSettings(**base)
+class Setup:
+    """A patch context, guidance and schedule for the tiny capture (what `dora reconstruct` builds)."""
+
+    def __init__(self, den, px, lights, n, steps=6, p=32, p_pad=8, batch=4, zeta=P.DEFAULT_ZETA, guidance="dps",
+                 no_overlap=False, seed=0, sigma_max=10.0, patches=None, taper_sigma=0.0):
+        self.den = den
+        self.ctx = P.build_context(px, lights, n, p, p_pad, no_overlap=no_overlap, batch=batch, bf16=False,
+                                   patches=patches)
+        self.guide = P.Guide(zeta=zeta, mode=guidance, taper_sigma=taper_sigma)
+        self.sigmas = karras_sigmas(steps, SIGMA_MIN, sigma_max, RHO)
+        self.seed = seed
+        self.n = n
+        self.patches = self.ctx.patches
+        self.pixel_coverage = self.ctx.pixel_coverage
+        self.uv_patches = self.ctx.uv_patches
+
+    def initial(self):
+        return initial_noise((7, self.n, self.n), float(self.sigmas[0]), self.seed)
+
+    def step(self, x, i, cancel=None):
+        r = P.dps_step(self.den, x, float(self.sigmas[i]), float(self.sigmas[i + 1]), self.ctx, self.guide,
+                       cancel=cancel)
+        return r["x"], r
+
+    def patch_losses(self, x0p, ids):
+        return self.ctx.patch_losses(x0p, ids)
+
+    def run(self, callback=None, cancel=None):
+        return P.sample_dps(self.den, self.initial(), self.sigmas, callback=callback, ctx=self.ctx,
+                            guide=self.guide, cancel=cancel)
 
 
 def test_one_dps_step_lowers_the_photometric_loss(tiny):
     c, px, lights, gt, mu = tiny
     den = GaussianDenoiser(mu)
-    dps = P.PatchDPS(den, px, lights, 64, settings(zeta=1.0))
-    free = P.PatchDPS(den, px, lights, 64, settings(zeta=0.0))
+    dps = Setup(den, px, lights, 64, zeta=1.0)
+    free = Setup(den, px, lights, 64, zeta=0.0)
     i = 3
     x = dps.initial()
     x = x / float(dps.sigmas[0]) * float(dps.sigmas[i]) + mu  # a sample at noise level sigma_i
@@ -127,13 +153,13 @@ def test_one_dps_step_lowers_the_photometric_loss(tiny):
         return float(dps.patch_losses(x0, ids).sum())
 
     assert loss_at(x_g) < 0.9 * loss_at(x_f)
-    assert info.loss > 0
+    assert info["loss"] > 0
 
 
 def test_every_masked_pixel_guides_some_patch(tiny):
     c, px, lights, gt, mu = tiny
     for kw in (dict(p=32, p_pad=8), dict(p=16, p_pad=4), dict(p=32, no_overlap=True)):
-        dps = P.PatchDPS(GaussianDenoiser(mu), px, lights, 64, settings(**kw))
+        dps = Setup(GaussianDenoiser(mu), px, lights, 64, **kw)
         assert dps.pixel_coverage == 1.0, kw
 
 
@@ -148,7 +174,7 @@ def test_guidance_gradient_matches_finite_differences(tiny):
     def tiny_model(x, sigma, uv):
         return torch.tanh(net(torch.cat([x, uv.to(x.dtype)], 1))) * 0.9
 
-    dps = P.PatchDPS(tiny_model, px64, lights64, 64, settings(), patches=[P.Patch(24, 24, 8)])
+    dps = Setup(tiny_model, px64, lights64, 64, patches=[P.Patch(24, 24, 8)])
     xp = (torch.randn(1, 7, 8, 8, dtype=torch.float64) * 0.3).requires_grad_(True)
     uv = dps.uv_patches.double()
 
@@ -162,9 +188,9 @@ def test_guidance_gradient_matches_finite_differences(tiny):
 def test_sampling_is_deterministic_for_a_seed(tiny):
     c, px, lights, gt, mu = tiny
     den = GaussianDenoiser(mu, blur=True)
-    a = P.PatchDPS(den, px, lights, 64, settings(seed=4)).run()
-    b = P.PatchDPS(den, px, lights, 64, settings(seed=4)).run()
-    d = P.PatchDPS(den, px, lights, 64, settings(seed=5)).run()
+    a = Setup(den, px, lights, 64, seed=4).run()
+    b = Setup(den, px, lights, 64, seed=4).run()
+    d = Setup(den, px, lights, 64, seed=5).run()
     torch.testing.assert_close(a, b, rtol=0, atol=0)
     assert (a - d).abs().max() > 1e-3
 
@@ -172,20 +198,20 @@ def test_sampling_is_deterministic_for_a_seed(tiny):
 def test_no_overlap_equals_sampling_each_patch_independently(tiny):
     c, px, lights, gt, mu = tiny
     den = GaussianDenoiser(mu, blur=True)  # mixes neighbours, so any leak would show
-    s = settings(no_overlap=True, p=32)
-    full = P.PatchDPS(den, px, lights, 64, s)
+    s = dict(no_overlap=True, p=32)
+    full = Setup(den, px, lights, 64, **s)
     assert len(full.patches) == 4 and all(q.size == 32 for q in full.patches)
     x_full = full.run()
     x_T = full.initial()
     for q in full.patches:
-        alone = P.PatchDPS(den, px, lights, 64, s, patches=[q])
+        alone = Setup(den, px, lights, 64, **s, patches=[q])
         x = x_T.clone()
-        for i in range(s.steps):
+        for i in range(len(alone.sigmas) - 1):
             x, _ = alone.step(x, i)
         sl = (slice(None), slice(q.row0, q.row0 + q.size), slice(q.col0, q.col0 + q.size))
         torch.testing.assert_close(x[sl], x_full[sl], rtol=0, atol=1e-6)
     # with overlap, neighbouring patches do talk to each other
-    x_ov = P.PatchDPS(den, px, lights, 64, settings(p=32, p_pad=8)).run()
+    x_ov = Setup(den, px, lights, 64, p=32, p_pad=8).run()
     assert (x_ov - x_full).abs().max() > 1e-3
 
 
@@ -194,13 +220,13 @@ def test_cancel_stops_within_a_step(tiny):
     ev = threading.Event()
     seen = []
 
-    def cb(info, x):
-        seen.append(info.i)
-        if info.i == 1:
+    def cb(d):
+        seen.append(d["i"])
+        if d["i"] == 1:
             ev.set()
 
     with pytest.raises(Cancelled):
-        P.PatchDPS(GaussianDenoiser(mu), px, lights, 64, settings()).run(callback=cb, cancel=ev)
+        Setup(GaussianDenoiser(mu), px, lights, 64).run(callback=cb, cancel=ev)
     assert seen == [0, 1]
 
 
@@ -212,6 +238,94 @@ def test_x0_guidance_needs_no_denoiser_backward(tiny):
             assert not torch.is_grad_enabled()
             return super().forward(x, sigma, uv)
 
-    dps = P.PatchDPS(NoGrad(mu), px, lights, 64, settings(guidance="x0", zeta=1.0))
+    dps = Setup(NoGrad(mu), px, lights, 64, guidance="x0", zeta=1.0)
     x, info = dps.step(dps.initial(), 0)
-    assert torch.isfinite(x).all() and info.loss > 0
+    assert torch.isfinite(x).all() and info["loss"] > 0
+
+
+# ---------------------------------------------------------------------------- the fidelity pieces
+
+
+def test_zeta_taper_is_linear_below_its_sigma_and_off_above():
+    g = P.Guide(zeta=3.0, taper_sigma=0.5)
+    assert g.zeta_at(10.0) == 3.0 and g.zeta_at(0.5) == 3.0
+    assert g.zeta_at(0.25) == pytest.approx(1.5) and g.zeta_at(0.0) == 0.0
+    assert P.Guide(zeta=3.0).zeta_at(0.001) == 3.0  # no taper: the paper's fixed-length step
+    with pytest.raises(SettingsError, match="guidance"):
+        P.Guide(mode="x1")
+
+
+def test_zeta_taper_lowers_the_last_steps_guidance(tiny):
+    """With the taper the final step moves x by less than without it (same start, same sigmas)."""
+    c, px, lights, gt, mu = tiny
+    den = GaussianDenoiser(mu)
+    plain = Setup(den, px, lights, 64, zeta=3.0)
+    taper = Setup(den, px, lights, 64, zeta=3.0, taper_sigma=1.0)
+    free = Setup(den, px, lights, 64, zeta=0.0)
+    i = len(plain.sigmas) - 3
+    x = mu + float(plain.sigmas[i]) * torch.randn(7, 64, 64, generator=torch.Generator().manual_seed(2))
+    step_plain = (plain.step(x, i)[0] - free.step(x, i)[0]).norm()
+    step_taper = (taper.step(x, i)[0] - free.step(x, i)[0]).norm()
+    ratio = float(plain.sigmas[i]) / 1.0
+    assert float(step_taper) == pytest.approx(ratio * float(step_plain), rel=1e-4)
+
+
+def test_refinement_fits_the_frames_and_leaves_unseen_texels_to_the_anchor(tiny):
+    c, px, lights, gt, mu = tiny
+    truth = maps_to_model(gt)
+    g = torch.Generator().manual_seed(0)
+    start = truth + 0.15 * torch.nn.functional.avg_pool2d(torch.randn(1, 7, 64, 64, generator=g), 5, 1, 2)[0]
+    rough = float(gt.roughness.mean())
+    nv = P.residual_stats(truth, px, lights, rough)["residual_ms"]
+    chi_start = P.residual_stats(start, px, lights, rough)["residual_ms"] / nv
+    conf = P.confidence_map(px, 64)
+    out = P.refine_maps(start, px, lights, rough, P.Refine(iters=60, lr=0.01, smooth=0.0), nv, conf)
+    chi_end = P.residual_stats(out, px, lights, rough)["residual_ms"] / nv
+    assert chi_start > 5 and chi_end < 0.3 * chi_start
+    # the diffuse channels moved towards the truth where the frames see them
+    seen = conf > 0.5
+    err = lambda t: float((t[0:3] - truth[0:3]).abs()[:, seen].mean())
+    assert err(out) < 0.7 * err(start)
+    # texels far from any pixel's lookups get no data gradient: Adam leaves them exactly at the anchor
+    seen1 = (P.confidence_map(px, 64, cell=1) > 0).float()[None, None]
+    unseen = torch.nn.functional.max_pool2d(seen1, 17, 1, 8)[0, 0] == 0
+    assert int(unseen.sum()) > 100
+    torch.testing.assert_close(out[:, unseen], start[:, unseen], rtol=0, atol=0)
+
+
+def test_noise_estimate_recovers_a_known_sigma():
+    h, w = 120, 160
+    yy, xx = torch.meshgrid(torch.linspace(0, 1, h), torch.linspace(0, 1, w), indexing="ij")
+    smooth = (0.3 + 0.3 * xx + 0.1 * torch.sin(6 * yy))[..., None].expand(h, w, 3)
+    g = torch.Generator().manual_seed(0)
+    for sigma in (0.005, 0.02):
+        img = smooth + sigma * torch.randn(h, w, 3, generator=g)
+        k = h * w
+        px = PixelSet(view=torch.zeros(k, dtype=torch.long), pix=torch.arange(k), X=torch.zeros(k), Y=torch.zeros(k),
+                      rho=torch.zeros(k), normal=torch.zeros(k, 3), tangent=torch.zeros(k, 3), sign=torch.ones(k),
+                      to_cam=torch.zeros(k, 3), inv_d2=torch.ones(k), target=img.reshape(k, 3),
+                      mask=torch.ones(k, dtype=torch.bool), sizes=[(h, w)])
+        est = P.estimate_noise_var(px) ** 0.5
+        assert est == pytest.approx(sigma, rel=0.1), sigma
+
+
+def test_confidence_is_zero_where_unseen_and_grows_with_views(tiny):
+    c, px, lights, gt, mu = tiny
+    full = P.confidence_map(px, 64)
+    assert full.shape == (64, 64) and float(full.min()) >= 0 and float(full.max()) <= 1
+    few = P.confidence_map(px.subset(torch.nonzero(px.view < 3).reshape(-1)), 64)
+    assert bool((few <= full + 1e-6).all()) and float(full.sum()) > 1.2 * float(few.sum())
+    assert float(full.max()) > 0.9 and float(full.min()) == 0.0  # the UV tile has texels no frame sees
+
+
+def test_smooth_unobserved_keeps_observed_texels_and_removes_speckle():
+    n = 128
+    g = torch.Generator().manual_seed(0)
+    x = 0.3 + 0.2 * torch.randn(7, n, n, generator=g)  # speckle everywhere
+    conf = torch.zeros(n, n)
+    conf[:, : n // 2] = 1.0
+    out = P.smooth_unobserved(x, conf)
+    torch.testing.assert_close(out[:, :, : n // 2], x[:, :, : n // 2], rtol=0, atol=0)
+    right = out[:, :, n // 2 + 8:]
+    assert float(right.std()) < 0.2 * float(x[:, :, n // 2 + 8:].std())
+    assert float(right.mean()) == pytest.approx(0.3, abs=0.02)  # the fill keeps the prior's level
