@@ -42,7 +42,11 @@ class SynthConfig:
     map_resolution: int = 1024
     focal: float | None = None  # pixels; None: 1.15 * width (a phone's main camera)
     identity_scale: float = 1.0
-    noise: float = 0.01  # std of the sensor noise in linear units at full signal (shot noise model)
+    noise: float = 0.01  # std of the sensor noise (see noise_model)
+    # "shot": Gaussian in linear units, std noise * sqrt(signal + 0.02); "gaussian": Gaussian of std `noise` on the
+    # code values. Either way the noise is added before 8-bit quantization, and transforms.json's
+    # "dora_synthetic" block records it (core/evaluate.py's known_noise_sigma reads it).
+    noise_model: str = "shot"
     write_lighting: bool = True  # False: lighting.json without flash/sh (to be estimated)
 
 
@@ -124,16 +128,19 @@ def skin_uv_mask(template: Template, resolution: int) -> np.ndarray:
 
 def render_capture_images(mesh, cameras: list[Camera], maps: Maps, lighting: Lighting,
                           rng: np.random.Generator | None = None, noise: float = 0.0,
-                          cache_dir: Path | None = None) -> tuple[list[np.ndarray], list]:
+                          cache_dir: Path | None = None, noise_model: str = "shot") -> tuple[list[np.ndarray], list]:
     """Frames [H, W, 3] (code values, background black) of the maps under the lighting; optional sensor
-    noise (Gaussian, variance proportional to the linear signal, plus a floor)."""
+    noise (SynthConfig.noise_model: "shot" or "gaussian")."""
     gbs = rasterize_views(mesh, cameras, cache_dir)
     px = PixelSet.from_gbuffers(gbs)
     mat = torch.cat([maps.diffuse, maps.specular, maps.normal, maps.roughness], 0)
     lights = Lights.from_lighting(lighting)
     with torch.no_grad():
         values = MapRenderer(px, maps.resolution).render(mat, lights)
-        if rng is not None and noise > 0:
+        if rng is not None and noise > 0 and noise_model == "gaussian":
+            z = torch.as_tensor(rng.standard_normal(tuple(values.shape)), dtype=values.dtype)
+            values = (values + noise * z).clamp(0, 1)
+        elif rng is not None and noise > 0:
             lin = decode(values, lighting.transfer)
             std = noise * torch.sqrt(lin.clamp_min(0) + 0.02)
             z = torch.as_tensor(rng.standard_normal(tuple(lin.shape)), dtype=lin.dtype)
@@ -142,9 +149,14 @@ def render_capture_images(mesh, cameras: list[Camera], maps: Maps, lighting: Lig
 
 
 def make_synthetic_capture(out: str | Path, cfg: SynthConfig | None = None, template: Template | None = None,
-                           force: bool = False) -> Path:
-    """Write a synthetic capture folder; returns its path."""
+                           force: bool = False, texture=None, extra: dict | None = None) -> Path:
+    """Write a synthetic capture folder; returns its path.
+
+    texture(template, resolution, seed) -> Maps gives the true maps (default: ground_truth_maps, the prior's
+    procedural skin); `extra` is merged into transforms.json's "dora_synthetic" block."""
     cfg = cfg or SynthConfig()
+    if cfg.noise_model not in ("shot", "gaussian"):
+        raise SettingsError(f"synth: noise_model must be 'shot' or 'gaussian' (got {cfg.noise_model!r}).")
     out = Path(out)
     if cfg.views < 1 or cfg.width < 16 or cfg.height < 16 or cfg.map_resolution < 16:
         raise SettingsError("synth: views >= 1, width/height >= 16 and map resolution >= 16 are required.")
@@ -153,10 +165,10 @@ def make_synthetic_capture(out: str | Path, cfg: SynthConfig | None = None, temp
     template = template or load_template()
     rng = np.random.default_rng(cfg.seed)
     mesh = template.random_identity(rng, cfg.identity_scale)
-    maps = ground_truth_maps(template, cfg.map_resolution, cfg.seed)
+    maps = (texture or ground_truth_maps)(template, cfg.map_resolution, cfg.seed)
     lighting = random_lighting(rng)
     cams = phone_sweep(cfg.views, face_centre(template, mesh), rng, cfg.width, cfg.height, cfg.focal)
-    images, gbs = render_capture_images(mesh, cams, maps, lighting, rng, cfg.noise)
+    images, gbs = render_capture_images(mesh, cams, maps, lighting, rng, cfg.noise, noise_model=cfg.noise_model)
 
     skin = skin_uv_mask(template, 512)
     masks = []
@@ -174,7 +186,8 @@ def make_synthetic_capture(out: str | Path, cfg: SynthConfig | None = None, temp
     write_json(out / "gt" / "lighting.json", lighting.to_json())
     write_capture(out, cams, images, mesh, masks, stored,
                   extra={"dora_synthetic": {"seed": cfg.seed, "map_resolution": cfg.map_resolution,
-                                            "noise": cfg.noise}})
+                                            "noise": cfg.noise, "noise_model": cfg.noise_model,
+                                            "quantization_bits": 8} | (extra or {})})
     contact_sheet(images, out / "contact_sheet.png")
     return out
 

@@ -11,6 +11,10 @@ Which builder runs (--tool auto tries them in this order):
    pattern forms we use), walks the tree in the same order and writes the
    same ZIP_DEFLATED level-9 entries, so it makes the same zip.
 
+What goes in: the manifest's `paths_exclude_pattern` leaves out tests/, docs/,
+scripts/ and benchmarks/ (the fidelity benchmark and its skin model are
+development tools; `dora bench fidelity` says so when they are absent).
+
 Prints the path of the zip; exit code 0 on success.
 """
 

@@ -1,0 +1,208 @@
+"""The out-of-distribution benchmark's parts: the independent skin model, its subjects, the noise estimator and
+the chi^2 of maps (benchmarks/, core/evaluate.py)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dora_face.benchmarks.ood_skin import (NORMAL_DEG_RANGE, SPECULAR_RANGE, face_layout, lab_to_linear_rgb,
+                                           ood_maps, ood_subject, sample_params)
+from dora_face.benchmarks.subjects import BENCH_SEEDS, BENCH_SUBJECTS, DEV_SEEDS, make_ood_capture
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def luminance(m) -> torch.Tensor:
+    w = torch.tensor([0.2126, 0.7152, 0.0722]).view(3, 1, 1)
+    return (m.diffuse * w).sum(0)
+
+
+@pytest.fixture(scope="module")
+def face_mask(template):
+    lay = face_layout(template, 128, 0)
+    return (lay.skin > 0.5).numpy()
+
+
+def test_the_generator_is_deterministic_per_seed(template):
+    a = ood_maps(11, 64, template)
+    b = ood_maps(11, 64, template)
+    c = ood_maps(12, 64, template)
+    for x, y in ((a.diffuse, b.diffuse), (a.specular, b.specular), (a.normal, b.normal)):
+        assert torch.equal(x, y)
+    assert (a.diffuse - c.diffuse).abs().mean() > 1e-3
+    assert sample_params(11) == sample_params(11)
+
+
+def test_maps_are_valid_and_cover_light_to_very_dark_skin(template, face_mask):
+    light = ood_maps(1, 128, template, tone=0.0)
+    dark = ood_maps(1, 128, template, tone=1.0)
+    for m in (light, dark):
+        assert m.diffuse.min() >= 0 and m.diffuse.max() <= 1
+        assert torch.allclose(m.normal.norm(dim=0), torch.ones(128, 128), atol=1e-4)
+        assert (m.normal[2] > 0).all()
+    y_light = float(luminance(light).numpy()[face_mask].mean())
+    y_dark = float(luminance(dark).numpy()[face_mask].mean())
+    assert y_light > 0.3, y_light
+    assert y_dark < 0.04, y_dark
+    # skin-coloured: red above green above blue on the face
+    for m in (light, dark):
+        r, g, b = (float(m.diffuse[k].numpy()[face_mask].mean()) for k in range(3))
+        assert r > g > b
+
+
+def test_specular_spans_0_15_to_0_9_and_normal_detail_hits_its_target(template, face_mask):
+    specs = []
+    for seed, deg in ((21, 0.5), (22, 4.0), (23, 1.7)):
+        m, p = ood_subject(seed, 128, template, params=sample_params(seed, normal_deg=deg))
+        s = m.specular[0].numpy()
+        assert s.min() >= SPECULAR_RANGE[0] - 1e-6 and s.max() <= SPECULAR_RANGE[1] + 1e-6
+        specs.append(s[face_mask])
+        ang = np.degrees(np.arccos(np.clip(m.normal[2].numpy(), -1, 1)))
+        lay = face_layout(template, 128, seed)
+        got = float(ang[(lay.skin > 0.5).numpy()].mean())
+        assert abs(got - deg) < 0.05 * deg, (got, deg)
+    s = np.concatenate(specs)
+    assert np.percentile(s, 0.5) < 0.2 and np.percentile(s, 99.5) > 0.7, np.percentile(s, [0.5, 99.5])
+    assert NORMAL_DEG_RANGE == (0.5, 4.0)
+
+
+def test_statistics_differ_from_the_priors_procedural_skin(template, face_mask):
+    from dora_face.core.prior.procedural import generate_subject
+
+    proc = [generate_subject(1_000_000 + s, 128, template) for s in range(3)]
+    ood = [ood_maps(30 + s, 128, template) for s in range(3)]
+    p_spec = np.concatenate([m.specular[0].numpy()[face_mask] for m in proc])
+    o_spec = np.concatenate([m.specular[0].numpy()[face_mask] for m in ood])
+    # wider and higher-reaching specular than the prior's skin
+    assert o_spec.std() > 1.5 * p_spec.std(), (o_spec.std(), p_spec.std())
+    assert np.percentile(o_spec, 95) > np.percentile(p_spec, 95) + 0.1
+    # the normal detail's range reaches far beyond the procedural skin's (about 0.8 deg)
+    strong = ood_subject(40, 128, template, params=sample_params(40, normal_deg=4.0))[0]
+    ang = lambda m: float(np.degrees(np.arccos(np.clip(m.normal[2].numpy(), -1, 1)))[face_mask].mean())
+    assert ang(strong) > 3 * max(ang(m) for m in proc)
+
+
+def test_features_sit_where_the_landmarks_put_them(template):
+    p = sample_params(50, tone=0.3)
+    p.makeup = "none"
+    m, _ = ood_subject(50, 256, template, params=p)
+    lay = face_layout(template, 256, 50)
+    lips = (lay.lips > 0.8).numpy()
+    brows = (lay.brows > 0.8).numpy()
+    cheeks = (lay.cheeks > 0.8).numpy() & ~lips
+    d = m.diffuse.numpy()
+    redness = lambda sel: float((d[0][sel] / d[1][sel]).mean())
+    assert redness(lips) > redness(cheeks) * 1.1  # lips are redder than the cheeks
+    assert float(luminance(m).numpy()[brows].mean()) < 0.7 * float(luminance(m).numpy()[cheeks].mean())
+
+
+def test_lab_conversion_white_and_black():
+    lab = torch.tensor([[100.0, 0.0], [0.0, 0.0], [0.0, 0.0]], dtype=torch.float64)
+    rgb = lab_to_linear_rgb(lab)
+    assert torch.allclose(rgb[:, 0], torch.ones(3, dtype=torch.float64), atol=2e-3)
+    assert torch.allclose(rgb[:, 1], torch.zeros(3, dtype=torch.float64), atol=1e-6)
+
+
+def test_seed_tables():
+    assert len(BENCH_SUBJECTS) >= 3 and not set(BENCH_SEEDS) & set(DEV_SEEDS)
+    tones = sorted(v[1] for v in BENCH_SUBJECTS.values())
+    assert tones[0] < 0.15 and tones[-1] > 0.85
+    assert any(v[3] == "cycles" for v in BENCH_SUBJECTS.values())
+
+
+# ============================================================================ subjects, noise, chi^2
+
+
+@pytest.fixture(scope="module")
+def ood_capture(tmp_path_factory, template):
+    out = tmp_path_factory.mktemp("ood") / "capture"
+    return make_ood_capture(out, DEV_SEEDS[0], views=6, width=96, height=72, map_resolution=64, template=template)
+
+
+def test_a_tiny_subject_is_a_valid_capture(ood_capture):
+    from dora_face.core.capture import load_capture
+    from dora_face.core.maps import read_maps
+
+    cap = load_capture(ood_capture)
+    assert len(cap) == 6 and cap.lighting.complete
+    assert cap.load_image(0).shape == (72, 96, 3) and cap.load_mask(0).any()
+    meta = cap.meta["dora_synthetic"]
+    assert meta["noise_model"] == "gaussian" and meta["noise"] == 0.01 and meta["texture"] == "benchmarks/ood_skin.py"
+    gt = read_maps(cap.gt_dir)
+    assert gt.resolution == 64
+    assert (cap.gt_dir / "ood_params.json").is_file()
+
+
+def smooth_frame(h=120, w=160):
+    y, x = np.mgrid[0:h, 0:w] / np.array([h, w]).reshape(2, 1, 1)
+    base = 0.4 + 0.2 * x + 0.1 * np.sin(3 * y) + 0.05 * np.cos(5 * x * y)
+    return np.stack([base, 0.8 * base, 0.6 * base], -1)
+
+
+@pytest.mark.parametrize("sigma", [0.01, 0.03])
+def test_the_noise_estimator_recovers_a_known_sigma(sigma):
+    rng = np.random.default_rng(4)
+    frames, masks = [], []
+    for k in range(3):
+        f = smooth_frame()
+        f = np.round(np.clip(f + sigma * rng.standard_normal(f.shape), 0, 1) * 255) / 255  # 8-bit, as in a PNG
+        m = np.zeros(f.shape[:2], bool)
+        m[10:100, 20 + k:140] = True
+        f[~m] = 0.0  # a black background outside the mask must not matter
+        frames.append(f)
+        masks.append(m)
+    from dora_face.core.evaluate import estimate_noise_sigma
+
+    want = math.sqrt(sigma**2 + (1 / 255) ** 2 / 12)
+    got = estimate_noise_sigma(frames, masks)
+    assert abs(got - want) < 0.08 * want, (got, want)
+    assert estimate_noise_sigma([smooth_frame()], None) < 0.1 * sigma  # no noise: about nothing
+
+
+def test_chi2_is_one_for_the_true_maps_and_larger_for_wrong_ones(ood_capture):
+    from dora_face.core.capture import load_capture
+    from dora_face.core.evaluate import chi2_of_maps, estimate_noise_sigma, known_noise_sigma
+    from dora_face.core.maps import Maps, read_maps
+
+    cap = load_capture(ood_capture)
+    gt = read_maps(cap.gt_dir)
+    frames = list(range(len(cap)))
+    assert known_noise_sigma(cap) == pytest.approx(math.sqrt(0.01**2 + (1 / 255) ** 2 / 12))
+    r = chi2_of_maps(cap, gt, cap.lighting, frames)
+    assert r["sigma_source"].startswith("known")
+    assert 0.93 < r["chi2"] < 1.07, r
+    wrong = Maps(gt.diffuse * 0.9, gt.specular, gt.normal, gt.roughness)
+    assert chi2_of_maps(cap, wrong, cap.lighting, frames)["chi2"] > 2.0
+    flat = Maps.constant(64, diffuse=tuple(float(v) for v in gt.diffuse.mean((1, 2))))
+    assert chi2_of_maps(cap, flat, cap.lighting, frames)["chi2"] > 5.0
+    # the estimate from the frames is near the known noise (texture pushes it up a little)
+    est = estimate_noise_sigma([cap.load_image(i) for i in frames], [cap.load_mask(i) for i in frames])
+    assert 0.8 * r["sigma"] < est < 1.6 * r["sigma"], (est, r["sigma"])
+
+
+def test_chi2_with_the_shot_noise_model_of_the_demo_subjects(tiny_capture_dir):
+    from dora_face.core.capture import load_capture
+    from dora_face.core.evaluate import chi2_of_maps
+    from dora_face.core.maps import read_maps
+
+    cap = load_capture(tiny_capture_dir)
+    r = chi2_of_maps(cap, read_maps(cap.gt_dir), cap.lighting, list(range(len(cap))))
+    assert r["sigma_source"].startswith("known")
+    assert 0.9 < r["chi2"] < 1.1, r
+
+
+def test_the_extension_zip_leaves_the_benchmarks_out():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("build_extension", REPO / "scripts" / "build_extension.py")
+    be = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(be)
+    patterns = be.read_manifest(REPO)["build"]["paths_exclude_pattern"]
+    names = [rel for _, rel in be.list_files(REPO, patterns)]
+    assert "core/evaluate.py" in names
+    assert not any(n.startswith("benchmarks/") for n in names)
