@@ -357,12 +357,14 @@ class Refine:
 
 def refine_maps(x_dps: torch.Tensor, px: PixelSet, lights: Lights, roughness: float, settings: Refine,
                 noise_var: float, confidence: torch.Tensor | None = None, cancel: threading.Event | None = None,
-                callback: Callable[[dict[str, Any]], None] | None = None) -> torch.Tensor:
+                callback: Callable[[dict[str, Any]], None] | None = None,
+                renderer: MapRenderer | None = None) -> torch.Tensor:
     """Run `settings.iters` Adam iterations (cosine learning rate) of the proximal problem above; returns the
-    refined map [7, N, N]. The callback gets {"i", "steps", "x", "chi2"} (chi2 before the update)."""
+    refined map [7, N, N]. The callback gets {"i", "steps", "x", "chi2"} (chi2 before the update). `renderer`:
+    a MapRenderer over px's masked pixels (built here if None)."""
     n = x_dps.shape[-1]
-    sub = px.subset(torch.nonzero(px.mask).reshape(-1))
-    mr = MapRenderer(sub, n)
+    mr = renderer or MapRenderer(px.subset(torch.nonzero(px.mask).reshape(-1)), n)
+    sub = mr.px
     n_val = max(sub.target.numel(), 1)
     dev = x_dps.device
     tau = torch.tensor([settings.tau[0]] * 3 + [settings.tau[1]] + [settings.tau[2]] * 3, device=dev).view(7, 1, 1)
@@ -391,31 +393,6 @@ def refine_maps(x_dps: torch.Tensor, px: PixelSet, lights: Lights, roughness: fl
         if callback is not None:
             callback({"i": it, "steps": settings.iters, "x": x.detach(), "chi2": float(data.detach()) / n_val})
     return x.detach()
-
-
-def estimate_noise_var(px: PixelSet) -> float:
-    """A robust estimate of the frames' noise variance (code values^2, per value) from the frames alone:
-    the median absolute Laplacian (Immerkaer's mask, whose response to white noise has variance 36 sigma^2)
-    over masked pixels whose whole 3x3 neighbourhood is masked, converted with the Gaussian MAD factor.
-    Texture and shading add to the Laplacian too, but the median keeps to the smooth majority."""
-    vals = []
-    k = torch.tensor([[1., -2., 1.], [-2., 4., -2.], [1., -2., 1.]]).view(1, 1, 3, 3)
-    for v, (h, w) in enumerate(px.sizes):
-        sel = px.view == v
-        img = torch.zeros(h * w, 3)
-        m = torch.zeros(h * w)
-        img[px.pix[sel]] = px.target[sel].float().cpu()
-        m[px.pix[sel]] = px.mask[sel].float().cpu()
-        img = img.T.reshape(3, 1, h, w)
-        m = m.reshape(1, 1, h, w)
-        inner = F.conv2d(m, torch.ones(1, 1, 3, 3)) > 8.5
-        lap = F.conv2d(img, k)[:, 0]
-        vals.append(lap[:, inner[0, 0]].reshape(-1))
-    a = torch.cat(vals).abs()
-    if len(a) == 0:
-        return 1e-4
-    sigma = 1.4826 * float(a.median()) / 6.0
-    return max(sigma**2, 1e-8)
 
 
 # ============================================================================ confidence

@@ -303,6 +303,7 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
         gbs = rasterize_views(capture.mesh, [capture.frames[i].camera for i in train_idx],
                               default_cache_dir(capture.folder))
         px = PixelSet.from_gbuffers(gbs, images, masks, device=device)
+        noise = _frame_noise(capture, train_idx, images, masks)
         del gbs, images
         if int(px.mask.sum()) == 0:
             raise DoraError(f"{capture.folder}: no masked face pixel in the {len(train_idx)} training views; "
@@ -325,7 +326,8 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
         settings_used: dict
         fit: dict = {}
         if cfg.method == "dps":
-            run = _run_dps(cfg, prior, px, lights, resolution, lighting.roughness, emit, clock, cancel, device)
+            run = _run_dps(cfg, prior, px, lights, resolution, lighting.roughness, noise, emit, clock, cancel,
+                           device)
             x, settings_used, losses, step_times = run["x"], run["settings"], run["losses"], run["step_timings"]
             confidence, fit = run["confidence"], run["fit"]
         else:
@@ -334,7 +336,7 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
             from .posterior import confidence_map
 
             confidence = confidence_map(px, resolution)
-            fit = _fit_stats(x, px, lights, lighting.roughness)
+            fit = _fit_stats(x, px, lights, lighting.roughness, noise)
         clock.mark("sample", t)
 
         report_stage("write", f"writing maps to {cfg.out}")
@@ -421,7 +423,7 @@ def _load_checked_prior(path: Path | None, device: torch.device):
     return prior
 
 
-def _run_dps(cfg, prior, px, lights, resolution, roughness, emit, clock, cancel, device) -> dict:
+def _run_dps(cfg, prior, px, lights, resolution, roughness, noise, emit, clock, cancel, device) -> dict:
     """Sampling, refinement and the fill of unobserved texels. Returns {"x" [7, N, N] model space, "settings"
     (what was used, for report.json), "losses" (L_pho per step), "step_timings", "confidence" [N, N], "fit"}."""
     from . import posterior as P
@@ -437,28 +439,27 @@ def _run_dps(cfg, prior, px, lights, resolution, roughness, emit, clock, cancel,
     ctx = P.build_context(px, lights, resolution, p, pad, roughness=roughness, blend=cfg.blend,
                           no_overlap=cfg.no_overlap, batch=batch, bf16=_bf16_helps(device), device=device)
     guide = P.Guide(zeta=cfg.zeta, mode=cfg.guidance, taper_sigma=cfg.zeta_taper)
-    noise_var = P.estimate_noise_var(px)
+    noise_var = noise["sigma"] ** 2
     confidence = P.confidence_map(px, resolution).to(device)
     samples = max(1, cfg.samples)
     refine = P.Refine(iters=cfg.refine)
-    total = samples * steps + refine.iters
+    total = samples * steps
     losses: list[float] = []
     step_times: list[dict] = []
     t_start = time.perf_counter()
-    done = 0
-
-    def tick(loss: float, message: str, denoised=None) -> None:
-        nonlocal done
-        done += 1
-        el = time.perf_counter() - t_start
-        emit(Progress(stage="sample", step=done, total=total, loss=loss, elapsed=clock.elapsed,
-                      eta=el / done * (total - done), message=message,
-                      preview=None if denoised is None else _diffuse_preview(denoised)))
 
     def on_step(d: dict) -> None:
         losses.append(d["loss"])
         step_times.append(d["timings"])
-        tick(d["loss"], f"step {d['i'] + 1}/{d['steps']}, L_pho {d['loss']:.4g}", d["denoised"])
+        done = len(losses)
+        el = time.perf_counter() - t_start
+        emit(Progress(stage="sample", step=done, total=total, loss=d["loss"], elapsed=clock.elapsed,
+                      eta=el / done * (total - done), message=f"step {done}/{total}, L_pho {d['loss']:.4g}",
+                      preview=None if d["denoised"] is None else _diffuse_preview(d["denoised"])))
+
+    def on_refine(d: dict) -> None:
+        emit(Progress(stage="refine", step=d["i"] + 1, total=d["steps"], loss=d["chi2"], elapsed=clock.elapsed,
+                      message=f"data consistency {d['i'] + 1}/{d['steps']}, chi2 {d['chi2']:.3f}"))
 
     if cfg.warm_start > 0:
         # WildCap-style: a quick prior-free fit, noised to an intermediate sigma, replaces the pure-noise start
@@ -478,8 +479,11 @@ def _run_dps(cfg, prior, px, lights, resolution, roughness, emit, clock, cancel,
         xs.append(P.sample_dps(prior, x, sigmas, callback=on_step, ctx=ctx, guide=guide,
                                x0_every=cfg.preview_every, cancel=cancel))
     x = torch.stack(xs).mean(0)  # the posterior mean of `samples` samples (one: the sample itself)
-    fit = {"noise_sigma": math.sqrt(noise_var), "noise_source": "estimated from the frames (MAD of the Laplacian)"}
-    after_dps = P.residual_stats(x, px, lights, roughness)
+    n_patches, patch_size, coverage, bf16 = len(ctx.patches), ctx.patches[0].size, ctx.pixel_coverage, ctx.bf16
+    del ctx  # the per-patch pixel tables: free them before the full-map renderer is built (peak memory)
+    mr = MapRenderer(px.subset(torch.nonzero(px.mask).reshape(-1)), resolution)
+    fit = {"noise_sigma": noise["sigma"], "noise_source": noise["source"]}
+    after_dps = P.residual_stats(x, px, lights, roughness, mr)
     fit["chi2_dps"] = after_dps["residual_ms"] / noise_var
     if samples > 1:
         fit["sample_spread"] = float(torch.stack(xs).std(0).mean())
@@ -487,16 +491,16 @@ def _run_dps(cfg, prior, px, lights, resolution, roughness, emit, clock, cancel,
     if refine.iters:
         t = time.perf_counter()
         x = P.refine_maps(x, px, lights, roughness, refine, noise_var, confidence, cancel,
-                          callback=lambda d: tick(d["chi2"], f"refine {d['i'] + 1}/{d['steps']}, chi2 {d['chi2']:.3f}"))
+                          callback=on_refine, renderer=mr)
         clock.mark("refine", t)
     if cfg.fill_smooth:
         x = P.smooth_unobserved(x, confidence)
-    final = P.residual_stats(x, px, lights, roughness)
+    final = P.residual_stats(x, px, lights, roughness, mr)
     fit |= {"residual_ms": final["residual_ms"], "n_values": final["n_values"],
             "chi2": final["residual_ms"] / noise_var}
-    used = {"p": p, "p_pad": 0 if cfg.no_overlap else pad, "steps": steps, "n_patches": len(ctx.patches),
-            "pixel_coverage": ctx.pixel_coverage, "patch_size": ctx.patches[0].size,
-            "sigma_max": float(sigmas[0]), "sigma_min": SIGMA_MIN, "rho": RHO, "bf16": ctx.bf16, "batch": ctx.batch,
+    used = {"p": p, "p_pad": 0 if cfg.no_overlap else pad, "steps": steps, "n_patches": n_patches,
+            "pixel_coverage": coverage, "patch_size": patch_size,
+            "sigma_max": float(sigmas[0]), "sigma_min": SIGMA_MIN, "rho": RHO, "bf16": bf16, "batch": batch,
             "zeta_taper": cfg.zeta_taper, "warm_start": cfg.warm_start, "samples": samples,
             "refine": refine.iters, "refine_lr": refine.lr, "refine_tau": list(refine.tau),
             "fill_smooth": cfg.fill_smooth}
@@ -518,13 +522,23 @@ def _quick_fit(px, lights, resolution, roughness, seed, cancel) -> torch.Tensor:
     return resample(x, resolution)
 
 
-def _fit_stats(x, px, lights, roughness) -> dict:
-    from .posterior import estimate_noise_var, residual_stats
+def _frame_noise(capture, train_idx, images, masks) -> dict:
+    """The frames' noise std on the code values: the capture's when it says (synthetic captures), else
+    estimated robustly from the frames (core/evaluate.py)."""
+    from .evaluate import estimate_noise_sigma, known_noise_sigma
 
-    noise_var = estimate_noise_var(px)
+    s = known_noise_sigma(capture, train_idx)
+    if s is not None:
+        return {"sigma": s, "source": "known (transforms.json dora_synthetic)"}
+    return {"sigma": estimate_noise_sigma(images, masks), "source": "estimated from the frames"}
+
+
+def _fit_stats(x, px, lights, roughness, noise) -> dict:
+    from .posterior import residual_stats
+
     r = residual_stats(x, px, lights, roughness)
-    return {"noise_sigma": math.sqrt(noise_var), "noise_source": "estimated from the frames (MAD of the Laplacian)",
-            "residual_ms": r["residual_ms"], "n_values": r["n_values"], "chi2": r["residual_ms"] / noise_var}
+    return {"noise_sigma": noise["sigma"], "noise_source": noise["source"], "residual_ms": r["residual_ms"],
+            "n_values": r["n_values"], "chi2": r["residual_ms"] / noise["sigma"] ** 2}
 
 
 def _run_optimize(cfg, px, lights, resolution, roughness, losses, emit, clock, cancel):

@@ -293,22 +293,6 @@ def test_refinement_fits_the_frames_and_leaves_unseen_texels_to_the_anchor(tiny)
     torch.testing.assert_close(out[:, unseen], start[:, unseen], rtol=0, atol=0)
 
 
-def test_noise_estimate_recovers_a_known_sigma():
-    h, w = 120, 160
-    yy, xx = torch.meshgrid(torch.linspace(0, 1, h), torch.linspace(0, 1, w), indexing="ij")
-    smooth = (0.3 + 0.3 * xx + 0.1 * torch.sin(6 * yy))[..., None].expand(h, w, 3)
-    g = torch.Generator().manual_seed(0)
-    for sigma in (0.005, 0.02):
-        img = smooth + sigma * torch.randn(h, w, 3, generator=g)
-        k = h * w
-        px = PixelSet(view=torch.zeros(k, dtype=torch.long), pix=torch.arange(k), X=torch.zeros(k), Y=torch.zeros(k),
-                      rho=torch.zeros(k), normal=torch.zeros(k, 3), tangent=torch.zeros(k, 3), sign=torch.ones(k),
-                      to_cam=torch.zeros(k, 3), inv_d2=torch.ones(k), target=img.reshape(k, 3),
-                      mask=torch.ones(k, dtype=torch.bool), sizes=[(h, w)])
-        est = P.estimate_noise_var(px) ** 0.5
-        assert est == pytest.approx(sigma, rel=0.1), sigma
-
-
 def test_confidence_is_zero_where_unseen_and_grows_with_views(tiny):
     c, px, lights, gt, mu = tiny
     full = P.confidence_map(px, 64)

@@ -164,3 +164,53 @@ def test_seam_score_sees_a_step_at_a_patch_border_and_not_in_smooth_noise():
     mask[:, :] = False
     mask[4:60, 4:60] = True
     assert seam_score(stepped, borders, mask) == pytest.approx(seam_score(smooth, borders, mask), rel=1e-6)
+
+
+# ---------------------------------------------------------------------------- fidelity: chi^2, refinement, confidence
+
+
+def test_confidence_map_chi2_and_preview_are_written(tiny_capture_dir, tiny_prior, tmp_path):
+    from dora_face.core.fileio import read_image
+
+    res = api.reconstruct(cfg(tiny_capture_dir, tmp_path / "out", tiny_prior))
+    conf = read_image(tmp_path / "out" / "confidence.png")
+    assert conf.shape[:2] == (64, 64) and float(conf.min()) == 0.0 and float(conf.max()) > 0.5
+    assert len(np.unique(conf)) > 256  # 16-bit, not 8
+    fit = res.report["fit"]
+    assert fit["noise_source"].startswith("known") and 0 < fit["noise_sigma"] < 0.05
+    assert np.isfinite(fit["chi2"]) and fit["chi2"] > 0 and fit["n_values"] > 0
+    prev = read_image(tmp_path / "out" / "preview.png")
+    assert prev.shape[1] == 4 * prev.shape[0] // 2  # diffuse, specular, normal, confidence
+
+
+def test_refinement_brings_chi2_down(tiny_capture_dir, tiny_prior, tmp_path):
+    res = api.reconstruct(cfg(tiny_capture_dir, tmp_path / "r", tiny_prior, refine=40))
+    fit = res.report["fit"]
+    assert fit["chi2"] < 0.5 * fit["chi2_dps"]
+    assert res.report["settings"]["refine"] == 40 and len(res.report["loss_curve"]) == 3
+
+
+def test_posterior_mean_is_the_mean_of_the_samples(tiny_capture_dir, tiny_prior, tmp_path):
+    from dora_face.core.fileio import linear_to_srgb
+
+    a = api.reconstruct(cfg(tiny_capture_dir, tmp_path / "a", tiny_prior, seed=1))
+    b = api.reconstruct(cfg(tiny_capture_dir, tmp_path / "b", tiny_prior, seed=2))
+    m = api.reconstruct(cfg(tiny_capture_dir, tmp_path / "m", tiny_prior, seed=1, samples=2))
+    d = lambda r: linear_to_srgb(read_maps(r.out_dir).diffuse)
+    da, db, dm = d(a), d(b), d(m)
+    inside = ((da > 0.01) & (da < 0.99) & (db > 0.01) & (db < 0.99))  # no clamping at the ends
+    torch.testing.assert_close(dm[inside], ((da + db) / 2)[inside], rtol=0, atol=2e-3)
+    assert m.report["fit"]["sample_spread"] > 0 and len(m.report["loss_curve"]) == 6
+
+
+def test_warm_start_samples_from_its_sigma(tiny_capture_dir, tiny_prior, tmp_path):
+    res = api.reconstruct(cfg(tiny_capture_dir, tmp_path / "w", tiny_prior, warm_start=1.5, steps=4))
+    assert res.report["settings"]["sigma_max"] == pytest.approx(1.5)
+    assert len(res.report["loss_curve"]) == 4 and "warm_start" in res.report["timings_s"]
+
+
+def test_bad_fidelity_settings_are_one_line_errors(tiny_capture_dir, tiny_prior, tmp_path, capsys):
+    rc = cli_main(["reconstruct", str(tiny_capture_dir), "--out", str(tmp_path / "o"), "--prior", str(tiny_prior),
+                   "--samples", "0"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--samples" in err and err.count("\n") == 1
