@@ -214,7 +214,8 @@ def _case_reconstruct(q, resolution: int, steps: int, prior_path, patch, pad, vi
     from .capture import load_capture
     from .posterior import DPSSettings, PatchDPS, split_patches
     from .raster import default_cache_dir, rasterize_views
-    from .reconstruct import _bf16_helps, _load_checked_prior, default_tiling
+    from .reconstruct.pipeline import _bf16_helps, _load_checked_prior
+    from .settings import default_tiling
     from .render import Lights, MapRenderer, PixelSet
 
     t0 = time.perf_counter()
@@ -292,7 +293,7 @@ def _case_reconstruct(q, resolution: int, steps: int, prior_path, patch, pad, vi
 
 
 def bench_reconstruct(args) -> dict:
-    from .api import DEMO_PRIOR
+    from .settings import DEMO_PRIOR
 
     res: dict = {}
     peak = run_case(_peak_case)

@@ -24,12 +24,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .api import DEFAULT_ZETA
 from .capture import Capture, Lighting, load_capture
 from .errors import DoraError
 from .fileio import linear_to_srgb, read_json, write_json
 from .maps import read_maps
 from .raster import default_cache_dir, rasterize_views
+from .render import PixelSet
+from .render import observed_texels as render_observed_texels
+from .settings import add_config_arguments, config_from_args
 
 
 def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
@@ -67,21 +69,15 @@ def normal_angle_deg(a: torch.Tensor, b: torch.Tensor, mask: np.ndarray) -> floa
 def observed_texels(capture: Capture, frames: list[int], resolution: int) -> np.ndarray:
     """bool [N, N]: texels seen by masked pixels of the given frames."""
     gbs = rasterize_views(capture.mesh, [capture.frames[i].camera for i in frames], default_cache_dir(capture.folder))
-    obs = np.zeros(resolution * resolution, bool)
-    for i, gb in zip(frames, gbs):
-        m = capture.load_mask(i)
-        keep = m.reshape(-1)[gb.pix] if m is not None else gb.front
-        X = np.clip((gb.uv[keep, 0] * resolution).astype(int), 0, resolution - 1)
-        Y = np.clip(((1 - gb.uv[keep, 1]) * resolution).astype(int), 0, resolution - 1)
-        obs[Y * resolution + X] = True
-    return obs.reshape(resolution, resolution)
+    px = PixelSet.from_gbuffers(gbs, masks=[capture.load_mask(i) for i in frames])
+    return render_observed_texels(px, resolution)  # the reconstruction's own definition
 
 
 def patch_borders(resolution: int, report: dict) -> list[int]:
     """Row/column indices where a patch window starts or ends, and the tile boundaries between them
     (excluding the map edges): wherever two patches' estimates can meet."""
     from .posterior import patch_grid
-    from .reconstruct import default_tiling
+    from .settings import default_tiling
 
     st = report.get("settings", {})
     p = st.get("p") or default_tiling(resolution, "cpu")[0]
@@ -198,6 +194,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 # ============================================================================ demo
 
+# The reconstruction settings `dora demo` exposes (generated from ReconstructConfig; the rest keep their defaults).
+DEMO_FIELDS = ("method", "prior", "resolution", "steps", "zeta", "views", "holdout", "seed", "device")
+
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     from .synth import SynthConfig, make_synthetic_capture
@@ -214,14 +213,17 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                                                 height=args.height, map_resolution=n), force=True)
     else:
         print(f"[demo] reusing the synthetic capture in {cap}")
-    ns = argparse.Namespace(capture=cap, out=rec, prior=args.prior, resolution=args.resolution, method=args.method,
-                            guidance="dps", steps=args.steps, patch=None, pad=None, zeta=args.zeta, views=args.views,
-                            holdout=args.holdout, no_overlap=False, blend="feather", seed=args.seed, device=args.device,
-                            threads=None, force=True, ict_dir=None)
-    from .reconstruct import _cmd_reconstruct as run
+    from .api import reconstruct
+    from .reconstruct.command import ConsoleProgress, summary
 
+    cfg = config_from_args(args, DEMO_FIELDS, capture=cap, out=rec, force=True, preview_every=0)
     print(f"[demo] reconstructing with {args.method} into {rec}")
-    run(ns)
+    show = ConsoleProgress(cfg.method)
+    try:
+        res = reconstruct(cfg, show)
+    finally:
+        show.close()
+    print(summary(res))
     print("[demo] evaluating on the held-out frames and against the truth")
     m = evaluate(cap, rec)
     write_json(rec / "metrics.json", m)
@@ -239,16 +241,8 @@ def add_commands(sub) -> None:
 
     d = sub.add_parser("demo", help="the main job on a built-in synthetic subject: synth -> reconstruct -> evaluate")
     d.add_argument("--out", type=Path, default=Path("dora_demo"))
-    d.add_argument("--method", choices=["dps", "optimize"], default="dps")
-    d.add_argument("--prior", type=Path, default=None)
-    d.add_argument("--resolution", type=int, default=None)
     d.add_argument("--map-resolution", type=int, default=1024, help="resolution of the synthetic truth maps")
-    d.add_argument("--steps", type=int, default=None)
-    d.add_argument("--zeta", type=float, default=DEFAULT_ZETA)
-    d.add_argument("--views", type=int, default=20)
-    d.add_argument("--holdout", type=int, default=4)
     d.add_argument("--width", type=int, default=960)
     d.add_argument("--height", type=int, default=720)
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
+    add_config_arguments(d, include=DEMO_FIELDS, defaults={"holdout": 4})
     d.set_defaults(func=_cmd_demo)

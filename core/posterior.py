@@ -39,7 +39,7 @@ from typing import Callable
 
 import torch
 
-from .api import DEFAULT_ZETA
+from .settings import DEFAULT_ZETA
 from .errors import Cancelled, SettingsError
 from .maps import model_to_maps, uv_grid
 from .render import Lights, Patch, PatchRenderer, PixelSet

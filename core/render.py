@@ -236,6 +236,17 @@ class PixelSet:
 # ============================================================================ shading
 
 
+def observed_texels(px: PixelSet, resolution: int) -> np.ndarray:
+    """bool [N, N]: texels that some masked pixel of `px` samples (at its footprint centre). The one definition,
+    used by the reconstruction's report and by `dora evaluate`'s map metrics, so the two cannot disagree."""
+    m = px.mask
+    X = (px.X[m] * resolution).long().clamp(0, resolution - 1)
+    Y = (px.Y[m] * resolution).long().clamp(0, resolution - 1)
+    out = torch.zeros(resolution * resolution, dtype=torch.bool)
+    out[(Y * resolution + X).cpu()] = True
+    return out.reshape(resolution, resolution).numpy()
+
+
 def shade(material: torch.Tensor, px: PixelSet, lights: Lights, flash_only: bool = False) -> torch.Tensor:
     """Encoded pixel values [K, 3] for per-pixel material [K, 8] (c3, s1, t3, r1).
 

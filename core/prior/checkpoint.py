@@ -23,7 +23,7 @@ from typing import Any
 
 import torch
 
-from ..api import DEMO_PRIOR  # one definition, importable without torch
+from ..settings import DEMO_PRIOR  # one definition, importable without torch
 from ..errors import DoraError
 from ..fileio import atomic_path
 from ..maps import LAYOUT

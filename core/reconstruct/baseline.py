@@ -1,0 +1,42 @@
+"""The prior-free baseline (`method="optimize"`, CoRA-like): Adam on the full maps through the same renderer."""
+
+from __future__ import annotations
+
+import threading
+
+import torch
+
+from ..maps import model_to_maps
+from ..render import Lights, MapRenderer, PixelSet
+from .fit import adam_fit, total_variation
+
+LR = 0.02  # Adam's learning rate (recorded in report.json)
+SMOOTHNESS = 2e-3
+
+
+def optimize_maps(px: PixelSet, lights: Lights, resolution: int, steps: int, roughness: float, seed: int = 0,
+                  smooth: float = SMOOTHNESS, callback=None, cancel: threading.Event | None = None) -> torch.Tensor:
+    """The prior-free comparison point: Adam on full maps through the same renderer, with a mild total-variation
+    regularizer. Returns [7, N, N] in model space (like the sampler)."""
+    dev = px.normal.device
+    torch.manual_seed(seed)
+    n = resolution
+    sel = torch.nonzero(px.mask).reshape(-1)
+    sub = px.subset(sel)
+    mr = MapRenderer(sub, n)
+    x = torch.zeros(7, n, n, device=dev)
+    x[0:3] = 0.0  # sRGB 0.5
+    x[3] = -0.2  # s = 0.4
+    x[6] = 1.0  # flat normals
+    x.requires_grad_(True)
+    npx = max(len(sub), 1)
+
+    def loss_fn():
+        m = model_to_maps(x, roughness)
+        mat = torch.cat([m.diffuse, m.specular, m.normal, m.roughness], 0)
+        err = ((mr.render(mat, lights) - sub.target) ** 2).sum()
+        return err / npx + smooth * total_variation(x, "sum") / (n * n), float(err.detach())
+
+    on_step = None if callback is None else (lambda it, err: callback(it, steps, err, x.detach()))
+    adam_fit([{"params": [x], "lr": LR}], steps, loss_fn, eta_min=0.002, cancel=cancel, on_step=on_step)
+    return x.detach()

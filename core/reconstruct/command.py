@@ -1,0 +1,64 @@
+"""`dora reconstruct`: the command line over core.api.reconstruct; its options are generated from
+core/settings.py's ReconstructConfig fields."""
+
+from __future__ import annotations
+
+import argparse
+
+from ..results import Progress, ReconstructResult
+from ..settings import ReconstructConfig
+from .pipeline import reconstruct
+from ..settings import add_config_arguments, config_from_args
+
+
+class ConsoleProgress:
+    """A `progress` callback for terminals: a tqdm bar while sampling, one line per other stage."""
+
+    def __init__(self, desc: str):
+        self.desc = desc
+        self.bar = None
+
+    def __call__(self, p: Progress) -> None:
+        from tqdm import tqdm
+
+        if p.stage == "sample":
+            if self.bar is None:
+                self.bar = tqdm(total=p.total, desc=self.desc, unit="step", dynamic_ncols=True)
+            self.bar.update(p.step - self.bar.n)
+            if p.loss is not None:
+                self.bar.set_postfix(L_pho=f"{p.loss:.4g}")
+        elif p.stage != "done":
+            tqdm.write(f"[{p.elapsed:6.1f} s] {p.message}")
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def run_in_console(cfg: ReconstructConfig) -> ReconstructResult:
+    """core.api.reconstruct with a console progress display, then a one-line summary."""
+    show = ConsoleProgress(cfg.method)
+    try:
+        res = reconstruct(cfg, show)
+    finally:
+        show.close()
+    print(summary(res))
+    return res
+
+
+def summary(res: ReconstructResult) -> str:
+    rep = res.report
+    return (f"wrote {len(res.files)} files to {res.out_dir} in {rep['timings_s']['total']:.0f} s "
+            f"(peak RSS {rep['peak_rss_gb']:.2f} GB); preview: {res.files.get('preview.png')}")
+
+
+def _cmd_reconstruct(args: argparse.Namespace) -> int:
+    run_in_console(config_from_args(args, preview_every=0))  # no live previews on a terminal
+    return 0
+
+
+def add_commands(sub) -> None:
+    p = sub.add_parser("reconstruct", help="reconstruct reflectance maps from a capture folder",
+                       description="Reconstruct diffuse albedo, specular albedo and normal maps (CAPTURE_FORMAT.md).")
+    add_config_arguments(p)
+    p.set_defaults(func=_cmd_reconstruct)

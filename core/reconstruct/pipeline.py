@@ -1,0 +1,273 @@
+"""`reconstruct()`: capture folder -> reflectance maps (the engine behind core.api.reconstruct).
+
+Stages: load and validate the capture, pick V training views (and K held-out
+ones), rasterize them once (cached next to the capture), estimate the lighting
+when lighting.json lacks it (lighting.py), then either patch-level DPS with the
+prior (`method="dps"`, the product) or direct Adam optimization of the maps
+without a prior (`method="optimize"`, baseline.py), and write the contract's
+output files through a staging folder (publish.py).
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import resource
+import shutil
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..results import Progress, ProgressFn, ReconstructResult
+from ..capture import load_capture
+from ..errors import Cancelled, DoraError, SettingsError
+from ..fileio import write_json
+from ..maps import LAYOUT, model_to_maps, write_maps
+from ..mesh import ICT_TEMPLATE_ID
+from ..raster import default_cache_dir, rasterize_views
+from ..render import Lights, PixelSet, observed_texels
+from ..settings import DEFAULT_DPS_STEPS, DEFAULT_OPTIMIZE_STEPS, ReconstructConfig, resolve_tiling
+from .baseline import LR, SMOOTHNESS, optimize_maps
+from .lighting import estimate_lighting
+from .preview import _diffuse_preview, write_preview
+from .publish import _prepare_output, _publish
+
+
+@dataclass
+class SampleRun:
+    """What a sampling stage returns: the maps [7, N, N] (model space), the settings it used (for report.json),
+    the loss per step and, for DPS, the per-step timings."""
+    x: torch.Tensor
+    used: dict
+    losses: list[float] = field(default_factory=list)
+    step_times: list[dict] = field(default_factory=list)
+
+
+class _Clock:
+    def __init__(self):
+        self.t0 = time.perf_counter()
+        self.marks: dict[str, float] = {}
+
+    def mark(self, name: str, since: float) -> float:
+        dt = time.perf_counter() - since
+        self.marks[name] = self.marks.get(name, 0.0) + dt
+        return dt
+
+    @property
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.t0
+
+
+def _peak_rss_gb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0**2
+
+
+def _check_settings(cfg: ReconstructConfig) -> None:
+    cfg.validate()
+    if cfg.device == "cuda" and not torch.cuda.is_available():
+        raise SettingsError("--device cuda was asked for, but torch sees no CUDA GPU. Use --device cpu, or install "
+                            "a CUDA build of torch.")
+
+
+def _select_device_and_threads(cfg: ReconstructConfig) -> torch.device:
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
+    return torch.device(cfg.device)
+
+
+def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
+                cancel: threading.Event | None = None) -> ReconstructResult:
+    """Run a reconstruction (see the module docstring). Raises DoraError subclasses for user mistakes and
+    Cancelled when `cancel` is set; in both cases nothing is left in the output folder but what was there."""
+    _check_settings(cfg)
+    clock = _Clock()
+    emit = progress or (lambda p: None)
+
+    def report_stage(stage: str, message: str) -> None:
+        if cancel is not None and cancel.is_set():
+            raise Cancelled()
+        emit(Progress(stage=stage, message=message, elapsed=clock.elapsed))
+
+    device = _select_device_and_threads(cfg)
+    report_stage("load", f"reading {cfg.capture}")
+    t = time.perf_counter()
+    capture = load_capture(cfg.capture, require_ict=cfg.method == "dps", views=cfg.views + cfg.holdout,
+                           ict_dir=cfg.ict_dir)
+    prior = None
+    resolution = cfg.resolution
+    if cfg.method == "dps":
+        prior = _load_checked_prior(cfg.prior, device)
+        resolution = resolution or int(prior.config.map_resolution)
+    resolution = resolution or 1024
+    train_idx, held_idx = capture.select_views(cfg.views, cfg.holdout)
+    staging = _prepare_output(cfg.out, cfg.force)
+    try:
+        images = [capture.load_image(i) for i in train_idx]
+        masks = [capture.load_mask(i) for i in train_idx]
+        clock.mark("load", t)
+
+        report_stage("raster", f"rasterizing {len(train_idx)} views (once; cached)")
+        t = time.perf_counter()
+        gbs = rasterize_views(capture.mesh, [capture.frames[i].camera for i in train_idx],
+                              default_cache_dir(capture.folder))
+        px = PixelSet.from_gbuffers(gbs, images, masks, device=device)
+        del gbs, images
+        if int(px.mask.sum()) == 0:
+            raise DoraError(f"{capture.folder}: no masked face pixel in the {len(train_idx)} training views; "
+                            "check the masks (white = skin) and that the mesh and cameras are registered.")
+        clock.mark("raster", t)
+
+        t = time.perf_counter()
+        lighting_info: dict = {"source": "lighting.json"}
+        lighting = capture.lighting
+        if not lighting.complete:
+            report_stage("lighting", "estimating the lighting from the frames")
+            lighting, lighting_info = estimate_lighting(px, lighting, seed=cfg.seed, cancel=cancel)
+            lighting_info["source"] = "estimated"
+        lights = Lights.from_lighting(lighting, device=device)
+        clock.mark("lighting", t)
+
+        t = time.perf_counter()
+        if cfg.method == "dps":
+            run = _run_dps(cfg, prior, px, lights, resolution, lighting.roughness, emit=emit, clock=clock,
+                           cancel=cancel, device=device)
+        else:
+            run = _run_optimize(cfg, px, lights, resolution, lighting.roughness, emit=emit, clock=clock,
+                                cancel=cancel)
+        x, settings_used, losses, step_times = run.x, run.used, run.losses, run.step_times
+        clock.mark("sample", t)
+
+        report_stage("write", f"writing maps to {cfg.out}")
+        t = time.perf_counter()
+        maps = model_to_maps(x.cpu(), lighting.roughness)
+        write_maps(staging, maps)
+        write_json(staging / "lighting.json", lighting.to_json())
+        preview_path = staging / "preview.png"
+        write_preview(preview_path, maps, capture, train_idx, held_idx, lighting)
+        clock.mark("write", t)
+        report = {
+            "dora_face_version": _version(),
+            "capture": str(Path(cfg.capture).resolve()),
+            "method": cfg.method,
+            "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()} | settings_used,
+            "resolution": resolution,
+            "views": {"train": train_idx, "holdout": held_idx,
+                      "train_files": [capture.frames[i].file_path for i in train_idx],
+                      "holdout_files": [capture.frames[i].file_path for i in held_idx]},
+            "lighting": lighting_info,
+            "prior": None if prior is None else {"path": str(cfg.prior or "demo"), "config": prior.config.to_dict()},
+            "loss_curve": losses,
+            "step_timings_s": _mean_timings(step_times),
+            "timings_s": clock.marks | {"total": clock.elapsed},
+            "peak_rss_gb": _peak_rss_gb(),
+            "peak_cuda_gb": (torch.cuda.max_memory_allocated() / 1024**3) if device.type == "cuda" else None,
+            "machine": {"torch": torch.__version__, "threads": torch.get_num_threads(), "device": str(device),
+                        "cpu": platform.processor() or platform.machine()},
+            "texels_observed": int(observed_texels(px, resolution).sum()),
+        }
+        write_json(staging / "report.json", report)
+        files = _publish(staging, Path(cfg.out))
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    emit(Progress(stage="done", message=f"done in {clock.elapsed:.0f} s", elapsed=clock.elapsed))
+    return ReconstructResult(out_dir=Path(cfg.out), files=files, report=report, lighting=lighting.to_json())
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("dora-face")
+    except Exception:
+        return "unknown"
+
+
+def _mean_timings(step_times: list[dict]) -> dict:
+    if not step_times:
+        return {}
+    keys = step_times[0].keys()
+    return {k: float(np.mean([s[k] for s in step_times])) for k in keys}
+
+
+def _load_checked_prior(path: Path | None, device: torch.device):
+    from ..prior.checkpoint import load_prior
+
+    prior = load_prior(path, device=device)
+    c = prior.config
+    if getattr(c, "layout", LAYOUT["id"]) != LAYOUT["id"]:
+        raise SettingsError(f"the prior {path or '(demo)'} was trained for the channel layout {c.layout!r}; this "
+                            f"version reconstructs {LAYOUT['id']!r}. Retrain it with `dora train-prior`.")
+    if getattr(c, "template_id", ICT_TEMPLATE_ID) != ICT_TEMPLATE_ID:
+        raise SettingsError(f"the prior {path or '(demo)'} was trained for the UV template {c.template_id!r}, not "
+                            f"{ICT_TEMPLATE_ID!r} (ICT-FaceKit). Use a prior trained on ICT-registered scans.")
+    prior.eval()
+    for p in prior.parameters():
+        p.requires_grad_(False)
+    return prior
+
+
+def _run_dps(cfg, prior, px, lights, resolution, roughness, *, emit, clock, cancel, device) -> SampleRun:
+    from ..posterior import DPSSettings, PatchDPS
+
+    p, pad = resolve_tiling(resolution, device.type, cfg.patch, cfg.pad)
+    losses: list[float] = []
+    step_times: list[dict] = []
+    steps = cfg.steps or DEFAULT_DPS_STEPS
+    s = DPSSettings(steps=steps, p=p, p_pad=pad, zeta=cfg.zeta, guidance=cfg.guidance, no_overlap=cfg.no_overlap,
+                    blend=cfg.blend, seed=cfg.seed, roughness=roughness, bf16=_bf16_helps(device),
+                    batch=4 if device.type == "cpu" else 8)
+    dps = PatchDPS(prior, px, lights, resolution, s, device=device)
+    t_start = time.perf_counter()
+
+    def cb(info, x):
+        losses.append(info.loss)
+        step_times.append(info.timings)
+        done = info.i + 1
+        el = time.perf_counter() - t_start
+        preview = None
+        if info.x0 is not None:
+            preview = _diffuse_preview(info.x0)
+        emit(Progress(stage="sample", step=done, total=steps, loss=info.loss, elapsed=clock.elapsed,
+                      eta=el / done * (steps - done), preview=preview,
+                      message=f"step {done}/{steps}, L_pho {info.loss:.4g}"))
+
+    x = dps.run(callback=cb, cancel=cancel, x0_every=cfg.preview_every)
+    used = {"p": p, "p_pad": 0 if cfg.no_overlap else pad, "steps": steps, "n_patches": len(dps.patches),
+            "pixel_coverage": dps.pixel_coverage,
+            "patch_size": dps.patches[0].size, "sigma_max": s.sigma_max, "sigma_min": s.sigma_min, "rho": s.rho,
+            "bf16": s.bf16, "batch": s.batch}
+    return SampleRun(x, used, losses, step_times)
+
+
+def _run_optimize(cfg, px, lights, resolution, roughness, *, emit, clock, cancel) -> SampleRun:
+    steps = cfg.steps or DEFAULT_OPTIMIZE_STEPS
+    losses: list[float] = []
+    t_start = time.perf_counter()
+
+    def cb(it, total, err, x):
+        losses.append(err)
+        done = it + 1
+        el = time.perf_counter() - t_start
+        every = cfg.preview_every
+        preview = _diffuse_preview(x) if every and (it % max(every, 1) == 0 or done == total) else None
+        emit(Progress(stage="sample", step=done, total=total, loss=err, elapsed=clock.elapsed,
+                      eta=el / done * (total - done), preview=preview, message=f"iteration {done}/{total}"))
+
+    x = optimize_maps(px, lights, resolution, steps, roughness, seed=cfg.seed, callback=cb, cancel=cancel)
+    return SampleRun(x, {"steps": steps, "optimizer": "adam", "lr": LR, "smoothness": SMOOTHNESS}, losses)
+
+
+def _bf16_helps(device: torch.device) -> bool:
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    # bf16 autocast pays off on CPUs with AMX or AVX-512 BF16 (measured 2-3x); elsewhere it is slower than fp32.
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+        return "amx_bf16" in flags or "avx512_bf16" in flags
+    except OSError:
+        return torch.backends.mkldnn.is_available() and platform.machine() in ("x86_64", "AMD64")
