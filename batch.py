@@ -52,6 +52,13 @@ def _package():
     raise ImportError("cannot import the DoRA package")
 
 
+BATCH_OWN = ("capture", "out", "force", "blend")  # fields the batch sets itself (see build_parser)
+
+
+def _settings():
+    return importlib.import_module(_package().__name__ + ".core.settings")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="batch.py", description=__doc__.splitlines()[0])
     p.add_argument("--capture", required=True, type=Path, help="capture folder (CAPTURE_FORMAT.md)")
@@ -66,22 +73,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frame", type=int, default=0, help="the capture frame whose camera renders the preview")
     p.add_argument("--samples", type=int, default=16)
     p.add_argument("--percentage", type=int, default=50, help="render size in percent of the frame size")
+    p.add_argument("--force", action="store_true", help="replace the results in a non-empty --out")
+    # The reconstruction options, generated from core/settings.py's ReconstructConfig (as `dora reconstruct`).
+    # capture/out/force are the batch's own options above; --blend names the .blend here, so the overlap
+    # blending keeps its default.
     g = p.add_argument_group("reconstruction (as `dora reconstruct`)")
-    g.add_argument("--prior", type=Path)
-    g.add_argument("--method", choices=["dps", "optimize"], default="dps")
-    g.add_argument("--guidance", choices=["dps", "x0"], default="dps")
-    g.add_argument("--steps", type=int)
-    g.add_argument("--resolution", type=int)
-    g.add_argument("--patch", type=int)
-    g.add_argument("--pad", type=int)
-    g.add_argument("--zeta", type=float, help="guidance strength zeta' (default: the core's)")
-    g.add_argument("--views", type=int, default=20)
-    g.add_argument("--holdout", type=int, default=0)
-    g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
-    g.add_argument("--threads", type=int)
-    g.add_argument("--ict-dir", type=Path)
-    g.add_argument("--force", action="store_true", help="replace the results in a non-empty --out")
+    _settings().add_config_arguments(g, exclude=BATCH_OWN)
     return p
 
 
@@ -131,11 +128,9 @@ def run(args: argparse.Namespace) -> dict:
         maps_dir = args.maps.resolve()
         lighting = {}
     else:
-        cfg = core_api.ReconstructConfig(
-            capture=args.capture, out=out, prior=args.prior, resolution=args.resolution, method=args.method,
-            guidance=args.guidance, steps=args.steps, patch=args.patch, pad=args.pad,
-            views=args.views, holdout=args.holdout, seed=args.seed, device=args.device, threads=args.threads,
-            force=args.force, ict_dir=args.ict_dir, **({} if args.zeta is None else {"zeta": args.zeta}))
+        settings = _settings()
+        cfg = settings.config_from_args(args, settings.cli_fields(exclude=BATCH_OWN), capture=args.capture, out=out,
+                                        force=args.force)
         last = [0.0]
 
         def show(job, p):
@@ -166,7 +161,8 @@ def run(args: argparse.Namespace) -> dict:
         maps_dir = job.result.out_dir
         lighting = job.result.lighting or {}
 
-    mat = scene.build_material(imported.face, maps_dir, roughness=float(lighting.get("roughness", 0.4)))
+    rough = float(lighting.get("roughness", _settings().DEFAULT_ROUGHNESS))
+    mat = scene.build_material(imported.face, maps_dir, roughness=rough)
     scene.setup_world(bpy.context.scene, hdri, args.hdri_strength, math.radians(args.hdri_rotation), up=imported.up)
     cam = imported.cameras[args.frame]
     scene.use_camera(bpy.context.scene, cam, args.percentage)

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .settings import DEFAULT_ROUGHNESS
+
 
 def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
@@ -79,7 +81,7 @@ def _random_maps(torch, n: int):
     m = torch.rand(8, n, n, generator=g)
     m[4:6] = m[4:6] * 0.2 - 0.1
     m[6] = 1.0
-    m[7] = 0.4
+    m[7] = DEFAULT_ROUGHNESS
     return m
 
 
@@ -272,7 +274,7 @@ def _case_reconstruct(q, resolution: int, steps: int, prior_path, patch, pad, vi
 
         def ours():
             xk.grad = None
-            mat = material_from_model(xk, 0.4)[0]
+            mat = material_from_model(xk, DEFAULT_ROUGHNESS)[0]
             pred = dps.renderer.render(k, mat, lights)
             ((pred - px.target[dps.renderer.pixels(k)]) ** 2).sum().backward()
 
@@ -280,7 +282,7 @@ def _case_reconstruct(q, resolution: int, steps: int, prior_path, patch, pad, vi
 
         def naive_fn():
             xk.grad = None
-            mat = material_from_model(xk, 0.4)[0]
+            mat = material_from_model(xk, DEFAULT_ROUGHNESS)[0]
             full = F.pad(mat, (qd.col0, resolution - qd.col0 - qd.size, qd.row0, resolution - qd.row0 - qd.size))
             ((mr.render(full, lights) - tgt) ** 2).sum().backward()
 

@@ -28,10 +28,10 @@ import numpy as np
 from .errors import CaptureError, SettingsError
 from .fileio import read_image, read_json, write_json
 from .mesh import Mesh, Template, check_ict_topology, load_template, read_obj
+from .settings import DEFAULT_ROUGHNESS
 
 DEFAULT_SOFTPLUS_BETA = 10.0
 DEFAULT_TRANSFER = "srgb"
-DEFAULT_ROUGHNESS = 0.4
 
 
 @dataclass

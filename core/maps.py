@@ -25,6 +25,7 @@ import torch.nn.functional as F
 
 from .errors import DoraError
 from .fileio import (linear_to_srgb, read_image, srgb_to_linear, write_exr, write_png)
+from .settings import DEFAULT_ROUGHNESS, MAP_FILES
 
 # The prior's channel layout; checkpoints record it, and the sampler refuses a
 # prior whose layout differs.
@@ -39,7 +40,6 @@ LAYOUT = {
 }
 N_CHANNELS = 7
 
-DEFAULT_ROUGHNESS = 0.4
 
 
 @dataclass
@@ -120,12 +120,7 @@ def resample(x: torch.Tensor, resolution: int) -> torch.Tensor:
 
 # ----------------------------------------------------------------------------- files
 
-MAP_FILES = {
-    "diffuse": ("diffuse_albedo", 3),
-    "specular": ("specular_albedo", 1),
-    "normal": ("normal", 3),
-    "roughness": ("roughness", 1),
-}
+# MAP_FILES (name -> (file stem, channels)) is core/settings.py's output file table.
 _READ_ORDER = (".exr", ".png", ".tif", ".tiff", ".jpg", ".jpeg")
 
 
@@ -218,13 +213,14 @@ def write_maps(folder: str | Path, maps: Maps, exr: bool = True) -> list[Path]:
 
     d = maps.diffuse.clamp(0, 1)
     nrm = F.normalize(maps.normal, dim=0, eps=1e-6)
+    f = lambda name, ext: folder / f"{MAP_FILES[name][0]}{ext}"
     out = [
-        (folder / "diffuse_albedo.png", lambda p: write_png(p, hwc(linear_to_srgb(d)))),
-        (folder / "diffuse_albedo.exr", lambda p: write_exr(p, hwc(d))),
-        (folder / "specular_albedo.png", lambda p: write_png(p, hwc(maps.specular.clamp(0, 1)))),
-        (folder / "normal.png", lambda p: write_png(p, hwc((nrm + 1) * 0.5))),
-        (folder / "normal.exr", lambda p: write_exr(p, hwc(nrm))),
-        (folder / "roughness.png", lambda p: write_png(p, hwc(maps.roughness.clamp(0, 1)))),
+        (f("diffuse", ".png"), lambda p: write_png(p, hwc(linear_to_srgb(d)))),
+        (f("diffuse", ".exr"), lambda p: write_exr(p, hwc(d))),
+        (f("specular", ".png"), lambda p: write_png(p, hwc(maps.specular.clamp(0, 1)))),
+        (f("normal", ".png"), lambda p: write_png(p, hwc((nrm + 1) * 0.5))),
+        (f("normal", ".exr"), lambda p: write_exr(p, hwc(nrm))),
+        (f("roughness", ".png"), lambda p: write_png(p, hwc(maps.roughness.clamp(0, 1)))),
     ]
     if not exr:
         out = [o for o in out if o[0].suffix != ".exr"]

@@ -39,11 +39,11 @@ from typing import Callable
 
 import torch
 
-from .settings import DEFAULT_ZETA
 from .errors import Cancelled, SettingsError
 from .maps import model_to_maps, uv_grid
 from .render import Lights, Patch, PatchRenderer, PixelSet
 from .sampling import ddim_step, initial_noise, karras_sigmas
+from .settings import DEFAULT_ROUGHNESS, DEFAULT_ZETA
 
 
 # ============================================================================ tiling
@@ -155,7 +155,7 @@ class DPSSettings:
     sigma_min: float = 0.002
     sigma_max: float = 80.0
     rho: float = 7.0
-    roughness: float = 0.4
+    roughness: float = DEFAULT_ROUGHNESS
 
 
 @dataclass

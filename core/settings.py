@@ -39,10 +39,18 @@ DEFAULT_ROUGHNESS = 0.4
 DEFAULT_DPS_STEPS = 50
 DEFAULT_OPTIMIZE_STEPS = 300
 
-# What a finished `dora reconstruct` leaves in its output folder (CAPTURE_FORMAT.md), and nothing else.
-MAP_FILES = ("diffuse_albedo.png", "diffuse_albedo.exr", "specular_albedo.png", "normal.png", "normal.exr",
-             "roughness.png")
-OUTPUT_FILES = MAP_FILES + ("lighting.json", "report.json", "preview.png")
+# The output file table (CAPTURE_FORMAT.md, 'Reflectance maps'): map name -> (file stem, channels).
+MAP_FILES = {
+    "diffuse": ("diffuse_albedo", 3),
+    "specular": ("specular_albedo", 1),
+    "normal": ("normal", 3),
+    "roughness": ("roughness", 1),
+}
+EXR_MAPS = ("diffuse", "normal")  # also written as float EXR (linear diffuse, unit normals)
+MAP_OUTPUT_FILES = tuple(f for name, (stem, _) in MAP_FILES.items()
+                         for f in (f"{stem}.png",) + ((f"{stem}.exr",) if name in EXR_MAPS else ()))
+# What a finished `dora reconstruct` leaves in its output folder, and nothing else.
+OUTPUT_FILES = MAP_OUTPUT_FILES + ("lighting.json", "report.json", "preview.png")
 
 METHODS = ("dps", "optimize")
 GUIDANCES = ("dps", "x0")

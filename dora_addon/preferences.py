@@ -13,7 +13,7 @@ from pathlib import Path
 import bpy
 from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 
-from ..core.api import DEMO_PRIOR  # core.api imports no torch: the preferences stay light
+from ..core.settings import DEMO_PRIOR  # torch-free: the preferences stay light
 from . import ROOT_PACKAGE, deps
 
 

@@ -1,7 +1,8 @@
 """Settings (one PropertyGroup on Scene.dora, saved with the .blend) and job state (WindowManager.dora_job, not saved).
 
 Zero or negative numbers mean "the core's default" where the field says so;
-`to_config()` turns them into None for core.api.ReconstructConfig.
+`DORA_PG_settings.to_config()` turns them into None for core.settings.ReconstructConfig. The defaults are
+read from core/settings.py (torch-free), the one definition the CLI and batch.py also use.
 """
 
 from __future__ import annotations
@@ -9,7 +10,9 @@ from __future__ import annotations
 import bpy
 from bpy.props import (BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty)
 
-from ..core.api import DEFAULT_ZETA  # core.api imports no torch
+from ..core import settings as core_settings  # torch-free
+
+_default = core_settings.default_of
 
 STUDIO_HDRIS = ["forest", "city", "courtyard", "interior", "night", "studio", "sunrise", "sunset"]
 
@@ -36,11 +39,11 @@ class DORA_PG_settings(bpy.types.PropertyGroup):
     prior: StringProperty(name="Prior", subtype="FILE_PATH",
                           description="Prior checkpoint (.safetensors); empty: the preferences' default, "
                                       "else the demo prior that ships with the extension")
-    method: EnumProperty(name="Method", default="dps", items=[
+    method: EnumProperty(name="Method", default=_default("method"), items=[
         ("dps", "Prior (DPS)", "Patch-level posterior sampling with the reflectance prior"),
         ("optimize", "Optimize", "Plain photometric optimization without the prior"),
     ])
-    guidance: EnumProperty(name="Guidance", default="dps", items=[
+    guidance: EnumProperty(name="Guidance", default=_default("guidance"), items=[
         ("dps", "Through denoiser", "Gradient through the denoiser (DPS)"),
         ("x0", "x0 only", "Gradient with respect to x0_hat only (cheaper)"),
     ])
@@ -49,10 +52,10 @@ class DORA_PG_settings(bpy.types.PropertyGroup):
     steps: IntProperty(name="Steps", default=0, min=0, soft_max=1000, description="Sampling steps; 0: the method's default")
     patch: IntProperty(name="Patch", default=0, min=0, description="Patch size p; 0: default")
     pad: IntProperty(name="Pad", default=-1, min=-1, description="Patch padding p_pad; -1: default")
-    zeta: FloatProperty(name="Zeta'", default=DEFAULT_ZETA, min=0.0, soft_max=30.0,
+    zeta: FloatProperty(name="Zeta'", default=_default("zeta"), min=0.0, soft_max=30.0,
                         description="Guidance step size zeta' (zeta_t = zeta' / sqrt(L_pho))")
-    views: IntProperty(name="Views", default=20, min=1, description="Training views V, sampled uniformly")
-    seed: IntProperty(name="Seed", default=0, min=0)
+    views: IntProperty(name="Views", default=_default("views"), min=1, description="Training views V, sampled uniformly")
+    seed: IntProperty(name="Seed", default=_default("seed"), min=0)
     overwrite: BoolProperty(name="Overwrite", default=True,
                             description="Replace earlier maps in the output folder (the images update in place)")
 
@@ -62,6 +65,26 @@ class DORA_PG_settings(bpy.types.PropertyGroup):
     hdri_file: StringProperty(name="HDRI File", subtype="FILE_PATH", update=_update_world)
     hdri_strength: FloatProperty(name="Strength", default=1.0, min=0.0, soft_max=10.0, update=_update_world)
     hdri_rotation: FloatProperty(name="Rotation", default=0.0, subtype="ANGLE", update=_update_world)
+
+    def to_config(self, *, capture, out, prior=None, device: str = "cpu", threads: int = 0, ict_dir=None):
+        """The core's ReconstructConfig for these settings; the operator resolves the paths and preferences.
+        (Validation is the config's own: `validate()`, run by the core before any work.)"""
+        return core_settings.ReconstructConfig(
+            capture=capture, out=out, prior=prior,
+            resolution=self.resolution or None,
+            method=self.method,
+            guidance=self.guidance,
+            steps=self.steps or None,
+            patch=self.patch or None,
+            pad=None if self.pad < 0 else self.pad,
+            zeta=self.zeta,
+            views=self.views,
+            seed=self.seed,
+            device=device,
+            threads=threads or None,
+            force=self.overwrite,
+            ict_dir=ict_dir,
+        )
 
 
 class DORA_PG_job(bpy.types.PropertyGroup):

@@ -13,12 +13,14 @@ from pathlib import Path
 import bpy
 
 from ..core.errors import DoraError, SettingsError
+from ..core.settings import DEFAULT_ROUGHNESS
 from ..dora_addon import deps, jobs, preferences, scene
 from ._common import abspath, report_later
 
 
 def build_config(settings, prefs):
-    """A core.api.ReconstructConfig from the scene settings and preferences; raises DoraError on bad input.
+    """A core.settings.ReconstructConfig from the scene settings and preferences (settings.to_config()); raises
+    DoraError on bad input.
 
     Checks what can be checked without torch: the capture folder, the prior,
     the dependencies, the device. The core validates the rest (the mesh's ICT
@@ -50,24 +52,8 @@ def build_config(settings, prefs):
             raise SettingsError(f"{prior}: prior checkpoint not found. Fix: choose an existing .safetensors file.")
     if prefs.device == "cuda" and deps.cuda_state()[0] == "no":
         raise SettingsError(f"Device CUDA is chosen, but {deps.cuda_state()[1]}. Fix: choose CPU in the preferences.")
-    return api.ReconstructConfig(
-        capture=capture,
-        out=scene.default_output_dir(settings),
-        prior=prior,
-        resolution=settings.resolution or None,
-        method=settings.method,
-        guidance=settings.guidance,
-        steps=settings.steps or None,
-        patch=settings.patch or None,
-        pad=None if settings.pad < 0 else settings.pad,
-        zeta=settings.zeta,
-        views=settings.views,
-        seed=settings.seed,
-        device=prefs.device,
-        threads=prefs.threads or None,
-        force=settings.overwrite,
-        ict_dir=abspath(prefs.ict_dir),
-    )
+    return settings.to_config(capture=capture, out=scene.default_output_dir(settings), prior=prior,
+                              device=prefs.device, threads=prefs.threads, ict_dir=abspath(prefs.ict_dir))
 
 
 def reconstruct_work(config):
@@ -81,7 +67,7 @@ def reconstruct_work(config):
     return work
 
 
-def apply_result(target_name: str, roughness_default: float = 0.4):
+def apply_result(target_name: str, roughness_default: float = DEFAULT_ROUGHNESS):
     """on_done: build the material from the maps the core wrote (main thread)."""
 
     def on_done(job, result):
