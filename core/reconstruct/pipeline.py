@@ -10,7 +10,6 @@ output files through a staging folder (publish.py).
 
 from __future__ import annotations
 
-import os
 import platform
 import resource
 import shutil
@@ -22,7 +21,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..results import Progress, ProgressFn, ReconstructResult
 from ..capture import load_capture
 from ..errors import Cancelled, DoraError, SettingsError
 from ..fileio import write_json
@@ -30,6 +28,7 @@ from ..maps import LAYOUT, model_to_maps, write_maps
 from ..mesh import ICT_TEMPLATE_ID
 from ..raster import default_cache_dir, rasterize_views
 from ..render import Lights, PixelSet, observed_texels
+from ..results import Progress, ProgressFn, ReconstructResult
 from ..settings import DEFAULT_DPS_STEPS, DEFAULT_OPTIMIZE_STEPS, ReconstructConfig, resolve_tiling
 from .baseline import LR, SMOOTHNESS, optimize_maps
 from .lighting import estimate_lighting
