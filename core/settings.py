@@ -204,6 +204,8 @@ def add_config_arguments(parser, include=None, exclude=(), defaults: dict | None
             kw["required"] = True
         else:
             kw["default"] = defaults.get(name, f.default)
+            if kw["default"] not in (None, False) and "default" not in (m["help"] or ""):
+                kw["help"] = f"{m['help']} (default: %(default)s)"
         parser.add_argument(m["flag"] or "--" + name.replace("_", "-"), dest=name, **kw)
     return names
 
