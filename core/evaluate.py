@@ -24,12 +24,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .api import DEFAULT_ZETA
 from .capture import Capture, Lighting, load_capture
 from .errors import DoraError
 from .fileio import linear_to_srgb, read_json, write_json
 from .maps import read_maps
 from .raster import default_cache_dir, rasterize_views
+from .render import PixelSet
+from .render import observed_texels as render_observed_texels
+from .settings import add_config_arguments, config_from_args
 
 
 def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
@@ -66,72 +68,8 @@ def normal_angle_deg(a: torch.Tensor, b: torch.Tensor, mask: np.ndarray) -> floa
 
 # ============================================================================ noise and chi^2
 
-# Immerkaer's 3x3 high-pass: annihilates any locally linear image; on white noise of std sigma its
-# output has std 6 sigma (the kernel's squared sum is 36).
-_HIGHPASS = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float64)
-_QUANT_VAR = (1 / 255) ** 2 / 12  # 8-bit rounding, uniform over one code step
-
-
-def estimate_noise_sigma(frames: list[np.ndarray], masks: list[np.ndarray | None] | None = None) -> float:
-    """Robust std of the per-pixel noise on the code values, from the frames alone: the median absolute
-    deviation of a 3x3 high-pass residual over pixels whose whole 3x3 neighbourhood is inside the mask,
-    all channels pooled (MAD * 1.4826 / 6). Texture finer than 3 pixels biases it up a little; the median
-    keeps edges and highlights from doing more."""
-    res = []
-    for k, img in enumerate(frames):
-        a = np.asarray(img, np.float64)
-        if a.ndim == 2:
-            a = a[..., None]
-        h, w = a.shape[:2]
-        m = masks[k] if masks is not None and masks[k] is not None else np.ones((h, w), bool)
-        m = np.asarray(m, bool)
-        ok = np.ones((h - 2, w - 2), bool)
-        r = np.zeros((h - 2, w - 2, a.shape[2]))
-        for dy in range(3):
-            for dx in range(3):
-                ok &= m[dy:dy + h - 2, dx:dx + w - 2]
-                r += _HIGHPASS[dy, dx] * a[dy:dy + h - 2, dx:dx + w - 2]
-        res.append(r[ok].reshape(-1))
-    r = np.concatenate(res) if res else np.zeros(0)
-    if r.size < 100:
-        raise DoraError(f"estimate_noise_sigma: only {r.size} high-pass values inside the masks; the masks are too "
-                        "small to estimate the noise (give the noise instead).")
-    return float(1.4826 * np.median(np.abs(r - np.median(r))) / 6.0)
-
-
-def known_noise_sigma(capture: Capture, frames: list[int] | None = None) -> float | None:
-    """The rms per-pixel noise std on the code values that the capture says it has, or None.
-
-    A capture records known noise in transforms.json's "dora_synthetic" block (core/synth.py writes it):
-    {"noise": s, "noise_model": "gaussian" | "shot", "quantization_bits": 8}. "gaussian": std s on the
-    code values; "shot" (also when noise_model is absent: older synthetic captures): std s * sqrt(lin + 0.02)
-    in linear units, carried to code values by the transfer curve's slope at each masked pixel of `frames`.
-    The 8-bit rounding adds (1/255)^2 / 12 to the variance."""
-    meta = capture.meta.get("dora_synthetic") if isinstance(capture.meta, dict) else None
-    if not isinstance(meta, dict) or meta.get("noise") is None:
-        return None
-    s = float(meta["noise"])
-    qv = _QUANT_VAR if int(meta.get("quantization_bits", 8)) == 8 else 0.0
-    model = meta.get("noise_model", "shot")
-    if model == "gaussian":
-        return math.sqrt(s * s + qv)
-    if model != "shot":
-        return None
-    from .render import decode, encode
-
-    frames = list(range(len(capture))) if frames is None else frames
-    tot, cnt = 0.0, 0
-    tr = capture.lighting.transfer
-    for i in frames:
-        img = torch.as_tensor(capture.load_image(i), dtype=torch.float64)
-        m = capture.load_mask(i)
-        v = img[torch.as_tensor(m)] if m is not None else img.reshape(-1, 3)
-        lin = decode(v, tr).requires_grad_(True)
-        slope, = torch.autograd.grad(encode(lin, tr).sum(), lin)  # d code / d linear, per value
-        std = s * torch.sqrt(lin.detach().clamp_min(0) + 0.02) * slope
-        tot += float((std**2).sum())
-        cnt += std.numel()
-    return math.sqrt(tot / max(cnt, 1) + qv)
+# The estimators live in core/noise.py (the engine uses them too, and must not import this front end).
+from .noise import _QUANT_VAR, estimate_noise_sigma, known_noise_sigma  # noqa: E402,F401
 
 
 def chi2_of_maps(capture: Capture, maps, lighting: Lighting, frames: list[int], sigma: float | None = None) -> dict:
@@ -169,21 +107,15 @@ def chi2_of_maps(capture: Capture, maps, lighting: Lighting, frames: list[int], 
 def observed_texels(capture: Capture, frames: list[int], resolution: int) -> np.ndarray:
     """bool [N, N]: texels seen by masked pixels of the given frames."""
     gbs = rasterize_views(capture.mesh, [capture.frames[i].camera for i in frames], default_cache_dir(capture.folder))
-    obs = np.zeros(resolution * resolution, bool)
-    for i, gb in zip(frames, gbs):
-        m = capture.load_mask(i)
-        keep = m.reshape(-1)[gb.pix] if m is not None else gb.front
-        X = np.clip((gb.uv[keep, 0] * resolution).astype(int), 0, resolution - 1)
-        Y = np.clip(((1 - gb.uv[keep, 1]) * resolution).astype(int), 0, resolution - 1)
-        obs[Y * resolution + X] = True
-    return obs.reshape(resolution, resolution)
+    px = PixelSet.from_gbuffers(gbs, masks=[capture.load_mask(i) for i in frames])
+    return render_observed_texels(px, resolution)  # the reconstruction's own definition
 
 
 def patch_borders(resolution: int, report: dict) -> list[int]:
     """Row/column indices where a patch window starts or ends, and the tile boundaries between them
     (excluding the map edges): wherever two patches' estimates can meet."""
     from .posterior import patch_grid
-    from .reconstruct import default_tiling
+    from .settings import default_tiling
 
     st = report.get("settings", {})
     p = st.get("p") or default_tiling(resolution, "cpu")[0]
@@ -302,6 +234,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 # ============================================================================ demo
 
+# The reconstruction settings `dora demo` exposes (generated from ReconstructConfig; the rest keep their defaults).
+DEMO_FIELDS = ("method", "prior", "resolution", "steps", "zeta", "views", "holdout", "seed", "device")
+
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     from .synth import SynthConfig, make_synthetic_capture
@@ -318,14 +253,17 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                                                 height=args.height, map_resolution=n), force=True)
     else:
         print(f"[demo] reusing the synthetic capture in {cap}")
-    ns = argparse.Namespace(capture=cap, out=rec, prior=args.prior, resolution=args.resolution, method=args.method,
-                            guidance="dps", steps=args.steps, patch=None, pad=None, zeta=args.zeta, views=args.views,
-                            holdout=args.holdout, no_overlap=False, blend="feather", seed=args.seed, device=args.device,
-                            threads=None, force=True, ict_dir=None)
-    from .reconstruct import _cmd_reconstruct as run
+    from .api import reconstruct
+    from .reconstruct.command import ConsoleProgress, summary
 
+    cfg = config_from_args(args, DEMO_FIELDS, capture=cap, out=rec, force=True, preview_every=0)
     print(f"[demo] reconstructing with {args.method} into {rec}")
-    run(ns)
+    show = ConsoleProgress(cfg.method)
+    try:
+        res = reconstruct(cfg, show)
+    finally:
+        show.close()
+    print(summary(res))
     print("[demo] evaluating on the held-out frames and against the truth")
     m = evaluate(cap, rec)
     write_json(rec / "metrics.json", m)
@@ -343,16 +281,8 @@ def add_commands(sub) -> None:
 
     d = sub.add_parser("demo", help="the main job on a built-in synthetic subject: synth -> reconstruct -> evaluate")
     d.add_argument("--out", type=Path, default=Path("dora_demo"))
-    d.add_argument("--method", choices=["dps", "optimize"], default="dps")
-    d.add_argument("--prior", type=Path, default=None)
-    d.add_argument("--resolution", type=int, default=None)
     d.add_argument("--map-resolution", type=int, default=1024, help="resolution of the synthetic truth maps")
-    d.add_argument("--steps", type=int, default=None)
-    d.add_argument("--zeta", type=float, default=DEFAULT_ZETA)
-    d.add_argument("--views", type=int, default=20)
-    d.add_argument("--holdout", type=int, default=4)
     d.add_argument("--width", type=int, default=960)
     d.add_argument("--height", type=int, default=720)
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
+    add_config_arguments(d, include=DEMO_FIELDS, defaults={"holdout": 4})
     d.set_defaults(func=_cmd_demo)

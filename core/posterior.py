@@ -40,11 +40,11 @@ from typing import Any, Callable
 import torch
 import torch.nn.functional as F
 
-from .api import DEFAULT_ZETA
 from .errors import SettingsError, check_cancel
 from .maps import model_to_maps, uv_grid
 from .render import Lights, MapRenderer, Patch, PatchRenderer, PixelSet
 from .sampling import ddim_step
+from .settings import DEFAULT_ROUGHNESS, DEFAULT_ZETA
 
 
 # ============================================================================ tiling
@@ -173,7 +173,8 @@ class PatchContext:
         return torch.stack(out)
 
 
-def build_context(px: PixelSet, lights: Lights, resolution: int, p: int, p_pad: int, *, roughness: float = 0.4,
+def build_context(px: PixelSet, lights: Lights, resolution: int, p: int, p_pad: int, *,
+                  roughness: float = DEFAULT_ROUGHNESS,
                   blend: str = "feather", no_overlap: bool = False, feather_margin: int | None = None,
                   batch: int = 4, bf16: bool = True, device="cpu", patches: list[Patch] | None = None) -> PatchContext:
     if px.target is None:

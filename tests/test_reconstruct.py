@@ -195,7 +195,7 @@ def test_posterior_mean_is_the_mean_of_the_samples(tiny_capture_dir, tiny_prior,
 
     a = api.reconstruct(cfg(tiny_capture_dir, tmp_path / "a", tiny_prior, seed=1))
     b = api.reconstruct(cfg(tiny_capture_dir, tmp_path / "b", tiny_prior, seed=2))
-    m = api.reconstruct(cfg(tiny_capture_dir, tmp_path / "m", tiny_prior, seed=1, samples=2))
+    m = api.reconstruct(cfg(tiny_capture_dir, tmp_path / "m", tiny_prior, seed=1, posterior_samples=2))
     d = lambda r: linear_to_srgb(read_maps(r.out_dir).diffuse)
     da, db, dm = d(a), d(b), d(m)
     inside = ((da > 0.01) & (da < 0.99) & (db > 0.01) & (db < 0.99))  # no clamping at the ends
@@ -211,6 +211,6 @@ def test_warm_start_samples_from_its_sigma(tiny_capture_dir, tiny_prior, tmp_pat
 
 def test_bad_fidelity_settings_are_one_line_errors(tiny_capture_dir, tiny_prior, tmp_path, capsys):
     rc = cli_main(["reconstruct", str(tiny_capture_dir), "--out", str(tmp_path / "o"), "--prior", str(tiny_prior),
-                   "--samples", "0"])
+                   "--posterior-samples", "0"])
     err = capsys.readouterr().err
-    assert rc == 2 and "--samples" in err and err.count("\n") == 1
+    assert rc == 2 and "--posterior-samples" in err and err.count("\n") == 1
