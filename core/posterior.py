@@ -351,7 +351,9 @@ class Refine:
     frames hardly see, so what the prior guessed there cannot turn into speckle."""
 
     iters: int = 0  # 0: off
-    lr: float = 0.01
+    # 0.01 overshot on the demo subject at 256^2 (chi^2 6.7 -> 2.27 at iteration 9, then back up to 2.9 while
+    # Adam's momentum carried on): the maps need to move by only ~0.04 model units in all, about 4 steps of 0.01
+    lr: float = 0.004
     tau: tuple[float, float, float] = (0.05, 0.02, 0.02)  # diffuse, specular, normal
     smooth: float = 1.0
 
@@ -361,7 +363,7 @@ def refine_maps(x_dps: torch.Tensor, px: PixelSet, lights: Lights, roughness: fl
                 callback: Callable[[dict[str, Any]], None] | None = None,
                 renderer: MapRenderer | None = None) -> torch.Tensor:
     """Run `settings.iters` Adam iterations (cosine learning rate) of the proximal problem above; returns the
-    refined map [7, N, N]. The callback gets {"i", "steps", "x", "chi2"} (chi2 before the update). `renderer`:
+    iterate with the lowest chi^2 (usually the last), [7, N, N]. The callback gets {"i", "steps", "x", "chi2"} (chi2 before the update). `renderer`:
     a MapRenderer over px's masked pixels (built here if None)."""
     n = x_dps.shape[-1]
     mr = renderer or MapRenderer(px.subset(torch.nonzero(px.mask).reshape(-1)), n)
@@ -377,10 +379,13 @@ def refine_maps(x_dps: torch.Tensor, px: PixelSet, lights: Lights, roughness: fl
     w_smooth = None
     if confidence is not None and settings.smooth > 0:
         w_smooth = (settings.smooth * (1 - confidence.to(dev).clamp(0, 1)))[None] * inv_tau2
+    best, best_chi2 = anchor, float("inf")
     for it in range(settings.iters):
         check_cancel(cancel)
         pred = mr.render(material_from_model(x, roughness), lights)
         data = ((pred - sub.target) ** 2).sum() / noise_var
+        if float(data) < best_chi2:  # the iterate that explains the frames best (early stopping)
+            best, best_chi2 = x.detach().clone(), float(data)
         prox = ((x - anchor) ** 2 * inv_tau2).sum()
         loss = data + prox
         if w_smooth is not None:
@@ -393,7 +398,9 @@ def refine_maps(x_dps: torch.Tensor, px: PixelSet, lights: Lights, roughness: fl
         sched.step()
         if callback is not None:
             callback({"i": it, "steps": settings.iters, "x": x.detach(), "chi2": float(data.detach()) / n_val})
-    return x.detach()
+    with torch.no_grad():
+        last = float(((mr.render(material_from_model(x, roughness), lights) - sub.target) ** 2).sum()) / noise_var
+    return x.detach() if last <= best_chi2 else best
 
 
 # ============================================================================ confidence
