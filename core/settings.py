@@ -39,6 +39,15 @@ DEFAULT_ROUGHNESS = 0.4
 DEFAULT_DPS_STEPS = 50
 DEFAULT_OPTIMIZE_STEPS = 300
 
+# The data-consistency phase after sampling (core/posterior.py refine_maps). On the demo subject at 256^2 (12 steps)
+# 40 iterations took chi^2 from 6.7 to 2.8 and every map closer to the truth (diffuse +4.3 dB, held-out +3.1 dB;
+# docs/reconstruction.md). 30: each iteration renders every training pixel forward and backward, about a third
+# of a DPS step at 1K, so 30 add about 10 steps' time.
+DEFAULT_REFINE = 30
+# Texels whose confidence is below this get the low-passed prior fill (no speckle, no saturated blobs where no
+# frame sees the skin); 0.2 is about a fifth of one full-on observation per texel.
+DEFAULT_FILL_BELOW = 0.2
+
 # The output file table (CAPTURE_FORMAT.md, 'Reflectance maps'): map name -> (file stem, channels).
 MAP_FILES = {
     "diffuse": ("diffuse_albedo", 3),
@@ -132,8 +141,9 @@ class ReconstructConfig:
     zeta_taper: float = _opt(0.0, "sigma below which the guidance step tapers linearly to 0 (0: off)")
     warm_start: float = _opt(0.0, "start sampling at this sigma from a quick prior-free fit (0: from noise)")
     posterior_samples: int = _opt(1, "posterior samples averaged into the result (1: a single sample)")
-    refine: int = _opt(0, "iterations of the final data-consistency phase (0: none)")
-    fill_smooth: bool = _opt(False, "low-pass the prior's fill where the frames hardly see the skin")
+    refine: int = _opt(DEFAULT_REFINE, "Adam iterations of the final data-consistency phase (0: none)")
+    fill_below: float = _opt(DEFAULT_FILL_BELOW, "low-pass the prior's fill where the confidence is below this "
+                                                 "(0: off)")
 
     def validate(self) -> None:
         """Every check that needs neither torch nor the capture; raises SettingsError naming the option.
@@ -160,7 +170,7 @@ class ReconstructConfig:
             raise SettingsError(f"--device must be 'cpu' or 'cuda' (got {self.device!r}).")
         if self.posterior_samples < 1:
             raise SettingsError(f"--posterior-samples must be at least 1 (got {self.posterior_samples}).")
-        for name in ("refine", "warm_start", "zeta_taper"):
+        for name in ("refine", "warm_start", "zeta_taper", "fill_below"):
             v = getattr(self, name)
             if v < 0 or not math.isfinite(v):
                 raise SettingsError(f"--{name.replace('_', '-')} must be a finite number >= 0 (got {v}).")

@@ -193,9 +193,10 @@ def test_refinement_brings_chi2_down(tiny_capture_dir, tiny_prior, tmp_path):
 def test_posterior_mean_is_the_mean_of_the_samples(tiny_capture_dir, tiny_prior, tmp_path):
     from dora_face.core.fileio import linear_to_srgb
 
-    a = api.reconstruct(cfg(tiny_capture_dir, tmp_path / "a", tiny_prior, seed=1))
-    b = api.reconstruct(cfg(tiny_capture_dir, tmp_path / "b", tiny_prior, seed=2))
-    m = api.reconstruct(cfg(tiny_capture_dir, tmp_path / "m", tiny_prior, seed=1, posterior_samples=2))
+    plain = dict(refine=0, fill_below=0.0)  # the mean itself, before the (nonlinear) refinement
+    a = api.reconstruct(cfg(tiny_capture_dir, tmp_path / "a", tiny_prior, seed=1, **plain))
+    b = api.reconstruct(cfg(tiny_capture_dir, tmp_path / "b", tiny_prior, seed=2, **plain))
+    m = api.reconstruct(cfg(tiny_capture_dir, tmp_path / "m", tiny_prior, seed=1, posterior_samples=2, **plain))
     d = lambda r: linear_to_srgb(read_maps(r.out_dir).diffuse)
     da, db, dm = d(a), d(b), d(m)
     inside = ((da > 0.01) & (da < 0.99) & (db > 0.01) & (db < 0.99))  # no clamping at the ends

@@ -288,8 +288,8 @@ def _run_dps(cfg, prior, px, lights, resolution, roughness, noise, *, emit, cloc
         x = P.refine_maps(x, px, lights, roughness, refine, noise_var, confidence, cancel,
                           callback=on_refine, renderer=mr)
         clock.mark("refine", t)
-    if cfg.fill_smooth:
-        x = P.smooth_unobserved(x, confidence)
+    if cfg.fill_below > 0:
+        x = P.smooth_unobserved(x, confidence, c0=cfg.fill_below)
     final = P.residual_stats(x, px, lights, roughness, mr)
     fit |= {"residual_ms": final["residual_ms"], "n_values": final["n_values"],
             "chi2": final["residual_ms"] / noise_var}
@@ -298,7 +298,7 @@ def _run_dps(cfg, prior, px, lights, resolution, roughness, noise, *, emit, cloc
             "sigma_max": float(sigmas[0]), "sigma_min": SIGMA_MIN, "rho": RHO, "bf16": bf16, "batch": batch,
             "zeta_taper": cfg.zeta_taper, "warm_start": cfg.warm_start, "posterior_samples": samples,
             "refine": refine.iters, "refine_lr": refine.lr, "refine_tau": list(refine.tau),
-            "fill_smooth": cfg.fill_smooth}
+            "fill_below": cfg.fill_below}
     return SampleRun(x, used, losses, step_times, confidence, fit)
 
 
