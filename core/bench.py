@@ -1,4 +1,5 @@
-"""Benchmarks that print numbers (never asserted in tests): `dora bench render`, `dora bench reconstruct`.
+"""Benchmarks that print numbers (never asserted in tests): `dora bench render`, `dora bench reconstruct`,
+`dora bench fidelity` (benchmarks/fidelity.py: the out-of-distribution fidelity table; source checkouts only).
 
 Each case runs in its own spawned process so that its peak resident memory
 (ru_maxrss) is its own.
@@ -300,8 +301,9 @@ def bench_reconstruct(args) -> dict:
     print(f"this machine: bf16 3x3 conv {peak:.0f} GFLOP/s (64 channels, 64x64, batch 16)")
     prior = args.prior or DEMO_PRIOR
     n = args.resolution
-    print(f"DPS on a {n}x{n} map, {args.views} views 960x720, prior {prior}: timing {args.steps} steps")
-    r = run_case(_case_reconstruct, n, args.steps, prior, args.patch, args.pad, args.views, n <= 1024)
+    steps = args.steps or 3
+    print(f"DPS on a {n}x{n} map, {args.views} views 960x720, prior {prior}: timing {steps} steps")
+    r = run_case(_case_reconstruct, n, steps, prior, args.patch, args.pad, args.views, n <= 1024)
     res["reconstruct"] = r
     st = r["step_s"]
     print(f"  tiling: p={r['p']} p_pad={r['p_pad']} -> {r['n_patches']} patches of {r['patch_size']}^2, "
@@ -326,8 +328,29 @@ def _peak_case(q):
 # ----------------------------------------------------------------------------- CLI
 
 
+def _fidelity_module():
+    """benchmarks/fidelity.py, imported only when asked for: the extension zip leaves benchmarks/ out."""
+    import importlib
+    import importlib.util
+
+    from .errors import DoraError
+
+    name = __package__.rsplit(".", 1)[0] + ".benchmarks.fidelity"
+    try:
+        found = importlib.util.find_spec(name) is not None
+    except ModuleNotFoundError:
+        found = False
+    if not found:
+        raise DoraError("`dora bench fidelity` needs the benchmarks/ folder of a source checkout, which the "
+                        "extension zip leaves out. Fix: run it from a git clone of DoRA Face Capture "
+                        "(`pip install -e .` there).")
+    return importlib.import_module(name)
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
-    if args.what == "render":
+    if args.what == "fidelity":
+        res = _fidelity_module().run(args)
+    elif args.what == "render":
         res = bench_render(args.views, args.threads, big=not args.quick)
     else:
         res = bench_reconstruct(args)
@@ -339,14 +362,23 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 def add_commands(sub) -> None:
     p = sub.add_parser("bench", help="print speed and memory numbers for this machine",
                        description="Benchmarks (numbers, not pass/fail).")
-    p.add_argument("what", choices=["render", "reconstruct"])
+    p.add_argument("what", choices=["render", "reconstruct", "fidelity"])
     p.add_argument("--views", type=int, default=20)
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--quick", action="store_true", help="skip the largest cases")
     p.add_argument("--json", type=Path, default=None, help="also write the numbers as JSON")
     p.add_argument("--resolution", type=int, default=1024)
-    p.add_argument("--steps", type=int, default=3, help="reconstruct: sampling steps to time")
+    p.add_argument("--steps", type=int, default=None,
+                   help="reconstruct: sampling steps to time (default 3); fidelity: sampling steps (default: the "
+                        "method's)")
     p.add_argument("--prior", type=Path, default=None)
     p.add_argument("--patch", type=int, default=None)
     p.add_argument("--pad", type=int, default=None)
+    # fidelity's own options (defined here, so the parser works without benchmarks/)
+    p.add_argument("--work", type=Path, default=Path("runs/fidelity"),
+                   help="fidelity: folder for the subjects, reconstructions, pictures and JSON (all cached)")
+    p.add_argument("--subjects", default=None,
+                   help="fidelity: comma-separated subset of demo,ood-light,ood-medium,ood-dark,ood-cycles")
+    p.add_argument("--no-optimize", action="store_true", help="fidelity: skip the prior-free --method optimize rows")
+    p.add_argument("--rerun", action="store_true", help="fidelity: redo cached reconstructions")
     p.set_defaults(func=_cmd_bench)

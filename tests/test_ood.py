@@ -206,3 +206,43 @@ def test_the_extension_zip_leaves_the_benchmarks_out():
     names = [rel for _, rel in be.list_files(REPO, patterns)]
     assert "core/evaluate.py" in names
     assert not any(n.startswith("benchmarks/") for n in names)
+
+
+# ============================================================================ dora bench fidelity
+
+
+def test_bench_fidelity_refuses_an_unknown_subject_with_one_line(tmp_path, capsys):
+    from dora_face.core.cli import main
+
+    code = main(["bench", "fidelity", "--work", str(tmp_path), "--subjects", "demo,nobody"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "nobody" in err[0] and "ood-light" in err[0]
+    assert not (tmp_path / "subjects").exists()  # refused before any work
+
+
+def test_bench_fidelity_without_the_benchmarks_folder_says_why(monkeypatch, capsys):
+    import importlib.util
+
+    from dora_face.core import bench
+    from dora_face.core.cli import main
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name.endswith("benchmarks.fidelity") else real(name, *a))
+    assert main(["bench", "fidelity"]) == 2
+    err = capsys.readouterr().err
+    assert "benchmarks/" in err and "extension zip" in err
+    assert bench._fidelity_module.__doc__
+
+
+def test_fidelity_table_has_every_figure():
+    from dora_face.benchmarks.fidelity import format_table
+
+    row = {"subject": "ood-light", "method": "dps", "heldout_psnr": 37.3, "heldout_ssim": 0.953,
+           "truth_half_heldout_psnr": 45.6, "diffuse_psnr_srgb": 29.5, "diffuse_psnr_linear": 25.9,
+           "specular_psnr": 15.9, "normal_angle_deg": 3.15, "flat_normal_angle_deg": 2.02, "chi2": 2.3,
+           "chi2_true_maps": 1.0, "wall_s": 480.0, "peak_rss_gb": 4.2}
+    t = format_table([row])
+    for s in ("37.30 dB / 0.953", "45.60 dB", "29.50 dB", "25.90 dB", "15.90 dB", "3.15 deg (2.02)", "2.30 (1.00)",
+              "8.0 min", "4.20 GB"):
+        assert s in t, s
