@@ -3,7 +3,7 @@ to reconstruction. Nothing may be trained or tuned on its subjects (tune on subj
 
 For each subject (subjects.SUBJECT_NAMES: the in-distribution demo subject, then OOD subjects from
 benchmarks/ood_skin.py, one of them rendered by Cycles with an unknown ambient) it makes the capture once
-(cached under --work), reconstructs at the defaults with DPS and, unless --no-optimize, with the prior-free
+(cached under --work; truth maps at --map-resolution, default 1024), reconstructs at the defaults with DPS and, unless --no-optimize, with the prior-free
 `--method optimize` (each in its own process, so wall time and peak RSS are its own; results are cached
 too, --rerun redoes them), and prints one table, a row per subject and method:
 
@@ -38,7 +38,14 @@ def _case_reconstruct(q, kwargs: dict):
     from ..core.api import ReconstructConfig, reconstruct
 
     t0 = time.perf_counter()
-    res = reconstruct(ReconstructConfig(**kwargs))
+
+    def progress(p):  # a line every 10 steps: a 1K run on a shared CPU takes long
+        if p.stage == "sample" and (p.step % 10 == 0 or p.step == p.total):
+            print(f"  [{kwargs['method']}] step {p.step}/{p.total} at {p.elapsed:.0f} s", flush=True)
+        elif p.stage not in ("sample", "done"):
+            print(f"  [{kwargs['method']}] {p.message}", flush=True)
+
+    res = reconstruct(ReconstructConfig(**kwargs), progress)
     q.put({"wall_s": time.perf_counter() - t0, "peak_rss_gb": res.report["peak_rss_gb"]})
 
 
@@ -190,7 +197,7 @@ def run(args) -> dict:
     out_json = Path(args.json) if args.json else work / "fidelity.json"
     for name in names:
         t0 = time.perf_counter()
-        cap = ensure_subject(name, work, n, args.views + HOLDOUT)
+        cap = ensure_subject(name, work, getattr(args, "map_resolution", None) or 1024, args.views + HOLDOUT)
         print(f"[fidelity] {name}: capture {cap} ({time.perf_counter() - t0:.0f} s)", flush=True)
         for method in methods:
             rec = work / "recon" / f"{name}_{method}_{n}_{args.steps or 'default'}_{args.views}"

@@ -25,7 +25,7 @@ Everything is placed with the ICT template's 68 landmarks in its UV layout
 (u right, v up; row 0 of a map is v near 1) and is deterministic per seed:
 each feature draws from its own numpy stream keyed by (seed, name).
 
-`python -m dora_face.benchmarks.ood_skin --contact-sheet docs/images/ood_contact_sheet.png`
+`python -m dora_face.benchmarks.ood_skin --contact-sheet docs/images/ood_contact_sheet.jpg --resolution 192`
 writes the contact sheet of docs/reconstruction.md.
 """
 

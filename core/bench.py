@@ -379,6 +379,8 @@ def add_commands(sub) -> None:
                    help="fidelity: folder for the subjects, reconstructions, pictures and JSON (all cached)")
     p.add_argument("--subjects", default=None,
                    help="fidelity: comma-separated subset of demo,ood-light,ood-medium,ood-dark,ood-cycles")
+    p.add_argument("--map-resolution", type=int, default=1024,
+                   help="fidelity: resolution of the subjects' truth maps (the subjects are made once per value)")
     p.add_argument("--no-optimize", action="store_true", help="fidelity: skip the prior-free --method optimize rows")
     p.add_argument("--rerun", action="store_true", help="fidelity: redo cached reconstructions")
     p.set_defaults(func=_cmd_bench)
