@@ -246,3 +246,28 @@ def test_fidelity_table_has_every_figure():
     for s in ("37.30 dB / 0.953", "45.60 dB", "29.50 dB", "25.90 dB", "15.90 dB", "3.15 deg (2.02)", "2.30 (1.00)",
               "8.0 min", "4.20 GB"):
         assert s in t, s
+
+
+def test_a_tiny_cycles_subject_has_unknown_ambient_and_looks_like_the_model_render(tmp_path, template):
+    """Real bpy (a child process): the frames come from Cycles with an HDRI ambient, lighting.json has no sh."""
+    from dora_face.core.capture import load_capture
+    from dora_face.core.evaluate import psnr
+    from dora_face.core.fileio import read_json
+    from dora_face.core.maps import read_maps
+    from dora_face.core.reconstruct import render_views
+
+    out = make_ood_capture(tmp_path / "cyc", DEV_SEEDS[1], views=2, width=96, height=72, map_resolution=64,
+                           renderer="cycles", template=template, cycles_samples=16)
+    cap = load_capture(out)
+    assert cap.lighting.flash_intensity is not None and cap.lighting.sh is None and not cap.lighting.complete
+    assert not (out / ".incomplete").exists()
+    assert cap.meta["dora_synthetic"]["cycles"]["hdri"] == "interior"
+    gt_light = read_json(out / "gt" / "lighting.json")
+    assert "sh" in gt_light and "ambient_truth" in gt_light
+    from dora_face.core.capture import Lighting
+
+    model = render_views(read_maps(cap.gt_dir), cap, [0, 1], Lighting.from_json(gt_light))
+    for i in (0, 1):
+        img, m = cap.load_image(i), cap.load_mask(i)
+        p = psnr(model[i], img, m)
+        assert 18.0 < p < 45.0, p  # the same face under the same flash, but another ambient and renderer
