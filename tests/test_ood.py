@@ -206,3 +206,68 @@ def test_the_extension_zip_leaves_the_benchmarks_out():
     names = [rel for _, rel in be.list_files(REPO, patterns)]
     assert "core/evaluate.py" in names
     assert not any(n.startswith("benchmarks/") for n in names)
+
+
+# ============================================================================ dora bench fidelity
+
+
+def test_bench_fidelity_refuses_an_unknown_subject_with_one_line(tmp_path, capsys):
+    from dora_face.core.cli import main
+
+    code = main(["bench", "fidelity", "--work", str(tmp_path), "--subjects", "demo,nobody"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "nobody" in err[0] and "ood-light" in err[0]
+    assert not (tmp_path / "subjects").exists()  # refused before any work
+
+
+def test_bench_fidelity_without_the_benchmarks_folder_says_why(monkeypatch, capsys):
+    import importlib.util
+
+    from dora_face.core import bench
+    from dora_face.core.cli import main
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name.endswith("benchmarks.fidelity") else real(name, *a))
+    assert main(["bench", "fidelity"]) == 2
+    err = capsys.readouterr().err
+    assert "benchmarks/" in err and "extension zip" in err
+    assert bench._fidelity_module.__doc__
+
+
+def test_fidelity_table_has_every_figure():
+    from dora_face.benchmarks.fidelity import format_table
+
+    row = {"subject": "ood-light", "method": "dps", "heldout_psnr": 37.3, "heldout_ssim": 0.953,
+           "truth_half_heldout_psnr": 45.6, "diffuse_psnr_srgb": 29.5, "diffuse_psnr_linear": 25.9,
+           "specular_psnr": 15.9, "normal_angle_deg": 3.15, "flat_normal_angle_deg": 2.02, "chi2": 2.3,
+           "chi2_true_maps": 1.0, "wall_s": 480.0, "peak_rss_gb": 4.2}
+    t = format_table([row])
+    for s in ("37.30 dB / 0.953", "45.60 dB", "29.50 dB", "25.90 dB", "15.90 dB", "3.15 deg (2.02)", "2.30 (1.00)",
+              "8.0 min", "4.20 GB"):
+        assert s in t, s
+
+
+def test_a_tiny_cycles_subject_has_unknown_ambient_and_looks_like_the_model_render(tmp_path, template):
+    """Real bpy (a child process): the frames come from Cycles with an HDRI ambient, lighting.json has no sh."""
+    from dora_face.core.capture import load_capture
+    from dora_face.core.evaluate import psnr
+    from dora_face.core.fileio import read_json
+    from dora_face.core.maps import read_maps
+    from dora_face.core.reconstruct import render_views
+
+    out = make_ood_capture(tmp_path / "cyc", DEV_SEEDS[1], views=2, width=96, height=72, map_resolution=64,
+                           renderer="cycles", template=template, cycles_samples=16)
+    cap = load_capture(out)
+    assert cap.lighting.flash_intensity is not None and cap.lighting.sh is None and not cap.lighting.complete
+    assert not (out / ".incomplete").exists()
+    assert cap.meta["dora_synthetic"]["cycles"]["hdri"] == "interior"
+    gt_light = read_json(out / "gt" / "lighting.json")
+    assert "sh" in gt_light and "ambient_truth" in gt_light
+    from dora_face.core.capture import Lighting
+
+    model = render_views(read_maps(cap.gt_dir), cap, [0, 1], Lighting.from_json(gt_light))
+    for i in (0, 1):
+        img, m = cap.load_image(i), cap.load_mask(i)
+        p = psnr(model[i], img, m)
+        assert 18.0 < p < 45.0, p  # the same face under the same flash, but another ambient and renderer
