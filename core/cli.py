@@ -19,6 +19,7 @@ COMMAND_MODULES = [
     "bench",
     "reconstruct",
     "evaluate",
+    "ict_prepare",
     "prior.train",
     "prior.evaluate",
     "prior.procedural",

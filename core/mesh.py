@@ -31,9 +31,10 @@ ICT_TEMPLATE_ID = "ict-facekit-face-v1"
 
 ICT_HELP = (
     "The ICT-FaceKit face template (MIT license) is needed: a folder with face.obj, "
-    "identities.npz and landmarks.json. Get ICT-FaceKit from https://github.com/ICT-VGL/ICT-FaceKit, "
-    "prepare the face region as described in README.md ('The ICT face template'), then set the "
-    "environment variable DORA_ICT_DIR (or the add-on preference 'ICT template folder') to that folder."
+    "identities.npz and landmarks.json. Fix: download ICT-FaceKit (https://github.com/ICT-VGL/ICT-FaceKit, "
+    "Code > Download ZIP), unpack it and run `dora ict-prepare ICT_FACEKIT_FOLDER` (in Blender: Preferences > "
+    "Add-ons > DoRA Face Capture > Prepare ICT Template), or set $DORA_ICT_DIR (the add-on preference "
+    "'ICT Template Folder') to a prepared folder."
 )
 
 
@@ -404,21 +405,37 @@ def unwrap_xatlas(mesh: Mesh) -> Mesh:
 # ============================================================================ template
 
 
+def user_ict_dir() -> Path:
+    """Where `dora ict-prepare` writes the template by default: the user's data folder."""
+    if os.name == "nt":
+        base = Path(os.environ.get("LOCALAPPDATA") or Path.home() / "AppData" / "Local")
+    else:
+        base = Path(os.environ.get("XDG_DATA_HOME") or Path.home() / ".local" / "share")
+    return base / "dora_face" / "ict"
+
+
 def ict_dir(override: str | Path | None = None) -> Path:
-    """The ICT template folder: `override`, else $DORA_ICT_DIR, else ../shared/ict next to the checkout."""
+    """The ICT template folder: `override`, else $DORA_ICT_DIR, else user_ict_dir(), else ../shared/ict
+    next to a checkout. The error lists each folder searched once."""
     candidates: list[Path] = []
     if override:
         candidates.append(Path(override))
     elif os.environ.get("DORA_ICT_DIR"):
         candidates.append(Path(os.environ["DORA_ICT_DIR"]))
     else:
+        candidates.append(user_ict_dir())
         root = Path(__file__).resolve().parents[1]
-        candidates += [root.parent / "shared" / "ict", Path.cwd().parent / "shared" / "ict",
-                       Path.cwd() / "shared" / "ict"]
+        # Only folders that exist: in an installed extension these paths mean nothing to the user.
+        candidates += [c for c in (root.parent / "shared" / "ict", Path.cwd().parent / "shared" / "ict",
+                                   Path.cwd() / "shared" / "ict") if c.is_dir()]
+    unique: list[Path] = []
     for c in candidates:
+        if all(os.path.realpath(c) != os.path.realpath(u) for u in unique):
+            unique.append(c)
+    for c in unique:
         if (c / "face.obj").is_file():
             return c
-    raise TemplateError(f"ICT template not found (looked in {', '.join(str(c) for c in candidates)}). {ICT_HELP}")
+    raise TemplateError(f"ICT template not found (looked in {', '.join(str(c) for c in unique)}). {ICT_HELP}")
 
 
 @dataclass
