@@ -11,6 +11,11 @@ Which builder runs (--tool auto tries them in this order):
    pattern forms we use), walks the tree in the same order and writes the
    same ZIP_DEFLATED level-9 entries, so it makes the same zip.
 
+Before building, the manifest's `wheels` (small pure or abi3 wheels that
+Blender installs with the extension) are fetched into wheels/ with `pip
+download` from PyPI, unless they are there already (wheels/ is not committed).
+`--no-fetch` builds with what is there; a missing wheel is then an error.
+
 Prints the path of the zip; exit code 0 on success.
 """
 
@@ -43,6 +48,59 @@ def read_manifest(source: Path = ROOT) -> dict:
 
 def zip_name(manifest: dict) -> str:
     return f"{manifest['id']}-{manifest['version']}.zip"
+
+
+# ----------------------------------------------------------------------------- the bundled wheels
+
+
+def wheel_tags(filename: str) -> tuple[str, str, str, str, list[str]]:
+    """(name, version, python tag, abi tag, platform tags) of a wheel file name (PEP 427)."""
+    parts = filename[:-len(".whl")].split("-")
+    if not filename.endswith(".whl") or len(parts) not in (5, 6):
+        raise SystemExit(f"build_extension.py: {MANIFEST}: wheels: '{filename}' is not a wheel file name "
+                         "(name-version-python-abi-platform.whl)")
+    name, version, py, abi, plat = parts[0], parts[1], parts[-3], parts[-2], parts[-1]
+    return name, version, py, abi, plat.split(".")
+
+
+def pip_download_command(filename: str, dest: Path) -> list[str]:
+    """pip download for exactly this wheel: its version, and for a binary wheel its platform and ABI."""
+    name, version, py, abi, plats = wheel_tags(filename)
+    cmd = [sys.executable, "-m", "pip", "download", "--no-deps", "--only-binary=:all:", "--disable-pip-version-check",
+           "--no-input", "--progress-bar", "off", "--dest", str(dest)]
+    if plats != ["any"]:
+        for plat in plats:
+            cmd += ["--platform", plat]
+        cmd += ["--implementation", py[:2], "--abi", abi]
+        digits = py[2:]
+        cmd += ["--python-version", f"{digits[0]}.{digits[1:]}" if len(digits) > 1 else digits]
+    return cmd + [f"{name}=={version}"]
+
+
+def fetch_wheels(source: Path = ROOT, log=print) -> list[Path]:
+    """Download the manifest's wheels that wheels/ lacks; returns all of them. Raises SystemExit on failure."""
+    manifest = read_manifest(source)
+    paths = []
+    for rel in manifest.get("wheels", []):
+        path = (source / rel).resolve()
+        paths.append(path)
+        if path.is_file():
+            continue
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=path.parent, prefix=".download.") as tmp:
+            cmd = pip_download_command(path.name, Path(tmp))
+            log(f"fetching {path.name}")
+            r = subprocess.run(cmd, capture_output=True, text=True)
+            got = Path(tmp) / path.name
+            if r.returncode != 0 or not got.is_file():
+                found = [p.name for p in Path(tmp).glob("*.whl")]
+                tail = (r.stderr or r.stdout).strip().splitlines()[-1:] or [""]
+                raise SystemExit(f"build_extension.py: cannot fetch {path.name} from PyPI"
+                                 + (f" (pip gave {found[0]}: update {MANIFEST}'s wheels)" if found else "")
+                                 + f": {tail[0]}. Fix: check the network, or put the wheel into "
+                                   f"{path.parent} by hand.")
+            os.replace(got, path)
+    return paths
 
 
 # ----------------------------------------------------------------------------- finding the tools
@@ -93,11 +151,17 @@ def _matches(pattern: str, rel: str, is_dir: bool) -> bool:
     return fnmatch.fnmatchcase(rel.rsplit("/", 1)[-1], core)
 
 
-def list_files(source: Path, patterns: list[str]) -> list[tuple[str, str]]:
-    """(absolute path, archive name) of every file to pack, in the Blender tool's walk order."""
+def list_files(source: Path, patterns: list[str], wheels: list[str] = ()) -> list[tuple[str, str]]:
+    """(absolute path, archive name) of every file to pack, in the Blender tool's order: the manifest, the
+    manifest's wheels (in its order), then the walk (skipping those)."""
     if any(p.startswith("!") or "**" in p for p in patterns):
         raise SystemExit("build_extension.py: negated and ** patterns need Blender's tool (--tool bpy)")
     out: list[tuple[str, str]] = [(str(source / MANIFEST), MANIFEST)]
+    extra = {MANIFEST}
+    for w in wheels:
+        rel = os.path.normpath(w).replace(os.sep, "/")
+        out.append((str(source / rel), rel))
+        extra.add(rel.lower())
 
     def walk(path: str) -> None:
         for entry in os.scandir(path):
@@ -109,7 +173,7 @@ def list_files(source: Path, patterns: list[str]) -> list[tuple[str, str]]:
                 continue
             if is_dir:
                 walk(entry.path)
-            elif entry.is_file() and rel.lower() != MANIFEST:
+            elif entry.is_file() and rel.lower() not in extra:
                 out.append((entry.path, rel))
 
     walk(str(source))
@@ -121,7 +185,7 @@ def build_with_python(source: Path, out_file: Path) -> None:
     patterns = manifest.get("build", {}).get("paths_exclude_pattern")
     if patterns is None:  # the Blender tool's default
         patterns = ["__pycache__/", ".*", "/*.zip"]
-    files = list_files(source, patterns)
+    files = list_files(source, patterns, manifest.get("wheels", []))
     if not any(rel.startswith("__init__.") for _, rel in files):
         raise SystemExit("build_extension.py: not a Python package (no __init__.py at the root)")
     out_file.parent.mkdir(parents=True, exist_ok=True)
@@ -138,9 +202,15 @@ def build_with_python(source: Path, out_file: Path) -> None:
             os.unlink(tmp)
 
 
-def build(out_dir: Path, tool: str = "auto", source: Path = ROOT) -> Path:
-    """Build the zip into out_dir with the chosen tool; returns its path."""
+def build(out_dir: Path, tool: str = "auto", source: Path = ROOT, fetch: bool = True) -> Path:
+    """Build the zip into out_dir with the chosen tool (after fetching the wheels); returns its path."""
     manifest = read_manifest(source)
+    if fetch:
+        fetch_wheels(source, log=lambda m: print(m, file=sys.stderr))
+    missing = [w for w in manifest.get("wheels", []) if not (source / w).is_file()]
+    if missing:
+        raise SystemExit(f"build_extension.py: {missing[0]} is missing. Fix: build without --no-fetch "
+                         "(pip download from PyPI), or put the wheel there.")
     out_dir = Path(out_dir).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
     out_file = out_dir / zip_name(manifest)
@@ -161,8 +231,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(ROOT / "dist"), help="output folder (default: dist/)")
     ap.add_argument("--tool", choices=["auto", "blender", "bpy", "python"], default="auto")
+    ap.add_argument("--no-fetch", action="store_true", help="do not download the manifest's wheels (offline)")
     args = ap.parse_args(argv)
-    print(build(Path(args.out), args.tool))
+    print(build(Path(args.out), args.tool, fetch=not args.no_fetch))
     return 0
 
 
