@@ -1,5 +1,10 @@
 """Add-on preferences: ICT template folder, default prior, device, CPU threads; dependency status and install.
 
+The ICT template is asked for only where the prior needs it (Reconstruct with
+the prior): empty, the folder is $DORA_ICT_DIR, else the extension's user
+folder `extension_path_user(<package>, path="ict")`, which survives updates and
+where Prepare ICT Template writes (from the official ICT-FaceKit download).
+
 The status rows (`status_rows`) are computed without importing torch: the
 versions come from package metadata, CUDA from a probe subprocess on a thread.
 The add-on registers and draws all of this with torch missing; only the
@@ -8,6 +13,7 @@ reconstruction needs it.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import bpy
@@ -21,8 +27,12 @@ class DORA_AddonPreferences(bpy.types.AddonPreferences):
     bl_idname = ROOT_PACKAGE
 
     ict_dir: StringProperty(name="ICT Template Folder", subtype="DIR_PATH",
-                            description="Folder with face.obj, identities.npz and landmarks.json; "
-                                        "empty: $DORA_ICT_DIR, else ../shared/ict next to the extension")
+                            description="Folder with face.obj, identities.npz and landmarks.json (only the prior "
+                                        "needs it); empty: $DORA_ICT_DIR, else the extension's user folder, where "
+                                        "Prepare ICT Template writes")
+    facekit_dir: StringProperty(name="ICT-FaceKit Download", subtype="DIR_PATH",
+                                description="The unpacked ICT-FaceKit download (github.com/ICT-VGL/ICT-FaceKit, "
+                                            "Code > Download ZIP) that Prepare ICT Template reads")
     prior: StringProperty(name="Default Prior", subtype="FILE_PATH",
                           description="Prior checkpoint (.safetensors) used when the scene sets none; "
                                       "empty: the demo prior shipped with the extension")
@@ -32,17 +42,20 @@ class DORA_AddonPreferences(bpy.types.AddonPreferences):
     ])
     threads: IntProperty(name="CPU Threads", default=0, min=0, max=256,
                          description="torch CPU threads; 0: torch's default")
-    torch_cpu_only: BoolProperty(name="CPU-only torch", default=False,
-                                 description="Install torch from the CPU wheel index (about 200 MB instead of several "
-                                             "GB of CUDA libraries)")
+    torch_build: EnumProperty(name="torch Build", default="auto", items=[
+        ("auto", "Automatic", "The CUDA build when nvidia-smi finds an NVIDIA GPU, else the CPU build"),
+        ("cpu", "CPU", "The CPU build from the PyTorch index (about 200 MB instead of several GB)"),
+        ("cuda", "CUDA", "The CUDA build (several GB; needs an NVIDIA GPU and driver)"),
+    ])
+    wheels_dir: StringProperty(name="Folder of Wheels", subtype="DIR_PATH",
+                               description="Offline install: a folder with the .whl files of torch and the other "
+                                           "packages for this Blender's Python and platform")
     show_log: BoolProperty(name="Show Log", default=False)
 
     def draw(self, context):
         layout = self.layout
         col = layout.column()
-        col.prop(self, "ict_dir")
-        ok, text = ict_status(self.ict_dir)
-        col.label(text=text, icon="CHECKMARK" if ok else "ERROR")
+        draw_ict(self, col)
         col.prop(self, "prior")
         row = col.row()
         row.prop(self, "device")
@@ -59,14 +72,21 @@ class DORA_AddonPreferences(bpy.types.AddonPreferences):
             grid.label(text=name, icon="CHECKMARK" if ok else ("ERROR" if required else "QUESTION"))
             grid.label(text=version)
             grid.label(text="required" if required else "optional")
+        box.label(text="safetensors, pypng, tqdm and trimesh come with the extension; torch and the rest from here.")
         row = box.row()
-        row.prop(self, "torch_cpu_only")
+        row.prop(self, "torch_build")
         row.operator("dora.install_dependencies", icon="IMPORT")
         if not bpy.app.online_access:
-            box.label(text="Online access is off (Preferences > System > Network): installing is disabled",
+            box.label(text="Online access is off (Preferences > System > Network): use Install from Folder",
                       icon="INTERNET_OFFLINE")
+        row = box.row()
+        row.prop(self, "wheels_dir")
+        row.operator("dora.install_from_folder", icon="FILE_FOLDER")
+        box.operator("dora.copy_download_command", icon="COPYDOWN")
         job = deps.current_install()
         if job is not None:
+            if not job.finished:
+                box.operator("dora.cancel_install", icon="CANCEL")
             if job.finished:
                 box.label(text=f"pip: {job.state}: {job.message}",
                           icon="CHECKMARK" if job.state == "done" else "ERROR")
@@ -86,10 +106,53 @@ class DORA_AddonPreferences(bpy.types.AddonPreferences):
 
 class _Defaults:
     ict_dir = ""
+    facekit_dir = ""
     prior = ""
     device = "cpu"
     threads = 0
-    torch_cpu_only = False
+    torch_build = "auto"
+    wheels_dir = ""
+
+
+def draw_ict(prefs, col) -> None:
+    """The ICT template section: folder, status, and Prepare ICT Template from an ICT-FaceKit download."""
+    box = col.box()
+    box.label(text="ICT Face Template (only the prior needs it)", icon="MESH_MONKEY")
+    box.prop(prefs, "ict_dir")
+    ok, text = ict_status(prefs.ict_dir)
+    box.label(text=text, icon="CHECKMARK" if ok else "INFO")
+    row = box.row()
+    row.prop(prefs, "facekit_dir")
+    row.operator("dora.prepare_ict", icon="IMPORT")
+
+
+def extension_ict_dir(create: bool = False) -> Path | None:
+    """The extension's own ICT folder (kept across updates); None when Blender has no user folder."""
+    if ROOT_PACKAGE.startswith("bl_ext."):
+        p = bpy.utils.extension_path_user(ROOT_PACKAGE, path="ict", create=create)
+    else:  # imported from a checkout (development, tests)
+        p = bpy.utils.user_resource("EXTENSIONS", path=os.path.join(".user", "_dev", ROOT_PACKAGE, "ict"))
+        if p and create:
+            os.makedirs(p, exist_ok=True)
+    return Path(p) if p else None
+
+
+def resolve_ict_dir(override: str = "") -> Path | None:
+    """The folder the core gets: the preference, else None when $DORA_ICT_DIR is set (the core reads it), else the
+    extension's folder when it holds the template, else the core's user folder when that does, else the extension's
+    folder (so that the core's message names the one place Prepare ICT Template fills)."""
+    from ..core.mesh import user_ict_dir
+
+    if override:
+        return Path(bpy.path.abspath(override)).resolve()
+    if os.environ.get("DORA_ICT_DIR"):
+        return None
+    ext = extension_ict_dir()
+    if ext is None:
+        return None
+    if not (ext / "face.obj").is_file() and (user_ict_dir() / "face.obj").is_file():
+        return user_ict_dir()
+    return ext
 
 
 def get_prefs(context=None):
@@ -103,11 +166,13 @@ def ict_status(override: str = "") -> tuple[bool, str]:
     from ..core.errors import TemplateError
     from ..core.mesh import ict_dir
 
+    folder = resolve_ict_dir(override)
     try:
-        d = ict_dir(bpy.path.abspath(override) if override else None)
+        d = ict_dir(folder)
         return True, f"ICT template: {d}"
     except TemplateError:
-        return False, "ICT template not found: set the folder (see the README, 'The ICT face template')"
+        return False, (f"No ICT template in {folder or os.environ.get('DORA_ICT_DIR')}: Import, Optimize and the "
+                       "demo work without it; for the prior, Prepare ICT Template from ICT-FaceKit")
 
 
 def cuda_text(state: str, detail: str) -> str:

@@ -13,12 +13,12 @@ from __future__ import annotations
 import bpy
 
 from . import deps, jobs, preferences, properties
-from ..operators import (_common, build_material, cancel_job, import_capture, install_dependencies, preview_hdri,
-                         reconstruct_appearance)
+from ..operators import (_common, build_material, cancel_job, demo_capture, export_engines, import_capture,
+                         install_dependencies, prepare_ict, preview_hdri, reconstruct_appearance)
 from ..panels import main as panel_main
 
 MODULES = (properties, preferences, _common, import_capture, reconstruct_appearance, cancel_job, preview_hdri,
-           install_dependencies, build_material, panel_main)
+           install_dependencies, build_material, export_engines, prepare_ict, demo_capture, panel_main)
 
 _registered: list[type] = []
 

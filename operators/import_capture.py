@@ -38,7 +38,10 @@ class DORA_OT_import_capture(bpy.types.Operator):
                                    "DoRA Face Capture > Install Dependencies.")
             return {"CANCELLED"}
         try:
-            capture = load_capture(folder, ict_dir=abspath(prefs.ict_dir))
+            # Importing needs no ICT template: only the prior does. With the prior chosen and the template there,
+            # a mesh that is not ICT is refused now rather than at Reconstruct; else any mesh comes in.
+            strict = s.method == "dps" and preferences.ict_status(prefs.ict_dir)[0]
+            capture = load_capture(folder, require_ict=strict, ict_dir=preferences.resolve_ict_dir(prefs.ict_dir))
             result = scene.import_capture(context, capture)
         except DoraError as e:
             self.report({"ERROR"}, str(e))

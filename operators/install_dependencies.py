@@ -1,4 +1,5 @@
-"""Install Dependencies: pip in a subprocess on a thread, into the extension's user site-packages."""
+"""Install Dependencies (online), Install from Folder (offline wheels), Cancel Install, Copy Download Command:
+pip in a subprocess on a thread, into the extension's user site-packages."""
 
 from __future__ import annotations
 
@@ -39,21 +40,84 @@ class DORA_OT_install_dependencies(bpy.types.Operator):
                                    "Access (or start Blender with --online-mode), then install again.")
             return {"CANCELLED"}
         prefs = preferences.get_prefs(context)
-        try:
-            job = deps.start_install(torch_cpu_only=prefs.torch_cpu_only)
-        except RuntimeError as e:
-            self.report({"ERROR"}, str(e))
+        return _start(self, dict(torch_build=prefs.torch_build))
+
+
+def _start(op, kwargs) -> set:
+    try:
+        job = deps.start_install(**kwargs)
+    except RuntimeError as e:
+        op.report({"ERROR"}, str(e))
+        return {"CANCELLED"}
+    if bpy.app.background:
+        job.thread.join()
+        level = "INFO" if job.state == "done" else ("WARNING" if job.state == "cancelled" else "ERROR")
+        op.report({level}, f"pip {job.state}: {job.message}")
+        return {"FINISHED"} if job.state == "done" else {"CANCELLED"}
+    if not bpy.app.timers.is_registered(install_tick):
+        bpy.app.timers.register(install_tick, first_interval=0.5)
+    op.report({"INFO"}, "Installing dependencies in the background (see the log in the preferences)")
+    return {"FINISHED"}
+
+
+class DORA_OT_install_from_folder(bpy.types.Operator):
+    """Install torch and the other packages offline from a folder of wheels (pip --no-index --find-links)"""
+
+    bl_idname = "dora.install_from_folder"
+    bl_label = "Install from Folder"
+
+    directory: bpy.props.StringProperty(name="Folder of Wheels", subtype="DIR_PATH", options={"SKIP_SAVE"},
+                                        description="Empty: the preference 'Folder of Wheels'")
+
+    @classmethod
+    def poll(cls, context):
+        return DORA_OT_install_dependencies.poll(context)
+
+    def execute(self, context):
+        folder = self.directory or preferences.get_prefs(context).wheels_dir
+        if not folder:
+            self.report({"ERROR"}, "No folder of wheels. Fix: set 'Folder of Wheels' in the preferences (fill it with "
+                                   "Copy Download Command's pip command on a machine with internet access).")
             return {"CANCELLED"}
-        if bpy.app.background:
-            job.thread.join()
-            level = "INFO" if job.state == "done" else "ERROR"
-            self.report({level}, f"pip {job.state}: {job.message}")
-            return {"FINISHED"} if job.state == "done" else {"CANCELLED"}
-        if not bpy.app.timers.is_registered(install_tick):
-            bpy.app.timers.register(install_tick, first_interval=0.5)
-        self.report({"INFO"}, "Installing dependencies in the background (see the log in the preferences)")
+        from pathlib import Path
+
+        # Offline: no online-access check (nothing leaves the machine).
+        return _start(self, dict(find_links=Path(bpy.path.abspath(folder))))
+
+
+class DORA_OT_cancel_install(bpy.types.Operator):
+    """Stop the running pip install"""
+
+    bl_idname = "dora.cancel_install"
+    bl_label = "Cancel Install"
+
+    @classmethod
+    def poll(cls, context):
+        job = deps.current_install()
+        return job is not None and not job.finished
+
+    def execute(self, context):
+        job = deps.current_install()
+        job.cancel()
+        self.report({"WARNING"}, "Cancelling the install (pip is stopped)")
         return {"FINISHED"}
 
 
-CLASSES = (DORA_OT_install_dependencies,)
+class DORA_OT_copy_download_command(bpy.types.Operator):
+    """Copy the pip download command that fills a folder of wheels for this Blender (run it where there is
+    internet access, then Install from Folder here)"""
+
+    bl_idname = "dora.copy_download_command"
+    bl_label = "Copy Download Command"
+
+    def execute(self, context):
+        prefs = preferences.get_prefs(context)
+        cmd = deps.offline_download_command(cpu_only=prefs.torch_build != "cuda")
+        context.window_manager.clipboard = cmd
+        self.report({"INFO"}, f"Copied: {cmd}")
+        return {"FINISHED"}
+
+
+CLASSES = (DORA_OT_install_dependencies, DORA_OT_install_from_folder, DORA_OT_cancel_install,
+           DORA_OT_copy_download_command)
 TIMERS = (install_tick,)

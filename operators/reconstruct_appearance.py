@@ -66,7 +66,7 @@ def build_config(settings, prefs):
         device=prefs.device,
         threads=prefs.threads or None,
         force=settings.overwrite,
-        ict_dir=abspath(prefs.ict_dir),
+        ict_dir=preferences.resolve_ict_dir(prefs.ict_dir),
     )
 
 

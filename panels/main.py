@@ -21,6 +21,7 @@ class DORA_PT_main(_DoraPanel, bpy.types.Panel):
         col = self.layout.column()
         col.prop(s, "capture_dir")
         col.operator("dora.import_capture", icon="IMPORT")
+        col.operator("dora.demo_capture", icon="OUTLINER_OB_CAMERA")
         col.prop(s, "target")
 
 
@@ -78,6 +79,7 @@ class DORA_PT_preview(_DoraPanel, bpy.types.Panel):
         col.prop(s, "hdri_strength")
         col.prop(s, "hdri_rotation")
         col.operator("dora.preview_hdri", icon="WORLD")
+        col.operator("dora.export_engines", icon="EXPORT")
 
 
 CLASSES = (DORA_PT_main, DORA_PT_reconstruct, DORA_PT_preview)

@@ -185,7 +185,8 @@ def leftovers(root: str) -> list[str]:
         if "site-packages" in p and root.split(".")[-1] in p and ".user" in p:
             found.append(f"sys.path {p}")
     for op in ("import_capture", "reconstruct_appearance", "cancel_job", "preview_hdri", "install_dependencies",
-               "build_material", "report"):
+               "build_material", "report", "install_from_folder", "cancel_install", "copy_download_command",
+               "prepare_ict", "demo_capture", "export_engines"):
         try:
             getattr(bpy.ops.dora, op).get_rna_type()
             found.append(f"operator dora.{op}")

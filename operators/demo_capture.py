@@ -1,0 +1,126 @@
+"""Make Demo Capture: the synthetic capture `dora synth` / `dora demo` write (a random ICT identity, procedural
+skin maps with their truth in gt/, a phone-flash sweep), written by a background job and then imported, so that
+a user with only the zip can try the whole flow. It needs torch (the renderer) and the ICT template."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import bpy
+
+from ..core.errors import DoraError
+from ..dora_addon import deps, jobs, preferences
+from ._common import report_later
+
+
+def synth_work(out: Path, ict: Path | None, views: int, width: int, height: int, map_resolution: int, seed: int,
+               force: bool):
+    """The worker's callable (no bpy; torch is first imported here, off the UI thread)."""
+
+    def work(progress, cancel):
+        from ..core.api import Progress
+        from ..core.mesh import load_template
+        from ..core.synth import SynthConfig, make_synthetic_capture
+
+        progress(Progress(stage="synth", step=0, total=2, message="loading the ICT template"))
+        template = load_template(ict)
+        progress(Progress(stage="synth", step=1, total=2,
+                          message=f"rendering {views} frames {width}x{height} and {map_resolution}^2 maps"))
+        cfg = SynthConfig(seed=seed, views=views, width=width, height=height, map_resolution=map_resolution)
+        path = make_synthetic_capture(out, cfg, template=template, force=force)
+        progress(Progress(stage="synth", step=2, total=2, message=f"wrote {path}"))
+        return path
+
+    return work
+
+
+def import_demo(context, folder: Path, ict: Path | None):
+    """Main thread: import the capture like Import Capture does (the mesh is ICT: the template cuts it)."""
+    from ..core.capture import load_capture
+    from ..dora_addon import scene
+
+    s = context.scene.dora
+    s.capture_dir = str(folder)
+    capture = load_capture(folder, require_ict=False, ict_dir=ict)
+    result = scene.import_capture(context, capture)
+    s.target = result.face
+    return result
+
+
+class DORA_OT_demo_capture(bpy.types.Operator):
+    """Write the synthetic demo capture (what `dora synth` writes, with truth maps in gt/) to a folder, in the
+    background, and import it"""
+
+    bl_idname = "dora.demo_capture"
+    bl_label = "Make Demo Capture"
+
+    directory: bpy.props.StringProperty(name="Folder", subtype="DIR_PATH", options={"SKIP_SAVE"},
+                                        description="Where to write the capture (an empty or new folder)")
+    views: bpy.props.IntProperty(name="Frames", default=24, min=1, max=200,
+                                 description="Frames (dora demo: 20 to reconstruct from + 4 held out)")
+    width: bpy.props.IntProperty(name="Width", default=960, min=16, max=4096)
+    height: bpy.props.IntProperty(name="Height", default=720, min=16, max=4096)
+    map_resolution: bpy.props.IntProperty(name="Map Resolution", default=1024, min=16, max=4096,
+                                          description="Resolution of the truth maps in gt/")
+    seed: bpy.props.IntProperty(name="Seed", default=0, min=0)
+    overwrite: bpy.props.BoolProperty(name="Overwrite", default=False, description="Replace a non-empty folder")
+    wait: bpy.props.BoolProperty(default=True, options={"SKIP_SAVE", "HIDDEN"},
+                                 description="Headless: block until the job ends")
+
+    @classmethod
+    def poll(cls, context):
+        if getattr(context.scene, "dora", None) is None:
+            return False
+        if jobs.is_running():
+            cls.poll_message_set("A job is running")
+            return False
+        return True
+
+    def invoke(self, context, event):
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        if not self.directory:
+            self.report({"ERROR"}, "No folder. Fix: choose where to write the demo capture.")
+            return {"CANCELLED"}
+        if not deps.torch_available():
+            self.report({"ERROR"}, "Missing Python package: torch (the demo capture is rendered with it). Fix: "
+                                   "Edit > Preferences > Add-ons > DoRA Face Capture > Install Dependencies "
+                                   "(or Install from Folder).")
+            return {"CANCELLED"}
+        prefs = preferences.get_prefs(context)
+        ok, text = preferences.ict_status(prefs.ict_dir)
+        if not ok:
+            self.report({"ERROR"}, f"The demo face is an ICT identity: {text}.")
+            return {"CANCELLED"}
+        ict = preferences.resolve_ict_dir(prefs.ict_dir)
+        out = Path(bpy.path.abspath(self.directory)).resolve()
+        interactive = not bpy.app.background
+
+        def on_done(job, result):
+            res = import_demo(bpy.context, Path(result), ict)
+            job.message = f"demo capture in {result}: imported {res.face.name} and {len(res.cameras)} cameras"
+
+        def on_finish(job):
+            if interactive:
+                level = {"done": "INFO", "cancelled": "WARNING"}.get(job.state, "ERROR")
+                report_later(level, f"Make Demo Capture {job.state}: {job.message}")
+
+        work = synth_work(out, ict, self.views, self.width, self.height, self.map_resolution, self.seed,
+                          self.overwrite)
+        try:
+            job = jobs.start(jobs.Job("Demo capture", work, on_done=on_done, on_finish=on_finish),
+                             interactive=interactive)
+        except DoraError as e:
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+        if interactive or not self.wait:
+            self.report({"INFO"}, f"Writing the demo capture to {out}")
+            return {"FINISHED"}
+        state = job.wait()
+        self.report({"INFO" if state == "done" else "ERROR"}, f"Make Demo Capture {state}: {job.message}")
+        return {"FINISHED"} if state == "done" else {"CANCELLED"}
+
+
+CLASSES = (DORA_OT_demo_capture,)
