@@ -59,6 +59,7 @@ def test_manifest_validates_with_blenders_tool():
     tool = mod.find_bpy_extension_tool()
     if tool is None:
         pytest.skip("the bpy module's extension tool is not installed")
+    mod.fetch_wheels()  # the manifest's wheels must exist (wheels/ is fetched, not committed)
     r = subprocess.run([sys.executable, str(tool), "validate", str(bs.REPO)], capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
     m = mod.read_manifest()
