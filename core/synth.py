@@ -20,6 +20,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -142,8 +143,15 @@ def render_capture_images(mesh, cameras: list[Camera], maps: Maps, lighting: Lig
 
 
 def make_synthetic_capture(out: str | Path, cfg: SynthConfig | None = None, template: Template | None = None,
-                           force: bool = False) -> Path:
-    """Write a synthetic capture folder; returns its path."""
+                           force: bool = False, progress: Callable[[int, int, str], None] | None = None) -> Path:
+    """Write a synthetic capture folder; returns its path.
+
+    progress(step, total, message) at each stage (the Blender demo button shows it; raising from it stops
+    the work there, before transforms.json, which is written last)."""
+    def stage(i: int, msg: str) -> None:
+        if progress is not None:
+            progress(i, 4, msg)
+
     cfg = cfg or SynthConfig()
     out = Path(out)
     if cfg.views < 1 or cfg.width < 16 or cfg.height < 16 or cfg.map_resolution < 16:
@@ -153,10 +161,13 @@ def make_synthetic_capture(out: str | Path, cfg: SynthConfig | None = None, temp
     template = template or load_template()
     rng = np.random.default_rng(cfg.seed)
     mesh = template.random_identity(rng, cfg.identity_scale)
+    stage(0, f"procedural skin maps ({cfg.map_resolution}^2)")
     maps = ground_truth_maps(template, cfg.map_resolution, cfg.seed)
     lighting = random_lighting(rng)
     cams = phone_sweep(cfg.views, face_centre(template, mesh), rng, cfg.width, cfg.height, cfg.focal)
+    stage(1, f"rendering {cfg.views} frames {cfg.width}x{cfg.height}")
     images, gbs = render_capture_images(mesh, cams, maps, lighting, rng, cfg.noise)
+    stage(2, "masks")
 
     skin = skin_uv_mask(template, 512)
     masks = []
@@ -168,6 +179,7 @@ def make_synthetic_capture(out: str | Path, cfg: SynthConfig | None = None, temp
         m[gb.pix] = skin[iv, iu] & gb.front & grazing
         masks.append(m.reshape(gb.height, gb.width))
 
+    stage(3, "writing")
     stored = lighting if cfg.write_lighting else Lighting(softplus_beta=lighting.softplus_beta,
                                                          transfer=lighting.transfer, roughness=lighting.roughness)
     write_maps(out / "gt", maps)
@@ -176,6 +188,7 @@ def make_synthetic_capture(out: str | Path, cfg: SynthConfig | None = None, temp
                   extra={"dora_synthetic": {"seed": cfg.seed, "map_resolution": cfg.map_resolution,
                                             "noise": cfg.noise}})
     contact_sheet(images, out / "contact_sheet.png")
+    stage(4, f"wrote {out}")
     return out
 
 

@@ -18,18 +18,24 @@ def synth_work(out: Path, ict: Path | None, views: int, width: int, height: int,
     """The worker's callable (no bpy; torch is first imported here, off the UI thread)."""
 
     def work(progress, cancel):
+        import shutil
+
         from ..core.api import Progress
         from ..core.mesh import load_template
         from ..core.synth import SynthConfig, make_synthetic_capture
 
-        progress(Progress(stage="synth", step=0, total=2, message="loading the ICT template"))
+        def show(i, n, msg):  # progress() raises Cancelled after Cancel: the work stops at the next stage
+            progress(Progress(stage="demo capture", step=i, total=n, message=msg))
+
         template = load_template(ict)
-        progress(Progress(stage="synth", step=1, total=2,
-                          message=f"rendering {views} frames {width}x{height} and {map_resolution}^2 maps"))
         cfg = SynthConfig(seed=seed, views=views, width=width, height=height, map_resolution=map_resolution)
-        path = make_synthetic_capture(out, cfg, template=template, force=force)
-        progress(Progress(stage="synth", step=2, total=2, message=f"wrote {path}"))
-        return path
+        created = not out.exists()
+        try:
+            return make_synthetic_capture(out, cfg, template=template, force=force, progress=show)
+        except BaseException:
+            if created:  # a half-written folder of ours (no transforms.json yet): remove it
+                shutil.rmtree(out, ignore_errors=True)
+            raise
 
     return work
 

@@ -286,6 +286,14 @@ def child_ict_in_the_extension(zip_path: str, capture: str, facekit: str, demo_d
     r["demo_capture_dir"] = s.capture_dir
     r["demo_face"] = [s.target.name, len(s.target.data.vertices)] if s.target else None
     r["cameras"] = len([o for o in bpy.data.objects if o.type == "CAMERA"])
+    jobs = sys.modules[MODULE + ".dora_addon.jobs"]
+    last = jobs.current().last_progress
+    r["demo_progress"] = [last.stage, last.step, last.total]
+    # Cancel right after the start: the job stops at its next stage and removes the folder it began.
+    demo2 = Path(demo_dir).parent / "demo2"
+    bpy.ops.dora.demo_capture(directory=str(demo2), views=3, width=48, height=36, map_resolution=32, wait=False)
+    bpy.ops.dora.cancel_job()
+    r["cancelled"] = [jobs.current().wait(timeout=120), demo2.exists()]
     return r
 
 
@@ -319,3 +327,5 @@ def test_extension_imports_without_the_template_and_prepares_it_then_makes_the_d
     assert Path(r["demo_capture_dir"]) == tmp_path / "demo"
     assert r["demo_face"] is not None and r["demo_face"][1] == 9409  # imported, cut to the ICT face
     assert r["cameras"] >= 3
+    assert r["demo_progress"] == ["demo capture", 4, 4]
+    assert r["cancelled"] == ["cancelled", False]
