@@ -390,6 +390,21 @@ class InstallJob:
                     proc.terminate()
             except (ProcessLookupError, PermissionError):
                 pass
+            # A pip that ignores SIGTERM is killed 5 s later.
+            killer = threading.Timer(5.0, self._kill, args=(proc,))
+            killer.daemon = True
+            killer.start()
+
+    @staticmethod
+    def _kill(proc: subprocess.Popen) -> None:
+        if proc.poll() is None:
+            try:
+                if os.name == "posix":
+                    os.killpg(proc.pid, signal.SIGKILL)
+                else:
+                    proc.kill()
+            except (ProcessLookupError, PermissionError):
+                pass
 
     @property
     def pid(self) -> int | None:
