@@ -5,7 +5,7 @@ an extension update leaves alone (the extension's own folder is wiped on every
 update). That folder is *appended* to sys.path at register, so Blender's bundled
 modules (numpy above all) keep precedence over anything pip put there.
 
-What: the small pure/abi3 packages (safetensors, pypng, tqdm, trimesh) come
+What: the small pure/abi3 packages (safetensors, pypng, tqdm) come
 with the extension as manifest wheels, which Blender installs itself. torch,
 and what only torch needs, plus the Python-version-specific wheels (Pillow,
 OpenEXR, xatlas) are installed from the preferences, as KeenTools does for its
@@ -57,15 +57,16 @@ PACKAGES: list[tuple[str, str, bool]] = [
 
 # What "Install Dependencies" asks pip for (pyproject.toml's ranges). numpy is
 # pinned to the version Blender bundles, so compiled modules match its ABI.
-# safetensors, pypng, tqdm and trimesh are not here: they come with the
-# extension as manifest wheels (BUNDLED), which Blender installs.
+# safetensors, pypng and tqdm are not here: they come with the extension as
+# manifest wheels (BUNDLED), which Blender installs. trimesh (optional) is in
+# neither: nothing imports it.
 REQUIREMENTS = [
     "torch>=2.4,<2.15",
     "pillow>=10.0",
     "OpenEXR>=3.2",
     "xatlas>=0.0.9",
 ]
-BUNDLED = ["safetensors", "pypng", "tqdm", "trimesh"]
+BUNDLED = ["safetensors", "pypng", "tqdm"]
 TORCH_CPU_INDEX = "https://download.pytorch.org/whl/cpu"
 # Windows' PyPI torch is CPU-only: the CUDA build comes from the PyTorch index there.
 TORCH_CUDA_INDEX_WINDOWS = "https://download.pytorch.org/whl/cu126"

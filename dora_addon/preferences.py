@@ -72,7 +72,7 @@ class DORA_AddonPreferences(bpy.types.AddonPreferences):
             grid.label(text=name, icon="CHECKMARK" if ok else ("ERROR" if required else "QUESTION"))
             grid.label(text=version)
             grid.label(text="required" if required else "optional")
-        box.label(text="safetensors, pypng, tqdm and trimesh come with the extension; torch and the rest from here.")
+        box.label(text="safetensors, pypng and tqdm come with the extension; torch and the rest from here.")
         row = box.row()
         row.prop(self, "torch_build")
         row.operator("dora.install_dependencies", icon="IMPORT")

@@ -100,6 +100,12 @@ def fetch_wheels(source: Path = ROOT, log=print) -> list[Path]:
                                  + f": {tail[0]}. Fix: check the network, or put the wheel into "
                                    f"{path.parent} by hand.")
             os.replace(got, path)
+    # wheels/ is ours: a wheel the manifest no longer lists would still be packed by the walk, so it goes.
+    for folder in {p.parent for p in paths}:
+        for stale in folder.glob("*.whl"):
+            if stale.resolve() not in paths:
+                log(f"removing {stale.name} (not in {MANIFEST}'s wheels)")
+                stale.unlink()
     return paths
 
 

@@ -74,7 +74,7 @@ def test_zip_bundles_the_manifest_wheels_and_blender_installs_them(built_zip, tm
     r = bs.run_child(__file__, "child_installed_wheels", tmp_path, zip_path=str(built_zip))
     assert r["enabled"] and r["local_on_path"]
     want = {f"{w.split('/')[-1].split('-')[0]}-{w.split('-')[1]}.dist-info" for w in wheels}
-    assert want <= set(r["dists"]), r["dists"]  # safetensors-0.8.0, pypng-..., tqdm-..., trimesh-...
+    assert want <= set(r["dists"]), r["dists"]  # safetensors-0.8.0, pypng-..., tqdm-...
 
 
 def test_build_fetches_missing_wheels_with_pip_download_for_the_right_platform():
