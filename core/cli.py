@@ -20,6 +20,7 @@ COMMAND_MODULES = [
     "reconstruct",
     "evaluate",
     "prior.train",
+    "prior.import_prior",
     "prior.evaluate",
     "prior.procedural",
 ]

@@ -10,6 +10,9 @@ Array conventions
   increasing v, +Z out); `Maps.roughness` [1, N, N] in [0, 1].
 - The prior works on 7 "model" channels in [-1, 1] (LAYOUT): diffuse sRGB
   encoded then scaled, specular linear then scaled, normal xyz as is.
+  An imported prior may encode diffuse differently (LAYOUTS, e.g. WildCap's
+  linear diffuse); it declares its layout and model_to_maps / maps_to_model
+  take it, so the sampler, renderer and files treat every prior alike.
 
 Files follow the table in CAPTURE_FORMAT.md ("Reflectance maps").
 """
@@ -38,6 +41,34 @@ LAYOUT = {
     },
 }
 N_CHANNELS = 7
+
+# Every layout keeps the channel order above; they differ only in how diffuse is encoded. WildCap's prior
+# (docs/prior.md, "Imported priors") was trained on linear diffuse albedo * 2 - 1; its wrapper reorders its
+# channels (diffuse, normal, specular) into this order, which is exact for a diffusion model.
+LAYOUTS = {
+    LAYOUT["id"]: LAYOUT,
+    "wildcap-7ch-v1": {
+        "id": "wildcap-7ch-v1",
+        "channels": LAYOUT["channels"],
+        "scaling": {**LAYOUT["scaling"], "diffuse": "linear * 2 - 1"},
+    },
+}
+
+
+def get_layout(layout: str | dict | None = None) -> dict:
+    """The layout dict for an id (None: this version's LAYOUT); a dict passes through."""
+    if layout is None:
+        return LAYOUT
+    if isinstance(layout, dict):
+        return layout
+    if layout not in LAYOUTS:
+        raise DoraError(f"unknown channel layout {layout!r}; this version knows {', '.join(LAYOUTS)}. "
+                        "Fix: use a prior written by this version of DoRA Face Capture.")
+    return LAYOUTS[layout]
+
+
+def _linear_diffuse(layout: dict) -> bool:
+    return layout["scaling"]["diffuse"].startswith("linear")
 
 DEFAULT_ROUGHNESS = 0.4
 
@@ -72,20 +103,24 @@ class Maps:
 # ----------------------------------------------------------------------------- model space
 
 
-def maps_to_model(maps: Maps) -> torch.Tensor:
-    """[7, N, N] in [-1, 1]: the prior's data channels (LAYOUT)."""
-    d = linear_to_srgb(maps.diffuse) * 2 - 1
+def maps_to_model(maps: Maps, layout: str | dict | None = None) -> torch.Tensor:
+    """[7, N, N] in [-1, 1]: the prior's data channels (LAYOUT, or the given layout)."""
+    lin = _linear_diffuse(get_layout(layout))
+    d = (maps.diffuse.clamp(0, 1) if lin else linear_to_srgb(maps.diffuse)) * 2 - 1
     s = maps.specular.clamp(0, 1) * 2 - 1
     return torch.cat([d, s, maps.normal], dim=0)
 
 
-def model_to_maps(x: torch.Tensor, roughness: torch.Tensor | float = DEFAULT_ROUGHNESS) -> Maps:
+def model_to_maps(x: torch.Tensor, roughness: torch.Tensor | float = DEFAULT_ROUGHNESS,
+                  layout: str | dict | None = None) -> Maps:
     """Inverse of maps_to_model, differentiable; works on `[7, H, W]` or `[B, 7, H, W]`.
 
     Values outside [-1, 1] are clamped and normals renormalized, so any model
     output renders to a physically valid material.
     """
-    d = srgb_to_linear(((x[..., 0:3, :, :] + 1) * 0.5).clamp(0, 1))
+    d = ((x[..., 0:3, :, :] + 1) * 0.5).clamp(0, 1)
+    if not _linear_diffuse(get_layout(layout)):
+        d = srgb_to_linear(d)
     s = ((x[..., 3:4, :, :] + 1) * 0.5).clamp(0, 1)
     n = F.normalize(x[..., 4:7, :, :], dim=-3, eps=1e-6)
     if not torch.is_tensor(roughness):

@@ -174,9 +174,9 @@ def guidance_scale(sigma: float, sigma_next: float, guidance: str) -> float:
     return math.sqrt((1 + sigma**2) * (1 + sigma_next**2))
 
 
-def material_from_model(x0: torch.Tensor, roughness: float) -> torch.Tensor:
-    """[B, 7, h, w] model space -> [B, 8, h, w] renderer material (c, s, t, r)."""
-    m = model_to_maps(x0, roughness)
+def material_from_model(x0: torch.Tensor, roughness: float, layout: dict | None = None) -> torch.Tensor:
+    """[B, 7, h, w] model space (the prior's layout) -> [B, 8, h, w] renderer material (c, s, t, r)."""
+    m = model_to_maps(x0, roughness, layout)
     return torch.cat([m.diffuse, m.specular, m.normal, m.roughness], dim=-3)
 
 
@@ -219,7 +219,8 @@ class PatchDPS:
 
     def patch_losses(self, x0p: torch.Tensor, ids: list[int]) -> torch.Tensor:
         """[B] L_pho of each patch's clean estimate (sum of squared errors over its masked pixels)."""
-        mat = material_from_model(x0p.to(self.px.normal.dtype), self.s.roughness)
+        mat = material_from_model(x0p.to(self.px.normal.dtype), self.s.roughness,
+                                  getattr(self.denoiser, "layout", None))
         out = []
         for b, k in enumerate(ids):
             idx = self.renderer.pixels(k)

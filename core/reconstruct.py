@@ -30,7 +30,7 @@ from .api import DEFAULT_ZETA, Progress, ProgressFn, ReconstructConfig, Reconstr
 from .capture import Capture, Lighting, load_capture
 from .errors import Cancelled, DoraError, SettingsError
 from .fileio import linear_to_srgb, write_image_8bit, write_json
-from .maps import LAYOUT, Maps, model_to_maps, write_maps
+from .maps import LAYOUT, LAYOUTS, Maps, model_to_maps, write_maps
 from .mesh import ICT_TEMPLATE_ID
 from .raster import default_cache_dir, rasterize_views
 from .render import Lights, MapRenderer, PixelSet
@@ -42,9 +42,19 @@ DEFAULT_DPS_STEPS = 50
 DEFAULT_OPTIMIZE_STEPS = 300
 
 
-def default_tiling(resolution: int, device: str) -> tuple[int, int]:
+def default_tiling(resolution: int, device: str, prior_config=None) -> tuple[int, int]:
     """(p, p_pad). CPU: 256 + 2 * 32 = 320^2 windows (at 1K a 4 x 4 grid; at 4K 16 x 16, so memory is set by
-    the window and the batch, not by the map), N/4 for smaller maps. CUDA: the paper's 448 + 2 * 64 = 576."""
+    the window and the batch, not by the map), N/4 for smaller maps. CUDA: the paper's 448 + 2 * 64 = 576.
+    A prior whose config names a native `window` (WildCap's: one 768^2 crop of its 1K map) samples in its own
+    mode: one window over the whole map up to its map resolution, above it windows of the scaled native size."""
+    window = getattr(prior_config, "window", None)
+    if window:
+        native = int(prior_config.map_resolution)
+        if resolution <= native:
+            return resolution, 0
+        size = window * resolution // native
+        pad = size // 8
+        return size - 2 * pad, pad
     if device == "cuda":
         return (448, 64) if resolution >= 2048 else (max(32, resolution // 4), max(4, resolution // 32))
     p = min(256, max(32, resolution // 4))
@@ -333,7 +343,7 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
 
         report_stage("write", f"writing maps to {cfg.out}")
         t = time.perf_counter()
-        maps = model_to_maps(x.cpu(), lighting.roughness)
+        maps = model_to_maps(x.cpu(), lighting.roughness, getattr(prior, "layout", None))
         write_maps(staging, maps)
         write_json(staging / "lighting.json", lighting.to_json())
         preview_path = staging / "preview.png"
@@ -399,7 +409,7 @@ def _load_checked_prior(path: Path | None, device: torch.device):
 
     prior = load_prior(path, device=device)
     c = prior.config
-    if getattr(c, "layout", LAYOUT["id"]) != LAYOUT["id"]:
+    if getattr(c, "layout", LAYOUT["id"]) not in LAYOUTS:
         raise SettingsError(f"the prior {path or '(demo)'} was trained for the channel layout {c.layout!r}; this "
                             f"version reconstructs {LAYOUT['id']!r}. Retrain it with `dora train-prior`.")
     if getattr(c, "template_id", ICT_TEMPLATE_ID) != ICT_TEMPLATE_ID:
@@ -414,7 +424,7 @@ def _load_checked_prior(path: Path | None, device: torch.device):
 def _run_dps(cfg, prior, px, lights, resolution, roughness, losses, step_times, emit, clock, cancel, device):
     from .posterior import DPSSettings, PatchDPS
 
-    p_def, pad_def = default_tiling(resolution, device.type)
+    p_def, pad_def = default_tiling(resolution, device.type, prior.config)
     p = cfg.patch or p_def
     pad = cfg.pad if cfg.pad is not None else min(pad_def, max(p - 1, 0))
     if pad >= p:
@@ -423,6 +433,9 @@ def _run_dps(cfg, prior, px, lights, resolution, roughness, losses, step_times, 
     s = DPSSettings(steps=steps, p=p, p_pad=pad, zeta=cfg.zeta, guidance=cfg.guidance, no_overlap=cfg.no_overlap,
                     blend=cfg.blend, seed=cfg.seed, roughness=roughness, bf16=_bf16_helps(device),
                     batch=4 if device.type == "cpu" else 8)
+    for k in ("sigma_min", "sigma_max"):  # an imported prior's own noise range (its config.json)
+        if getattr(prior.config, k, None):
+            setattr(s, k, float(getattr(prior.config, k)))
     dps = PatchDPS(prior, px, lights, resolution, s, device=device)
     t_start = time.perf_counter()
 
@@ -433,7 +446,7 @@ def _run_dps(cfg, prior, px, lights, resolution, roughness, losses, step_times, 
         el = time.perf_counter() - t_start
         preview = None
         if info.x0 is not None:
-            preview = _diffuse_preview(info.x0)
+            preview = _diffuse_preview(info.x0, getattr(prior, "layout", None))
         emit(Progress(stage="sample", step=done, total=steps, loss=info.loss, elapsed=clock.elapsed,
                       eta=el / done * (steps - done), preview=preview,
                       message=f"step {done}/{steps}, L_pho {info.loss:.4g}"))
@@ -474,9 +487,11 @@ def _bf16_helps(device: torch.device) -> bool:
         return torch.backends.mkldnn.is_available() and platform.machine() in ("x86_64", "AMD64")
 
 
-def _diffuse_preview(x0: torch.Tensor, size: int = 256) -> np.ndarray:
+def _diffuse_preview(x0: torch.Tensor, layout: dict | None = None, size: int = 256) -> np.ndarray:
     """uint8 [h, w, 3] sRGB preview of the diffuse channels of a model-space map."""
     d = ((x0[0:3].float().cpu() + 1) * 0.5).clamp(0, 1)
+    if layout is not None and layout["scaling"]["diffuse"].startswith("linear"):
+        d = linear_to_srgb(d)
     if d.shape[-1] > size:
         d = torch.nn.functional.interpolate(d[None], size=(size, size), mode="area")[0]
     return (d.permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)

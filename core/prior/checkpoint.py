@@ -10,6 +10,13 @@ and, in its string metadata:
 - `layout`: `core.maps.LAYOUT` as JSON (channels and their scaling)
 - `training`: how it was trained (steps, batch, lr, wall time, command), JSON
 
+An imported prior (`dora import-prior`, core.prior.wildcap) is the same
+format with `model_type` = "kdiffusion-image_v1" in the metadata: `config`
+is then an `ImportedPriorConfig` (their k-diffusion config, condition, map
+resolution, native window, layout, source, licence) and the tensors are
+k-diffusion's own state dict names. `load_prior` builds whichever the file
+says.
+
 Resuming training needs more than the weights: `NAME.train-state.safetensors`
 next to it keeps the raw weights, the EMA weights, the AdamW state and the step
 (the same format, tensors plus JSON metadata; never a pickle).
@@ -26,9 +33,10 @@ import torch
 from ..api import DEMO_PRIOR  # one definition, importable without torch
 from ..errors import DoraError
 from ..fileio import atomic_path
-from ..maps import LAYOUT
+from ..maps import LAYOUT, LAYOUTS
 from .config import PriorConfig
 from .edm import Prior
+from .wildcap import MODEL_TYPE as IMPORTED_TYPE, ImportedPrior, ImportedPriorConfig
 
 FORMAT = "dora-prior-v1"
 STATE_FORMAT = "dora-prior-train-state-v1"
@@ -74,8 +82,18 @@ def save_prior(prior: Prior, path: str | Path, training: dict[str, Any] | None =
     _save(Path(path), _tensors(sd), meta)
 
 
+def save_imported_prior(prior: ImportedPrior, path: str | Path, training: dict[str, Any] | None = None) -> None:
+    """Write an imported prior: their state dict names, float32, with its config, layout, source and licence."""
+    sd = {k: (v.float() if v.is_floating_point() else v) for k, v in prior.model.state_dict().items()}
+    meta = {"format": FORMAT, "model_type": IMPORTED_TYPE, "config": prior.config.to_json(),
+            "layout": json.dumps(prior.layout), "training": json.dumps(training or {}, default=str),
+            "licence": prior.config.licence, "source": json.dumps(prior.config.source, default=str)}
+    _save(Path(path), _tensors(sd), meta)
+
+
 def read_metadata(path: str | Path) -> dict[str, Any]:
-    """{'config': PriorConfig, 'layout': dict, 'training': dict} of a prior file, without building the model."""
+    """{'config': PriorConfig | ImportedPriorConfig, 'layout': dict, 'training': dict, 'model_type': str,
+    'licence': str} of a prior file, without building the model."""
     path = Path(path)
     _, meta = _open(path, "prior checkpoint")
     return _parse_meta(path, meta)
@@ -85,19 +103,28 @@ def _parse_meta(path: Path, meta: dict[str, str]) -> dict[str, Any]:
     if meta.get("format") != FORMAT:
         raise DoraError(f"{path}: not a DoRA prior (metadata format {meta.get('format')!r}, expected {FORMAT!r}). "
                         "Fix: pass a checkpoint written by `dora train-prior`.")
+    model_type = meta.get("model_type", "dora-unet")
+    if model_type not in ("dora-unet", IMPORTED_TYPE):
+        raise DoraError(f"{path}: model type {model_type!r} is unknown to this version (it knows dora-unet and "
+                        f"{IMPORTED_TYPE}). Fix: update DoRA Face Capture.")
+    cls = ImportedPriorConfig if model_type == IMPORTED_TYPE else PriorConfig
     try:
-        config = PriorConfig.from_dict(json.loads(meta["config"]))
+        config = cls.from_dict(json.loads(meta["config"]))
         layout = json.loads(meta.get("layout", "{}"))
         training = json.loads(meta.get("training", "{}"))
     except (KeyError, json.JSONDecodeError, TypeError) as e:
-        raise DoraError(f"{path}: the checkpoint's config metadata is broken ({e}). Fix: re-train it.") from None
+        raise DoraError(f"{path}: the checkpoint's config metadata is broken ({e}). Fix: re-train or "
+                        "re-import it.") from None
+    if model_type == IMPORTED_TYPE and config.layout in LAYOUTS:
+        return {"config": config, "layout": layout, "training": training, "model_type": model_type,
+                "licence": meta.get("licence", config.licence)}
     if config.layout != LAYOUT["id"]:
         raise DoraError(f"{path}: the prior uses channel layout {config.layout!r}, this version needs "
                         f"{LAYOUT['id']!r}. Fix: use a prior trained by this version of DoRA Face Capture.")
-    return {"config": config, "layout": layout, "training": training}
+    return {"config": config, "layout": layout, "training": training, "model_type": model_type, "licence": ""}
 
 
-def load_prior(path: str | Path | None = None, device: str | torch.device = "cpu") -> Prior:
+def load_prior(path: str | Path | None = None, device: str | torch.device = "cpu") -> Prior | ImportedPrior:
     """The prior in `path` (None: the shipped demo prior) in eval mode on `device`, weights float32."""
     path = Path(path) if path is not None else DEMO_PRIOR
     if not path.is_file() and path == DEMO_PRIOR:
@@ -105,6 +132,14 @@ def load_prior(path: str | Path | None = None, device: str | torch.device = "cpu
                         "extension, or train a prior (docs/prior.md) and pass it with --prior.")
     tensors, meta = _open(path, "prior checkpoint")
     info = _parse_meta(path, meta)
+    if info["model_type"] == IMPORTED_TYPE:
+        from .import_prior import load_strict
+
+        prior = ImportedPrior(info["config"])
+        load_strict(prior, tensors, path)
+        prior.training_info = info["training"]
+        prior.source = str(path)
+        return prior.to(device).eval().requires_grad_(False)
     prior = Prior(info["config"])
     try:
         prior.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in tensors.items()},
