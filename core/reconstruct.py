@@ -433,6 +433,8 @@ def _run_dps(cfg, prior, px, lights, resolution, roughness, losses, step_times, 
     s = DPSSettings(steps=steps, p=p, p_pad=pad, zeta=cfg.zeta, guidance=cfg.guidance, no_overlap=cfg.no_overlap,
                     blend=cfg.blend, seed=cfg.seed, roughness=roughness, bf16=_bf16_helps(device),
                     batch=4 if device.type == "cpu" else 8)
+    if s.bf16 and hasattr(prior, "set_weight_dtype"):  # an imported prior: a large network, bf16 weights
+        prior.set_weight_dtype(torch.bfloat16)
     for k in ("sigma_min", "sigma_max"):  # an imported prior's own noise range (its config.json)
         if getattr(prior.config, k, None):
             setattr(s, k, float(getattr(prior.config, k)))

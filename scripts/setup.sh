@@ -27,4 +27,7 @@ fi
 # the project's torch range accepts it, so the next step installs no other torch.
 .venv/bin/python -m pip install -q "torch==2.13.0"
 .venv/bin/python -m pip install -q -e ".[dev]"
+# the reference of tests/test_import_prior.py: k-diffusion's own image_v1 (MIT); --no-deps, its heavy
+# dependencies are stubbed by the test and nothing of ours imports it
+.venv/bin/python -m pip install -q --no-deps "k-diffusion==0.1.1.post1"
 .venv/bin/python -c "import torch, bpy, pytest, dora_face.core.render; print('setup: ok (torch', torch.__version__, '+ bpy', bpy.app.version_string + ')')"

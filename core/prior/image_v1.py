@@ -51,9 +51,10 @@ class AdaGN(nn.Module):
         self.mapper = nn.Linear(feats, channels * 2)
 
     def forward(self, x: torch.Tensor, emb: torch.Tensor) -> torch.Tensor:
+        dtype = x.dtype  # under bf16 autocast group_norm returns float32: back to bf16 halves what is stored
         w, b = self.mapper(emb).chunk(2, dim=-1)
         x = F.group_norm(x, self.groups, eps=self.eps)
-        return torch.addcmul(_append_dims(b, x.ndim), x, _append_dims(w, x.ndim) + 1)
+        return torch.addcmul(_append_dims(b, x.ndim), x, _append_dims(w, x.ndim) + 1).to(dtype)
 
 
 class _CondSequential(nn.Sequential):
@@ -206,9 +207,12 @@ class ImageV1(nn.Module):
         return self.patch_size * 2 ** max(0, self.levels - 1 - self.skip_stages)
 
     def _block(self, block: nn.Module, x: torch.Tensor, emb: torch.Tensor) -> torch.Tensor:
-        if self.checkpointing and torch.is_grad_enabled() and x.requires_grad:
-            return checkpoint(block, x, emb, use_reentrant=False)
-        return block(x, emb)
+        if not (self.checkpointing and torch.is_grad_enabled() and x.requires_grad):
+            return block(x, emb)
+        # one residual / attention layer at a time: backward then holds one layer's activations, not a level's
+        for m in block:
+            x = checkpoint(m, x, emb, use_reentrant=False) if isinstance(m, _NEEDS_EMB) else m(x)
+        return x
 
     def forward(self, x: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
         c_noise = sigma.log() / 4

@@ -221,6 +221,12 @@ class ImportedPrior(nn.Module):
         """Recompute each UNet block's activations in backward (the DPS input gradient) instead of storing them."""
         self.net.checkpointing = bool(on)
 
+    def set_weight_dtype(self, dtype: torch.dtype) -> None:
+        """Keep the network's parameters in `dtype` (bf16 for bf16 autocast: no per-call weight casts, half the
+        memory); buffers (Fourier frequencies, resampling kernels) stay float32."""
+        for p in self.model.parameters():
+            p.data = p.data.to(dtype)
+
     def get_scalings(self, sigma: torch.Tensor):
         """k-diffusion's layers.Denoiser.get_scalings (Karras et al. 2022, Table 1)."""
         sd = self.sigma_data
