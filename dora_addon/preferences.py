@@ -1,5 +1,10 @@
 """Add-on preferences: ICT template folder, default prior, device, CPU threads; dependency status and install.
 
+The prior row says which prior is active and its licence note, read from the
+file's safetensors header (core.prior.header, no torch); a downloaded WildCap
+prior folder can be converted there (`dora import-prior` in a worker thread,
+polled by a modal operator's timer, so torch never runs on the UI thread).
+
 The status rows (`status_rows`) are computed without importing torch: the
 versions come from package metadata, CUDA from a probe subprocess on a thread.
 The add-on registers and draws all of this with torch missing; only the
@@ -11,6 +16,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import bpy
+import threading
+
 from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 
 from ..core.api import DEMO_PRIOR  # core.api imports no torch: the preferences stay light
@@ -44,6 +51,17 @@ class DORA_AddonPreferences(bpy.types.AddonPreferences):
         ok, text = ict_status(self.ict_dir)
         col.label(text=text, icon="CHECKMARK" if ok else "ERROR")
         col.prop(self, "prior")
+        ok, summary, licence = prior_info(self.prior)
+        col.label(text=f"Active prior: {summary}", icon="CHECKMARK" if ok else "ERROR")
+        for line in _wrap(licence, 110):
+            col.label(text=line)
+        job = _IMPORT["job"]
+        if job is not None and not job.finished:
+            col.progress(factor=job.progress, text=f"converting: {job.message}")
+        else:
+            if job is not None:
+                col.label(text=job.message, icon="CHECKMARK" if job.error is None else "ERROR")
+            col.operator("dora.import_prior", icon="IMPORT")
         row = col.row()
         row.prop(self, "device")
         row.prop(self, "threads")
@@ -125,4 +143,106 @@ def shipped_prior() -> Path | None:
     return DEMO_PRIOR if DEMO_PRIOR.is_file() else None
 
 
-CLASSES = (DORA_AddonPreferences,)
+def prior_info(path: str = "") -> tuple[bool, str, str]:
+    """(usable, one-line summary, licence note) of the prior a path names ('' : the shipped demo prior)."""
+    from ..core.prior.header import describe_prior
+
+    p = Path(bpy.path.abspath(path)) if path else DEMO_PRIOR
+    if not p.is_file():
+        return False, f"{p} not found" + ("" if path else " (the demo prior is missing)"), ""
+    d = describe_prior(p)
+    if not path and d["ok"]:
+        d["summary"] = "shipped demo prior (procedural skin), " + d["summary"]
+    return d["ok"], d["summary"], d["licence"]
+
+
+def _wrap(text: str, width: int) -> list[str]:
+    lines, cur = [], ""
+    for word in text.split():
+        if cur and len(cur) + 1 + len(word) > width:
+            lines.append(cur)
+            cur = word
+        else:
+            cur = f"{cur} {word}".strip()
+    return lines + ([cur] if cur else [])
+
+
+class ImportJob:
+    """`dora import-prior SRC --out OUT` in a daemon thread; progress, message and error for the UI."""
+
+    def __init__(self, src: Path, out: Path):
+        self.src, self.out = src, out
+        self.progress, self.message, self.error = 0.0, "starting", None
+        self.finished = False
+        self.thread = threading.Thread(target=self._run, name="dora-import-prior", daemon=True)
+
+    def start(self) -> "ImportJob":
+        self.thread.start()
+        return self
+
+    def _run(self) -> None:
+        try:
+            from ..core.prior.import_prior import import_prior
+
+            def progress(stage: str, frac: float) -> None:
+                self.progress, self.message = frac, stage
+
+            import_prior(self.src, self.out, progress=progress)
+            self.message = f"converted to {self.out}"
+        except Exception as e:  # DoraError: the user's one-line message; anything else: shown, not raised
+            self.error = str(e)
+            self.message = f"conversion failed: {e}"
+        finally:
+            self.finished = True
+
+
+_IMPORT: dict = {"job": None}
+
+
+class DORA_OT_import_prior(bpy.types.Operator):
+    """Convert a downloaded WildCap prior folder (config.json + ckpt.pth) into FOLDER.safetensors next to it, in
+    the background, and make it the default prior"""
+
+    bl_idname = "dora.import_prior"
+    bl_label = "Convert WildCap Prior Folder..."
+    bl_options = {"REGISTER", "INTERNAL"}
+
+    directory: StringProperty(name="Prior Folder", subtype="DIR_PATH")
+
+    @classmethod
+    def poll(cls, context):
+        job = _IMPORT["job"]
+        return deps.torch_available() and (job is None or job.finished)
+
+    def invoke(self, context, event):
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        src = Path(bpy.path.abspath(self.directory)).resolve()
+        if not (src / "config.json").is_file() or not (src / "ckpt.pth").is_file():
+            self.report({"ERROR"}, f"{src}: needs config.json and ckpt.pth (the folder from WildCap's ENV.md link)")
+            return {"CANCELLED"}
+        _IMPORT["job"] = ImportJob(src, src.parent / f"{src.name}.safetensors").start()
+        self._timer = context.window_manager.event_timer_add(0.5, window=context.window)
+        context.window_manager.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        job = _IMPORT["job"]
+        if event.type != "TIMER" or job is None:
+            return {"PASS_THROUGH"}
+        for area in context.screen.areas if context.screen else ():
+            area.tag_redraw()
+        if not job.finished:
+            return {"PASS_THROUGH"}
+        context.window_manager.event_timer_remove(self._timer)
+        if job.error is not None:
+            self.report({"ERROR"}, job.error)
+            return {"CANCELLED"}
+        get_prefs(context).prior = str(job.out)
+        self.report({"INFO"}, job.message)
+        return {"FINISHED"}
+
+
+CLASSES = (DORA_AddonPreferences, DORA_OT_import_prior)

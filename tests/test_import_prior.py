@@ -343,3 +343,73 @@ def test_dps_runs_end_to_end_with_the_converted_prior(K, tiny_capture_dir, tmp_p
     assert rep["settings"]["sigma_max"] == 80.0 and len(rep["loss_curve"]) == 2
     maps = read_maps(res.out_dir)
     assert maps.resolution == 64 and all(torch.isfinite(t).all() for t in (maps.diffuse, maps.specular, maps.normal))
+
+
+# ----------------------------------------------------------------------------- Blender (real bpy, child process)
+
+
+def child_preferences_show_and_convert(src: str, converted: str) -> dict:
+    import bpy
+
+    import dora_face
+    from dora_face.dora_addon import preferences
+
+    dora_face.register()
+    try:
+        r = {"operator": hasattr(bpy.types, "DORA_OT_import_prior"), "demo": preferences.prior_info(""),
+             "converted": preferences.prior_info(converted),
+             "missing": preferences.prior_info("/nonexistent/p.safetensors")}
+        job = preferences.ImportJob(Path(src), Path(src).parent / "bg.safetensors").start()
+        job.thread.join(120)
+        r["job"] = [job.finished, job.error, job.progress, (Path(src).parent / "bg.safetensors").is_file()]
+        return r
+    finally:
+        dora_face.unregister()
+
+
+def test_blender_preferences_show_the_active_prior_and_convert_in_the_background(K, tmp_path):
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import blender_support as bs
+
+    from dora_face.core.prior.import_prior import import_prior
+
+    config = wildcap_config()
+    ref = make_reference_model(K, config["model"], cond_dim(config["cond"]))
+    src = write_wildcap_folder(tmp_path / "wildcap_model", config, ref)
+    converted = import_prior(src, tmp_path / "wildcap.safetensors")
+    r = bs.run_child(__file__, "child_preferences_show_and_convert", tmp_path / "bpy", src=str(src),
+                     converted=str(converted))
+    assert r["operator"]
+    ok, summary, licence = r["converted"]
+    assert ok and "k-diffusion image_v1" in summary and "1024^2" in summary and "GauFace" in licence
+    assert r["demo"][0] and "demo prior" in r["demo"][1]
+    assert not r["missing"][0] and "not found" in r["missing"][1]
+    assert r["job"] == [True, None, 1.0, True]
+
+
+def test_checkpointing_and_bf16_weights_keep_the_dps_gradient(K, tmp_path):
+    from dora_face.core.prior.checkpoint import load_prior
+    from dora_face.core.prior.import_prior import import_prior
+
+    config = wildcap_config()
+    ref = make_reference_model(K, config["model"], cond_dim(config["cond"]))
+    prior = load_prior(import_prior(write_wildcap_folder(tmp_path / "m", config, ref), tmp_path / "p.safetensors",
+                                    map_resolution=64))
+    x = torch.randn(2, 7, 32, 32, generator=torch.Generator().manual_seed(0))
+    uv = uv_grid(64, 8, 16, 32)[None].expand(2, -1, -1, -1)
+
+    def grad(bf16: bool):
+        xx = x.clone().requires_grad_(True)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            y = prior(xx, torch.tensor([1.5, 0.3]), uv)
+        return torch.autograd.grad(y.square().sum(), xx)[0]
+
+    prior.set_checkpointing(False)
+    g_plain = grad(False)
+    prior.set_checkpointing(True)
+    g_ckpt = grad(False)
+    assert (g_plain - g_ckpt).abs().max() < 1e-5 * g_plain.abs().max()
+    prior.set_weight_dtype(torch.bfloat16)
+    g_bf16 = grad(True)
+    rel = ((g_bf16 - g_plain).norm() / g_plain.norm()).item()
+    assert rel < 0.05, rel  # bf16 is an approximation, but of the same gradient
