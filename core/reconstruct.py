@@ -426,6 +426,8 @@ def _run_dps(cfg, prior, px, lights, resolution, roughness, losses, step_times, 
 
     p_def, pad_def = default_tiling(resolution, device.type, prior.config)
     p = cfg.patch or p_def
+    if cfg.patch and not pad_def and cfg.patch < resolution:  # patches asked of a one-window prior: overlap them
+        pad_def = max(4, cfg.patch // 8)
     pad = cfg.pad if cfg.pad is not None else min(pad_def, max(p - 1, 0))
     if pad >= p:
         raise SettingsError(f"--pad ({pad}) must be smaller than --patch ({p}).")

@@ -172,16 +172,19 @@ def cond_dim(cond: dict) -> int:
 
 # ----------------------------------------------------------------------------- exactness
 
-CASES = [({"type": "posenc", "pos_enc_freq": 4}, True), ({"type": "coord"}, False)]
+CASES = [({"type": "posenc", "pos_enc_freq": 4}, True, {}), ({"type": "coord"}, False, {}),
+         ({"type": "posenc", "pos_enc_freq": 2}, True, {"patch_size": 2, "has_variance": True})]
 
 
-@pytest.mark.parametrize("cond,augment", CASES, ids=["posenc+augment-wrapper", "coord+bare-model"])
-def test_converted_prior_matches_kdiffusion_and_wildcap_to_1e5(K, tmp_path, cond, augment):
+@pytest.mark.parametrize("cond,augment,extra", CASES,
+                         ids=["posenc+augment-wrapper", "coord+bare-model", "patch2+variance-head"])
+def test_converted_prior_matches_kdiffusion_and_wildcap_to_1e5(K, tmp_path, cond, augment, extra):
     from dora_face.core.prior.checkpoint import load_prior
     from dora_face.core.prior.import_prior import import_prior
     from dora_face.core.prior.wildcap import OURS, THEIRS
 
     config = wildcap_config(cond, augment)
+    config["model"].update(extra)
     ref = make_reference_model(K, config["model"], cond_dim(cond))
     src = write_wildcap_folder(tmp_path / "wildcap_model", config, ref)
     n = 128
@@ -194,7 +197,7 @@ def test_converted_prior_matches_kdiffusion_and_wildcap_to_1e5(K, tmp_path, cond
     for (r0, c0, h, w), sigma in (((16, 32, 64, 48), 2.5), ((0, 0, 128, 128), 0.05), ((60, 4, 32, 96), 40.0)):
         x_theirs = torch.randn(2, 7, h, w, generator=g) * sigma + torch.rand(2, 7, h, w, generator=g) * 2 - 1
         sig = torch.tensor([sigma, sigma * 0.7])
-        with torch.no_grad():
+        with torch.no_grad():  # (with a variance head, WildCap's Denoiser never asks for it: return_variance=False)
             want = wildcap_denoise(ref, torch.cat([x_theirs, coord[..., r0:r0 + h, c0:c0 + w].expand(2, -1, -1, -1)],
                                                   1), sig, 0.5)
             uv = uv_grid(n, r0, c0, (h, w))[None].expand(2, -1, -1, -1)
