@@ -36,7 +36,7 @@ from ..fileio import atomic_path
 from ..maps import LAYOUT, LAYOUTS
 from .config import PriorConfig
 from .edm import Prior
-from .wildcap import MODEL_TYPE as IMPORTED_TYPE, ImportedPrior, ImportedPriorConfig
+from .wildcap import MODEL_TYPE as IMPORTED_TYPE, ImportedPrior, ImportedPriorConfig, load_strict
 
 FORMAT = "dora-prior-v1"
 STATE_FORMAT = "dora-prior-train-state-v1"
@@ -133,8 +133,6 @@ def load_prior(path: str | Path | None = None, device: str | torch.device = "cpu
     tensors, meta = _open(path, "prior checkpoint")
     info = _parse_meta(path, meta)
     if info["model_type"] == IMPORTED_TYPE:
-        from .import_prior import load_strict
-
         prior = ImportedPrior(info["config"])
         load_strict(prior, tensors, path)
         prior.training_info = info["training"]

@@ -106,8 +106,8 @@ def main(argv: list[str] | None = None) -> int:
         (["--threads", str(args.threads)] if args.threads else [])
     settings = []
     for mode in args.modes.split(","):
-        # without checkpointing a 1K window needs ~30 GB (16x the 256^2 number): only measured at <= 512
-        settings += [(mode, 1)] if mode == "fwd" or args.size > 512 else [(mode, 1), (mode, 0)]
+        # without checkpointing a 1K window needs ~30 GB (16x the 256^2 number): only measured at <= 256
+        settings += [(mode, 1)] if mode == "fwd" or args.size > 256 else [(mode, 1), (mode, 0)]
     for mode, ckpt in settings:
         r = subprocess.run(base + ["--mode", mode, "--checkpointing", str(ckpt)], capture_output=True, text=True)
         print(r.stdout.strip() or f"{mode} checkpointing={ckpt}: failed (rc {r.returncode}) {r.stderr[-300:]}",

@@ -31,7 +31,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from ..errors import SettingsError
+from ..errors import DoraError, SettingsError
 from ..maps import LAYOUTS
 from ..mesh import ICT_TEMPLATE_ID
 from .image_v1 import build_network, core_network
@@ -274,3 +274,21 @@ class ImportedPrior(nn.Module):
 
     def n_params(self) -> int:
         return sum(p.numel() for p in self.parameters())
+
+
+def load_strict(prior: "ImportedPrior", sd: dict[str, torch.Tensor], where) -> None:
+    """Load their state dict into prior.model with no missing or unexpected keys and no shape mismatch."""
+    mine = prior.model.state_dict()
+    missing = sorted(set(mine) - set(sd))
+    unexpected = sorted(set(sd) - set(mine))
+    shapes = sorted(k for k in set(mine) & set(sd) if tuple(mine[k].shape) != tuple(sd[k].shape))
+    if missing or unexpected or shapes:
+        def few(ks):
+            return ", ".join(ks[:3]) + (f" (+{len(ks) - 3} more)" if len(ks) > 3 else "")
+        parts = [f"{len(missing)} missing ({few(missing)})" if missing else "",
+                 f"{len(unexpected)} unexpected ({few(unexpected)})" if unexpected else "",
+                 f"{len(shapes)} of another shape ({few(shapes)})" if shapes else ""]
+        raise DoraError(f"{where}: the weights do not match the network config.json describes: "
+                        f"{'; '.join(p for p in parts if p)}. Fix: keep config.json and ckpt.pth from the same "
+                        "download.")
+    prior.model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in sd.items()}, strict=True)
