@@ -318,7 +318,7 @@ def test_cli_writes_a_self_describing_checkpoint(K, tmp_path, capsys):
 
 def test_default_tiling_follows_the_prior():
     from dora_face.core.prior.wildcap import ImportedPriorConfig
-    from dora_face.core.reconstruct import default_tiling
+    from dora_face.core.settings import default_tiling
 
     c = ImportedPriorConfig(kdiffusion=wildcap_config(), map_resolution=1024, window=768)
     assert default_tiling(1024, "cpu", c) == (1024, 0)  # one window: the whole 1K map
