@@ -13,11 +13,10 @@ reconstruction needs it.
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 import bpy
-import threading
-
 from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 
 from ..core.settings import DEMO_PRIOR  # torch-free: the preferences stay light
