@@ -416,3 +416,15 @@ def test_checkpointing_and_bf16_weights_keep_the_dps_gradient(K, tmp_path):
     g_bf16 = grad(True)
     rel = ((g_bf16 - g_plain).norm() / g_plain.norm()).item()
     assert rel < 0.05, rel  # bf16 is an approximation, but of the same gradient
+
+
+def test_eval_prior_refuses_an_imported_prior_clearly(K, tmp_path, capsys):
+    from dora_face.core.prior.import_prior import import_prior
+
+    config = wildcap_config()
+    ref = make_reference_model(K, config["model"], cond_dim(config["cond"]))
+    out = import_prior(write_wildcap_folder(tmp_path / "m", config, ref), tmp_path / "w.safetensors",
+                       map_resolution=64)
+    rc = cli_main(["eval-prior", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "an imported prior" in err and err.count("\n") == 1

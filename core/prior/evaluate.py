@@ -308,6 +308,10 @@ def _cmd_eval(args) -> int:
     torch.manual_seed(args.seed)
     prior = load_prior(args.ckpt, device=args.device)
     cfg = prior.config
+    if getattr(cfg, "model_type", "") == "kdiffusion-image_v1":
+        raise DoraError(f"{args.ckpt}: an imported prior (WildCap's); eval-prior compares a prior with the "
+                        "procedural training data it was trained on, which this one was not. Fix: use it with "
+                        "`dora reconstruct --prior`.")
     with tempfile.TemporaryDirectory(prefix="dora-eval-") as tmp:
         data_dir = args.data
         if data_dir is None:
