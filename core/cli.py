@@ -21,6 +21,7 @@ COMMAND_MODULES = [
     "evaluate",
     "ict_prepare",
     "prior.train",
+    "prior.import_prior",
     "prior.evaluate",
     "prior.procedural",
 ]

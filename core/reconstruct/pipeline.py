@@ -24,7 +24,7 @@ import torch
 from ..capture import load_capture
 from ..errors import Cancelled, DoraError, SettingsError
 from ..fileio import write_json
-from ..maps import LAYOUT, model_to_maps, write_maps
+from ..maps import LAYOUT, LAYOUTS, model_to_maps, write_maps
 from ..mesh import ICT_TEMPLATE_ID
 from ..raster import default_cache_dir, rasterize_views
 from ..render import Lights, PixelSet, observed_texels
@@ -142,7 +142,7 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
 
         report_stage("write", f"writing maps to {cfg.out}")
         t = time.perf_counter()
-        maps = model_to_maps(x.cpu(), lighting.roughness)
+        maps = model_to_maps(x.cpu(), lighting.roughness, getattr(prior, "layout", None))
         write_maps(staging, maps)
         write_json(staging / "lighting.json", lighting.to_json())
         preview_path = staging / "preview.png"
@@ -198,7 +198,7 @@ def _load_checked_prior(path: Path | None, device: torch.device):
 
     prior = load_prior(path, device=device)
     c = prior.config
-    if getattr(c, "layout", LAYOUT["id"]) != LAYOUT["id"]:
+    if getattr(c, "layout", LAYOUT["id"]) not in LAYOUTS:
         raise SettingsError(f"the prior {path or '(demo)'} was trained for the channel layout {c.layout!r}; this "
                             f"version reconstructs {LAYOUT['id']!r}. Retrain it with `dora train-prior`.")
     if getattr(c, "template_id", ICT_TEMPLATE_ID) != ICT_TEMPLATE_ID:
@@ -213,13 +213,18 @@ def _load_checked_prior(path: Path | None, device: torch.device):
 def _run_dps(cfg, prior, px, lights, resolution, roughness, *, emit, clock, cancel, device) -> SampleRun:
     from ..posterior import DPSSettings, PatchDPS
 
-    p, pad = resolve_tiling(resolution, device.type, cfg.patch, cfg.pad)
+    p, pad = resolve_tiling(resolution, device.type, cfg.patch, cfg.pad, prior.config)
     losses: list[float] = []
     step_times: list[dict] = []
     steps = cfg.steps or DEFAULT_DPS_STEPS
     s = DPSSettings(steps=steps, p=p, p_pad=pad, zeta=cfg.zeta, guidance=cfg.guidance, no_overlap=cfg.no_overlap,
                     blend=cfg.blend, seed=cfg.seed, roughness=roughness, bf16=_bf16_helps(device),
                     batch=4 if device.type == "cpu" else 8)
+    if s.bf16 and hasattr(prior, "set_weight_dtype"):  # an imported prior: a large network, bf16 weights
+        prior.set_weight_dtype(torch.bfloat16)
+    for k in ("sigma_min", "sigma_max"):  # an imported prior's own noise range (its config.json)
+        if getattr(prior.config, k, None):
+            setattr(s, k, float(getattr(prior.config, k)))
     dps = PatchDPS(prior, px, lights, resolution, s, device=device)
     t_start = time.perf_counter()
 
@@ -230,7 +235,7 @@ def _run_dps(cfg, prior, px, lights, resolution, roughness, *, emit, clock, canc
         el = time.perf_counter() - t_start
         preview = None
         if info.x0 is not None:
-            preview = _diffuse_preview(info.x0)
+            preview = _diffuse_preview(info.x0, getattr(prior, "layout", None))
         emit(Progress(stage="sample", step=done, total=steps, loss=info.loss, elapsed=clock.elapsed,
                       eta=el / done * (steps - done), preview=preview,
                       message=f"step {done}/{steps}, L_pho {info.loss:.4g}"))
