@@ -22,6 +22,7 @@ COMMAND_MODULES = [
     "prior.train",
     "prior.evaluate",
     "prior.procedural",
+    "registration.commands",
 ]
 
 
