@@ -319,13 +319,14 @@ def _image_size(path: Path) -> tuple[int, int]:
 
 
 def load_capture(folder: str | Path, template: Template | None = None, require_ict: bool = True,
-                 views: int | None = None, ict_dir: str | Path | None = None) -> Capture:
+                 views: int | None = None, ict_dir: str | Path | None = None, with_mesh: bool = True) -> Capture:
     """Read and validate a capture folder.
 
     require_ict: the mesh must have ICT topology (needed by the prior); with
     False, any mesh is accepted and one without UVs is unwrapped with xatlas
     (renderable and fittable with --method optimize only).
     views: when given, the capture must hold at least that many frames.
+    with_mesh: False reads frames and cameras only (mesh is None), for `dora register`, which makes the mesh.
     Raises CaptureError naming the file, the field and the fix.
     """
     folder = Path(folder)
@@ -384,9 +385,11 @@ def load_capture(folder: str | Path, template: Template | None = None, require_i
                            f"use --views {len(frames)} or fewer, or add frames.")
 
     mpath = folder / "mesh.obj"
-    mesh = read_obj(mpath)
+    mesh = read_obj(mpath) if with_mesh else None
     ict = True
-    if require_ict:
+    if not with_mesh:
+        pass
+    elif require_ict:
         template = template or load_template(ict_dir)
         mesh = check_ict_topology(mesh, template, mpath)
     else:
