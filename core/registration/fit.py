@@ -81,8 +81,11 @@ def umeyama(src: np.ndarray, dst: np.ndarray, w: np.ndarray | None = None, with_
     return s, R, md - s * R @ ms
 
 
-def triangulate(cams, obs: np.ndarray, mask: np.ndarray, iters: int = 4) -> tuple[np.ndarray, np.ndarray]:
-    """Robust DLT per landmark. obs [F, L, 2] pixels, mask [F, L]. Returns (points [L, 3], ok [L])."""
+def triangulate(cams, obs: np.ndarray, mask: np.ndarray, iters: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """Robust DLT per landmark. obs [F, L, 2] pixels, mask [F, L]. Returns (points [L, 3], ok [L]).
+
+    Iteratively reweighted: rows divided by the point's depth (algebraic -> pixel error) and by the
+    reprojection error (an L1-like fit, so a detector's guess for a hidden landmark loses its pull)."""
     F, L = mask.shape
     Ps = []
     for c in cams:
@@ -96,19 +99,19 @@ def triangulate(cams, obs: np.ndarray, mask: np.ndarray, iters: int = 4) -> tupl
         vs = np.nonzero(mask[:, l])[0]
         if len(vs) < 2:
             continue
+        P = Ps[vs]
+        x, y = obs[vs, l, 0], obs[vs, l, 1]
+        A = np.concatenate([x[:, None] * P[:, 2] - P[:, 0], y[:, None] * P[:, 2] - P[:, 1]], 0)
         wts = np.ones(len(vs))
         for _ in range(iters):
-            P = Ps[vs]
-            x, y = obs[vs, l, 0], obs[vs, l, 1]
-            A = np.concatenate([x[:, None] * P[:, 2] - P[:, 0], y[:, None] * P[:, 2] - P[:, 1]], 0)
-            A = A * np.concatenate([wts, wts])[:, None]
-            X = np.linalg.svd(A)[2][-1]
-            if abs(X[3]) < 1e-12:
+            Xh = np.linalg.svd(A * np.concatenate([wts, wts])[:, None])[2][-1]
+            if abs(Xh[3]) < 1e-12:
                 break
-            X = X[:3] / X[3]
-            proj = np.einsum("fij,j->fi", P, np.r_[X, 1.0])
+            X = Xh[:3] / Xh[3]
+            proj = P @ np.r_[X, 1.0]
             err = np.linalg.norm(proj[:, :2] / proj[:, 2:] - obs[vs, l], axis=1)
-            wts = 1.0 / np.maximum(err, 3.0)  # L1-like reweighting: occluded guesses lose weight
+            wts = 1.0 / (np.abs(proj[:, 2]) * np.maximum(err, 0.5))
+            wts /= wts.max()
             pts[l], ok[l] = X, True
     return pts, ok
 
@@ -118,7 +121,9 @@ def fit_identity(template, table, cams, obs: np.ndarray, mask: np.ndarray, setti
     """Fit similarity + identity to landmarks. obs float [F, L, 2] pixels, mask bool [F, L] (detected)."""
     st = settings or FitSettings()
     F, L = mask.shape
-    use_l = table.valid[:L] & (table.sigma[:L] <= st.max_sigma_cm)
+    use_l = np.zeros(L, bool)  # the 10 iris landmarks (468..477) have no table entry
+    n_t = min(L, len(table.valid))
+    use_l[:n_t] = table.valid[:n_t] & (table.sigma[:n_t] <= st.max_sigma_cm)
     mask = mask & use_l[None]
     if mask.sum(1).max(initial=0) == 0 or (mask.sum(1) > 0).sum() < 2:
         raise RegistrationError(f"registration needs landmarks in at least 2 frames; found them in "
