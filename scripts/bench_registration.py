@@ -12,6 +12,7 @@ within 2 cm of a landmark, where the reconstruction's pixels mostly are).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 import numpy as np
@@ -39,9 +40,11 @@ def main() -> None:
     ap.add_argument("--height", type=int, default=720)
     ap.add_argument("--noise-px", type=float, default=1.0)
     ap.add_argument("--outliers", type=float, default=0.05)
-    ap.add_argument("--identity-weight", type=float, nargs="+", default=[FitSettings.identity_weight])
+    ap.add_argument("--identity-weight", type=float, nargs="+", default=None,
+                    help="default: 1 for projected (the Bayesian weight there), the shipped default for detector")
     ap.add_argument("--free-scale", action="store_true", help="also fit the scale (as for SfM cameras)")
     a = ap.parse_args()
+    a.identity_weight = a.identity_weight or [1.0 if a.mode == "projected" else FitSettings.identity_weight]
     template, table = load_template(), load_table()
     det = None
     if a.mode == "detector":
@@ -70,13 +73,19 @@ def main() -> None:
         t_lm = time.perf_counter() - t0
         for lam in a.identity_weight:
             t0 = time.perf_counter()
-            res = fit_identity(template, table, cams, obs, mask,
-                               FitSettings(fix_scale=not a.free_scale, identity_weight=lam))
+            if a.mode == "projected":  # the noise model of the projected landmarks: exact points, 1 px in every view
+                tab = dataclasses.replace(table, sigma=np.where(table.valid, 0.0, np.inf))
+                st = FitSettings(fix_scale=not a.free_scale, identity_weight=lam, sigma_px=max(a.noise_px, 0.3),
+                                 angle_scale_deg=1e9, max_view_angle=90.0)
+            else:
+                tab, st = table, FitSettings(fix_scale=not a.free_scale, identity_weight=lam)
+            res = fit_identity(template, tab, cams, obs, mask, st)
             verts = res.vertices
             if a.free_scale:  # what `dora register` does without --ipd: the fitted identity at ICT's scale
                 verts = verts / res.scale
             m, p95, fm, fp95 = errors(template, table, verts, mesh.vertices)
-            rows[lam].append((m, p95, fm, fp95))
+            e0 = 10 * np.linalg.norm(template.mesh.vertices - mesh.vertices, axis=1)
+            rows[lam].append((m, p95, fm, fp95, e0.mean()))
             print(f"seed {seed} lambda {lam}: face region mean {m:.2f} mm p95 {p95:.2f} mm | front mean {fm:.2f} "
                   f"p95 {fp95:.2f} | scale {res.scale:.4f} | residual median {res.residual_px['median']:.2f} px | "
                   f"frames with a face {int(mask.any(1).sum())}/{a.views} | landmarks {t_lm:.1f} s, fit "
@@ -85,7 +94,7 @@ def main() -> None:
         r = np.asarray(r)
         print(f"== {a.mode}, lambda {lam}, {a.identities} identities, {a.views} views {a.width}x{a.height}: face region "
               f"mean {r[:, 0].mean():.2f} mm, p95 {r[:, 1].mean():.2f} mm; front mean {r[:, 2].mean():.2f}, "
-              f"p95 {r[:, 3].mean():.2f}")
+              f"p95 {r[:, 3].mean():.2f} (the mean template in the true pose: {r[:, 4].mean():.2f} mm mean)")
 
 
 if __name__ == "__main__":

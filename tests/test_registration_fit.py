@@ -3,6 +3,7 @@ end to end (landmarks projected from the true mesh, so no detector is needed).""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 
@@ -88,21 +89,32 @@ def synthetic_landmarks(table, mesh, cams, rng, noise_px=1.0, outliers=0.05):
     return obs, mask
 
 
+def exact_settings(**kw):
+    """The noise model of `synthetic_landmarks`: exact correspondences (no spread over the surface), 1 px noise
+    in every view, so the identity prior at weight 1 is the Bayesian one."""
+    return FitSettings(sigma_px=1.0, identity_weight=1.0, angle_scale_deg=1e9, max_view_angle=90.0, **kw)
+
+
 def test_fit_reaches_the_targets_on_synthetic_truth(template, table):
     """Issue 11's target from the true cameras: mean vertex error <= 1.0 mm, p95 <= 2.5 mm over the face
-    region (all 9409 vertices), here with 1 px noise and 5 % outliers of up to 40 px."""
+    region (all 9409 vertices), with landmarks at exactly known surface points + 1 px noise + 5 % outliers of
+    up to 40 px. (With MediaPipe's landmarks the error is about 3 mm: docs/capture.md.)"""
     rng = np.random.default_rng(7)
     mesh = template.random_identity(rng)
     cams = phone_sweep(16, face_centre(template, mesh), rng, 960, 720)
     obs, mask = synthetic_landmarks(table, mesh, cams, rng)
-    res = fit_identity(template, table, cams, obs, mask, FitSettings(fix_scale=True))
+    exact = dataclasses.replace(table, sigma=np.where(table.valid, 0.0, np.inf))
+    res = fit_identity(template, exact, cams, obs, mask, exact_settings(fix_scale=True))
     e = 10 * np.linalg.norm(res.vertices - mesh.vertices, axis=1)
     print(f"vertex error mean {e.mean():.3f} mm, p95 {np.percentile(e, 95):.3f} mm")
     assert e.mean() <= 1.0
     assert np.percentile(e, 95) <= 2.5
+    # the mean template in the true pose is far worse: the identity fit is what gets there
+    e0 = 10 * np.linalg.norm(template.mesh.vertices - mesh.vertices, axis=1)
+    assert e.mean() < 0.3 * e0.mean()
     # a free scale (SfM cameras) finds the true one, the cameras being metric here
-    res2 = fit_identity(template, table, cams, obs, mask, FitSettings(fix_scale=False))
-    assert res2.scale == pytest.approx(1.0, abs=0.03)
+    res2 = fit_identity(template, exact, cams, obs, mask, exact_settings(fix_scale=False))
+    assert res2.scale == pytest.approx(1.0, abs=0.01)
 
 
 def test_fit_with_wrong_cameras_diverges_with_a_message(template, table):
@@ -146,7 +158,8 @@ def test_register_command_end_to_end(small_capture, tmp_path, capsys, template):
     assert "9/10 frames with a face" in out and "timings:" in out
     cap = load_capture(cap_dir)  # mesh.obj passes the ICT topology and UV checks
     e = 10 * np.linalg.norm(cap.mesh.vertices - truth, axis=1)
-    assert e.mean() < 1.5, e.mean()
+    e0 = 10 * np.linalg.norm(template.mesh.vertices - truth, axis=1)  # the mean template, in the true pose
+    assert e.mean() < 0.6 * e0.mean(), (e.mean(), e0.mean())
     # masks: the same skin pixels as the synthetic truth's masks, up to the registration error
     for i in (0, 5, 9):
         m, t = cap.load_mask(i), true_masks[i]
@@ -154,7 +167,9 @@ def test_register_command_end_to_end(small_capture, tmp_path, capsys, template):
         assert iou > 0.9, (i, iou)
     rep = json.loads((cap_dir / "registration.json").read_text())
     assert rep["frames_without_face"] == [cap.frames[3].file_path]
-    assert rep["landmarks_used_per_frame"][3] == 0 and min(rep["landmarks_used_per_frame"][:3]) > 100
+    used = rep["landmarks_used_per_frame"]
+    assert used[3] == 0 and min(used[4:7]) > 100  # near-frontal frames carry the fit
+    assert rep["frames_used"] == sum(u > 0 for u in used) >= 4
 
 
 def test_register_metric_scale_from_ipd_and_from_template(small_capture, tmp_path, capsys, template):

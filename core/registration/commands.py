@@ -45,7 +45,8 @@ def _cmd_register(args: argparse.Namespace) -> int:
     rep = register(cfg)
     t = rep["timings"]
     print(f"registered {args.capture / 'mesh.obj'}: {rep['frames'] - len(rep['frames_without_face'])}/{rep['frames']} "
-          f"frames with a face, {rep['observations_used']} landmark observations, reprojection error median "
+          f"frames with a face, {rep['frames_used']} used (face within 45 deg), {rep['observations_used']} landmark "
+          "observations, reprojection error median "
           f"{rep['residual_px']['median']:.2f} px (p90 {rep['residual_px']['p90']:.2f}); scale x{rep['scale_applied']:.4g} "
           f"{rep['scale_source']}; eye distance {rep['eye_distance_mm']:.1f} mm")
     print(f"timings: landmarks {t['landmarks_s']:.1f} s, fit {t['fit_s']:.1f} s, masks {t['masks_s']:.1f} s, "

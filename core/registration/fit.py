@@ -35,13 +35,18 @@ class RegistrationError(DoraError):
 class FitSettings:
     sigma_px: float = 1.5  # detector noise, pixels
     huber: float = 2.0  # in units of sigma
-    identity_weight: float = 1.0  # lambda: 1 is the Gaussian prior for sigma-normalised residuals
+    # lambda: 1 would be the Gaussian prior if the residuals were independent; MediaPipe's errors are correlated
+    # over a face (a biased face, not noise), so a stronger prior is right: on held-out synthetic identities
+    # (scripts/bench_registration.py --mode detector) 10 gave 3.1-3.4 mm mean error, 3 gave 3.6-3.9.
+    identity_weight: float = 10.0
     min_facing: float = 0.15  # n . v below this: landmark counted as hidden in that view
     iterations: int = 30
     fix_scale: bool = False
     max_sigma_cm: float = 0.8  # landmarks whose table spread exceeds this are not used
     max_residual_px: float = 12.0  # median reprojection error above this: the fit diverged
     angle_scale_deg: float = 45.0  # the detector's error grows as (1 + (angle / this)^4) away from frontal
+    max_view_angle: float = 45.0  # views where the face turns further from the camera are not used (the table
+    # was built within 35 deg; beyond 45 deg MediaPipe's landmarks slide: 10 px at 50 deg, 30+ px in profile)
 
 
 @dataclass
@@ -210,7 +215,7 @@ def fit_identity(template, table, cams, obs: np.ndarray, mask: np.ndarray, setti
     wts = m.clone()
     for it in range(st.iterations):
         fac, ang = facing(theta)
-        vis = torch.tensor(fac > st.min_facing, dtype=dt)
+        vis = torch.tensor((fac > st.min_facing) & (ang <= st.max_view_angle)[:, None], dtype=dt)
         view_gain = torch.tensor(1 + (ang / st.angle_scale_deg) ** 4, dtype=dt)[:, None]
         with torch.no_grad():
             r_full = residuals(theta, m * vis)[: F * len(ids) * 2].reshape(F, len(ids), 2)

@@ -125,7 +125,7 @@ def register(cfg: RegisterConfig, log=print) -> dict:
     a, b = eye_centres(template, verts)
     report = {
         "landmarks": str(src), "frames": len(cap.frames), "frames_without_face": missing,
-        "observations_used": res.used, "landmarks_used_per_frame": res.per_view,
+        "frames_used": int(sum(u > 0 for u in res.per_view)), "observations_used": res.used, "landmarks_used_per_frame": res.per_view,
         "residual_px": res.residual_px, "scale_applied": k, "scale_source": how,
         "eye_distance_mm": float(10 * np.linalg.norm(a - b)), "identity_weights": res.weights.round(4).tolist(),
         "settings": {k2: (str(v) if isinstance(v, Path) else v) for k2, v in asdict(cfg).items()},
