@@ -35,3 +35,26 @@ def test_detector_agrees_with_the_table_on_a_held_out_identity():
             # about 4-6 px median at this size (the face is ~200 px wide); 12 px would mean a broken table
             assert np.median(err) < 12, np.median(err)
         assert det(np.zeros((480, 640, 3), np.float32)) is None
+
+
+def test_register_with_the_detector_end_to_end(tmp_path, capsys):
+    """`dora register` detecting the landmarks itself, on a small synthetic capture from the true cameras."""
+    from dora_face.core.capture import load_capture
+    from dora_face.core.cli import main as dora
+    from dora_face.core.synth import SynthConfig, make_synthetic_capture
+
+    d = tmp_path / "cap"
+    make_synthetic_capture(d, SynthConfig(seed=11, views=10, width=640, height=480, map_resolution=128))
+    truth = load_capture(d)
+    true_v = truth.mesh.vertices.copy()
+    true_masks = [truth.load_mask(i) for i in range(len(truth))]
+    assert dora(["register", str(d), "--keep-scale"]) == 0
+    out = capsys.readouterr().out
+    assert "10/10 frames with a face" in out
+    assert (d / "landmarks.json").is_file()
+    cap = load_capture(d)
+    e = 10 * np.linalg.norm(cap.mesh.vertices - true_v, axis=1)
+    print(out, f"vertex error mean {e.mean():.2f} mm p95 {np.percentile(e, 95):.2f} mm")
+    assert e.mean() < 6.0  # the landmark-only fit with MediaPipe: about 3-4 mm (docs/capture.md)
+    ious = [((cap.load_mask(i) & t).sum() / (cap.load_mask(i) | t).sum()) for i, t in enumerate(true_masks)]
+    assert min(ious[3:7]) > 0.8, ious
