@@ -14,11 +14,11 @@ import bpy
 
 from . import deps, jobs, preferences, properties
 from ..operators import (_common, build_material, cancel_job, import_capture, install_dependencies, preview_hdri,
-                         reconstruct_appearance)
+                         reconstruct_appearance, register_face)
 from ..panels import main as panel_main
 
-MODULES = (properties, preferences, _common, import_capture, reconstruct_appearance, cancel_job, preview_hdri,
-           install_dependencies, build_material, panel_main)
+MODULES = (properties, preferences, _common, import_capture, register_face, reconstruct_appearance, cancel_job,
+           preview_hdri, install_dependencies, build_material, panel_main)
 
 _registered: list[type] = []
 

@@ -21,6 +21,7 @@ class DORA_PT_main(_DoraPanel, bpy.types.Panel):
         col = self.layout.column()
         col.prop(s, "capture_dir")
         col.operator("dora.import_capture", icon="IMPORT")
+        col.operator("dora.register_face", icon="MOD_SHRINKWRAP")
         col.prop(s, "target")
 
 

@@ -1,0 +1,96 @@
+"""Register Face: fit the ICT template to the capture's frames (core.registration) on the worker thread, then
+import the capture (the registered face and its cameras) on the main thread."""
+
+from __future__ import annotations
+
+import bpy
+
+from ..core.errors import DoraError
+from ..dora_addon import jobs, preferences, scene
+from ._common import abspath, report_later
+
+
+def register_work(capture_dir, ict_dir, ipd_mm: float | None, keep_scale: bool):
+    """The worker's callable (off the main thread, no bpy): `dora register` with these settings."""
+
+    def work(progress, cancel):
+        from ..core.errors import Cancelled
+        from ..core.registration.register import RegisterConfig, check_capture_frames, register
+
+        check_capture_frames(capture_dir)
+
+        def log(msg):
+            if cancel.is_set():  # between stages and frames; the fit itself (seconds) is not interrupted
+                raise Cancelled("Register Face")
+
+        return register(RegisterConfig(capture=capture_dir, ict_dir=ict_dir, ipd_mm=ipd_mm, keep_scale=keep_scale),
+                        log=log)
+
+    return work
+
+
+def import_result(capture_dir, ict_dir):
+    def on_done(job, report):
+        from ..core.capture import load_capture
+
+        result = scene.import_capture(bpy.context, load_capture(capture_dir, ict_dir=ict_dir))
+        bpy.context.scene.dora.target = result.face
+        job.message = (f"{report['frames_used']} frames used, reprojection error median "
+                       f"{report['residual_px']['median']:.1f} px; imported {result.face.name}")
+
+    return on_done
+
+
+class DORA_OT_register_face(bpy.types.Operator):
+    """Fit the ICT face template to the capture's frames (MediaPipe landmarks, identity fit, metric scale) and write
+    mesh.obj and mask/ into the capture folder, then import it"""
+
+    bl_idname = "dora.register_face"
+    bl_label = "Register Face"
+
+    ipd: bpy.props.FloatProperty(name="IPD (mm)", default=0.0, min=0.0, max=90.0,
+                                 description="Measured inter-pupillary distance; 0: scale from the template")
+    keep_scale: bpy.props.BoolProperty(name="Metric Cameras", default=False,
+                                       description="The cameras are in centimetres already: fit no scale")
+    wait: bpy.props.BoolProperty(name="Wait", default=True, options={"SKIP_SAVE", "HIDDEN"},
+                                 description="Headless: block until the job ends")
+
+    @classmethod
+    def poll(cls, context):
+        s = getattr(context.scene, "dora", None)
+        if s is None or not s.capture_dir:
+            cls.poll_message_set("Choose the capture folder first")
+            return False
+        if jobs.is_running():
+            cls.poll_message_set("A job is running")
+            return False
+        return True
+
+    def execute(self, context):
+        folder = abspath(context.scene.dora.capture_dir)
+        ict = abspath(preferences.get_prefs(context).ict_dir)
+        interactive = not bpy.app.background
+
+        def on_finish(job):
+            if interactive:
+                level = {"done": "INFO", "cancelled": "WARNING"}.get(job.state, "ERROR")
+                report_later(level, f"Register Face {job.state}: {job.message}")
+
+        try:
+            job = jobs.start(jobs.Job("Register", register_work(folder, ict, self.ipd or None, self.keep_scale),
+                                      on_done=import_result(folder, ict), on_finish=on_finish),
+                             interactive=interactive)
+        except DoraError as e:
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+        if interactive or not self.wait:
+            return {"FINISHED"}
+        state = job.wait()
+        if state == "done":
+            self.report({"INFO"}, f"Register Face: {job.message}")
+            return {"FINISHED"}
+        self.report({"WARNING" if state == "cancelled" else "ERROR"}, f"Register Face {state}: {job.message}")
+        return {"CANCELLED"}
+
+
+CLASSES = (DORA_OT_register_face,)
