@@ -32,10 +32,11 @@ fi
 .venv/bin/python -m pip install -q --no-deps "k-diffusion==0.1.1.post1"
 .venv/bin/python -c "import torch, bpy, pytest, dora_face.core.render; print('setup: ok (torch', torch.__version__, '+ bpy', bpy.app.version_string + ')')"
 
-# ---- Optional (issue 11): the `capture` extra, for `dora cameras frames` and `dora register` without
+# ---- The `capture` extra (issue 11), for `dora cameras frames` and `dora register` without
 # --landmarks, and the tests that need it (tests/test_registration_video.py, test_registration_detector.py
-# skip without it). mediapipe==0.10.14 + PyAV: about 780 MB and 1 min more. Off unless DORA_CAPTURE=1.
-if [ "${DORA_CAPTURE:-0}" = "1" ]; then
+# need it). mediapipe==0.10.14 + PyAV: about 780 MB and 1 min more. On by default, so that the whole test
+# suite runs (CI included); DORA_CAPTURE=0 makes a lean environment without them.
+if [ "${DORA_CAPTURE:-1}" = "1" ]; then
   .venv/bin/python -m pip install -q -e ".[dev,capture]"
   .venv/bin/python -c "import mediapipe, av, numpy; assert int(numpy.__version__.split('.')[0]) < 2, 'bpy needs numpy < 2'; print('setup: capture extra ok (mediapipe', mediapipe.__version__ + ', av', av.__version__ + ')')"
 fi
