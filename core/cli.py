@@ -24,6 +24,7 @@ COMMAND_MODULES = [
     "prior.import_prior",
     "prior.evaluate",
     "prior.procedural",
+    "registration.commands",
 ]
 
 
