@@ -40,19 +40,6 @@ def synth_work(out: Path, ict: Path | None, views: int, width: int, height: int,
     return work
 
 
-def import_demo(context, folder: Path, ict: Path | None):
-    """Main thread: import the capture like Import Capture does (the mesh is ICT: the template cuts it)."""
-    from ..core.capture import load_capture
-    from ..dora_addon import scene
-
-    s = context.scene.dora
-    s.capture_dir = str(folder)
-    capture = load_capture(folder, require_ict=False, ict_dir=ict)
-    result = scene.import_capture(context, capture)
-    s.target = result.face
-    return result
-
-
 class DORA_OT_demo_capture(bpy.types.Operator):
     """Write the synthetic demo capture (what `dora synth` writes, with truth maps in gt/) to a folder, in the
     background, and import it"""
@@ -105,10 +92,17 @@ class DORA_OT_demo_capture(bpy.types.Operator):
         interactive = not bpy.app.background
 
         def on_done(job, result):
-            res = import_demo(bpy.context, Path(result), ict)
-            job.message = f"demo capture in {result}: imported {res.face.name} and {len(res.cameras)} cameras"
+            job.message = f"demo capture written to {result}"
 
         def on_finish(job):
+            # Imported with Import Capture itself (same scene set-up); after the job, whose run blocks its poll.
+            if job.state == "done":
+                bpy.context.scene.dora.capture_dir = str(job.result)
+                try:
+                    bpy.ops.dora.import_capture()
+                    job.message += " and imported"
+                except RuntimeError as e:  # the operator's error report
+                    job.state, job.message = "failed", f"{job.message}, but importing it failed: {e}".strip()
             if interactive:
                 level = {"done": "INFO", "cancelled": "WARNING"}.get(job.state, "ERROR")
                 report_later(level, f"Make Demo Capture {job.state}: {job.message}")

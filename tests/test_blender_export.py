@@ -58,7 +58,6 @@ def child_export(maps: str, out_dir: str) -> dict:
     import bpy
 
     import dora_face
-    from dora_face.dora_addon import scene
 
     dora_face.register()
     try:
@@ -66,7 +65,8 @@ def child_export(maps: str, out_dir: str) -> dict:
         ob = bpy.context.active_object
         ob.name = "Face"
         bpy.context.scene.dora.target = ob
-        mat = scene.build_material(ob, maps, roughness=0.4)
+        bpy.ops.dora.build_material(directory=maps)
+        mat = ob.material_slots[0].material
         ours = effective_specular(mat)
         nodes_before = sorted(n.name for n in mat.node_tree.nodes)
         n_mats = len(bpy.data.materials)
