@@ -105,7 +105,9 @@ def run(args: argparse.Namespace) -> dict:
     capture_mod = importlib.import_module(pkg.__name__ + ".core.capture")
     errors = importlib.import_module(pkg.__name__ + ".core.errors")
     jobs = importlib.import_module(pkg.__name__ + ".dora_addon.jobs")
-    scene = importlib.import_module(pkg.__name__ + ".dora_addon.scene")
+    b = pkg.__name__ + ".dora_addon.builders."
+    cameras, importer, materials, renders, worlds = (importlib.import_module(b + m) for m in
+                                                     ("cameras", "importer", "materials", "renders", "worlds"))
 
     out = args.out.resolve()
     blend = (args.blend or out / "face.blend").resolve()
@@ -113,7 +115,7 @@ def run(args: argparse.Namespace) -> dict:
         raise errors.SettingsError(f"{blend} exists; pass --force to replace it, or choose another --blend.")
     hdri = Path(args.hdri)
     if not hdri.suffix:  # a studio HDRI name
-        hdri = scene.studio_hdri(args.hdri)
+        hdri = worlds.studio_hdri(args.hdri)
     elif not hdri.is_file():
         raise errors.SettingsError(f"{hdri}: HDRI file not found. Fix: pass an .exr/.hdr file or a studio name "
                                    "(forest, city, courtyard, interior, night, studio, sunrise, sunset).")
@@ -124,7 +126,7 @@ def run(args: argparse.Namespace) -> dict:
     if not 0 <= args.frame < len(capture.frames):
         raise errors.SettingsError(f"--frame {args.frame}: the capture has {len(capture.frames)} frames.")
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    imported = scene.import_capture(bpy.context, capture)
+    imported = importer.import_capture(bpy.context, capture)
     _say(f"imported {imported.face.name} and {len(imported.cameras)} cameras")
 
     if args.maps is not None:
@@ -140,7 +142,9 @@ def run(args: argparse.Namespace) -> dict:
 
         def show(job, p):
             now = time.perf_counter()
-            if p.stage != "sample" or now - last[0] > 2.0 or p.step == p.total:
+            if p.stage == "done":  # main() says "done in" once, for the whole batch
+                _say(f"reconstruction {p.message}")
+            elif p.stage != "sample" or now - last[0] > 2.0 or p.step == p.total:
                 last[0] = now
                 eta = f", ETA {p.eta:.0f} s" if getattr(p, "eta", None) else ""
                 if p.total:
@@ -166,24 +170,27 @@ def run(args: argparse.Namespace) -> dict:
         maps_dir = job.result.out_dir
         lighting = job.result.lighting or {}
 
-    mat = scene.build_material(imported.face, maps_dir, roughness=float(lighting.get("roughness", 0.4)))
-    scene.setup_world(bpy.context.scene, hdri, args.hdri_strength, math.radians(args.hdri_rotation), up=imported.up)
+    mat = materials.build_material(imported.face, maps_dir, roughness=float(lighting.get("roughness", 0.4)))
+    worlds.setup_world(bpy.context.scene, hdri, args.hdri_strength, math.radians(args.hdri_rotation), up=imported.up)
     cam = imported.cameras[args.frame]
-    scene.use_camera(bpy.context.scene, cam, args.percentage)
+    cameras.use_camera(bpy.context.scene, cam, args.percentage)
+    renders.apply_preview_settings(bpy.context.scene, args.samples)  # the .blend renders as the previews do
     written = {"maps": str(maps_dir), "material": mat.name}
     blend.parent.mkdir(parents=True, exist_ok=True)
     bpy.context.preferences.filepaths.save_version = 0  # no .blend1 next to the result
     # Blender writes "<file>@" and renames it, so an interrupted save leaves the old file intact.
     bpy.ops.wm.save_as_mainfile(filepath=str(blend), check_existing=False, relative_remap=True)
+    if worlds.keep_hdri_paths_absolute():  # the maps stay relative to the .blend, the HDRI does not
+        bpy.ops.wm.save_mainfile(check_existing=False)
     written["blend"] = str(blend)
     _say(f"saved {blend}")
     if args.render is not None:
-        scene.render_still(bpy.context.scene, cam, args.render.resolve(), percentage=args.percentage,
+        renders.render_still(bpy.context.scene, cam, args.render.resolve(), percentage=args.percentage,
                            samples=args.samples)
         written["render"] = str(args.render.resolve())
         _say(f"rendered {args.render}")
     if args.turntable is not None:
-        scene.render_turntable(bpy.context.scene, cam, args.turntable.resolve(), percentage=args.percentage,
+        renders.render_turntable(bpy.context.scene, cam, args.turntable.resolve(), percentage=args.percentage,
                                samples=args.samples)
         written["turntable"] = str(args.turntable.resolve())
         _say(f"rendered {args.turntable}")

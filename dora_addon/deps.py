@@ -168,25 +168,34 @@ _cuda_lock = threading.Lock()
 
 
 def cuda_state() -> tuple[str, str]:
-    """("unknown" | "probing" | "yes" | "no", detail). Cheap; never imports torch here."""
-    torch = sys.modules.get("torch")
-    if torch is not None and _cuda["state"] in ("unknown", "probing"):
-        try:  # torch is already loaded (a job ran): ask it directly
-            ok = bool(torch.cuda.is_available())
-            return ("yes" if ok else "no"), (torch.cuda.get_device_name(0) if ok else "torch sees no CUDA device")
-        except Exception as e:  # a broken CUDA install
-            return "no", f"{type(e).__name__}: {e}"
+    """("unknown" | "probing" | "yes" | "no", detail): the cached answer of probe_cuda.
+
+    Never touches torch: this is called from the preferences' draw and the
+    operator's execute, on the UI thread, where even torch.cuda.is_available()
+    on a loaded torch can take seconds (CUDA driver initialisation).
+    """
     return _cuda["state"], _cuda["detail"]
 
 
-def probe_cuda(on_done=None) -> None:
-    """Start a thread asking a subprocess whether torch sees a CUDA device."""
+def probe_cuda(on_done=None, force: bool = False) -> None:
+    """Start the one background probe (a thread; a subprocess when torch is not loaded here) unless known."""
     with _cuda_lock:
-        if _cuda["state"] == "probing":
+        if _cuda["state"] == "probing" or (_cuda["state"] in ("yes", "no") and not force):
             return
         _cuda["state"] = "probing"
 
     def run():
+        torch = sys.modules.get("torch")
+        if torch is not None:  # loaded already (a job ran): ask it, on this thread
+            try:
+                ok = bool(torch.cuda.is_available())
+                _cuda.update(state="yes" if ok else "no",
+                             detail=torch.cuda.get_device_name(0) if ok else "torch sees no CUDA device")
+            except Exception as e:  # a broken CUDA install
+                _cuda.update(state="no", detail=f"{type(e).__name__}: {e}")
+            if on_done is not None:
+                on_done()
+            return
         code = ("import sys; sys.path.extend(sys.argv[1:]); import torch; "
                 "ok = torch.cuda.is_available(); print('yes' if ok else 'no'); "
                 "print(torch.cuda.get_device_name(0) if ok else 'torch ' + torch.__version__ + ' sees no CUDA device')")

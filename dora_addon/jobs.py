@@ -43,8 +43,10 @@ class Job:
     def __init__(self, name: str, work: WorkFn, *,
                  on_done: Callable[["Job", Any], None] | None = None,
                  on_finish: Callable[["Job"], None] | None = None,
-                 on_progress: Callable[["Job", Any], None] | None = None):
+                 on_progress: Callable[["Job", Any], None] | None = None,
+                 translate: Callable[[str], str] | None = None):
         self.name = name
+        self.translate = translate  # the core's message as the front end words it (messages.for_blender)
         self.work = work
         self.on_done = on_done  # main thread: apply the result (build the material, ...)
         self.on_finish = on_finish  # main thread: after done/cancelled/failed (reports)
@@ -136,6 +138,8 @@ class Job:
                 self.state, self.message = "failed", f"{type(e).__name__}: {e}"
                 self.traceback = traceback.format_exc()
         else:
+            if kind == "failed" and tb is None and self.translate is not None:
+                payload = self.translate(payload)
             self.state, self.message, self.traceback = kind, payload, tb
         self.ended = time.monotonic()
         self.thread.join(timeout=5)
@@ -197,6 +201,25 @@ def _tick() -> float | None:
         done = True
     _redraw()
     return None if done else TICK_SECONDS
+
+
+def interrupt(reason: str, timeout: float = 10.0) -> Job | None:
+    """Cancel a running job for `reason` (e.g. another file is opened) and end it as cancelled, saying why.
+
+    The worker stops at its next step and leaves no map behind; the result
+    (applied to the old file's objects) is dropped. Returns the job, or None
+    when none was running.
+    """
+    job = _current
+    if job is None or job.finished:
+        return None
+    job.cancel()
+    job.thread.join(timeout=timeout)
+    job.on_done = None  # the objects it would fill belong to the file being closed
+    job.state, job.message = "cancelled", f"cancelled: {reason}"
+    job.ended = time.monotonic()
+    _show_final(job)
+    return job
 
 
 def shutdown() -> None:
@@ -265,6 +288,13 @@ def _show_final(job: Job) -> None:
     if job.state == "done":
         st.factor = 1.0
     st.message = job.message
+
+
+def show_message(state: str, message: str) -> None:
+    """Put a job's final state and message into WindowManager.dora_job (the panel's status line)."""
+    st = _wm_state()
+    if st is not None:
+        st.state, st.message = state, message
 
 
 def progress_text(st) -> str:

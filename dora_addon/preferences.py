@@ -47,10 +47,7 @@ class DORA_AddonPreferences(bpy.types.AddonPreferences):
         row = col.row()
         row.prop(self, "device")
         row.prop(self, "threads")
-        state, detail = deps.cuda_state()
-        if state == "unknown":
-            deps.probe_cuda()
-        col.label(text=f"CUDA: {cuda_text(state, detail)}", icon="INFO")
+        col.label(text=f"CUDA: {cuda_line()}", icon="INFO")
 
         box = layout.box()
         box.label(text="Dependencies", icon="PACKAGE")
@@ -110,8 +107,32 @@ def ict_status(override: str = "") -> tuple[bool, str]:
         return False, "ICT template not found: set the folder (see the README, 'The ICT face template')"
 
 
+def cuda_line() -> str:
+    """What draw() shows for CUDA; starts the one background probe on first use (no torch on this thread)."""
+    if deps.cuda_state()[0] == "unknown":
+        deps.probe_cuda()
+        if not bpy.app.timers.is_registered(cuda_redraw_tick):
+            bpy.app.timers.register(cuda_redraw_tick, first_interval=0.5)
+    return cuda_text(*deps.cuda_state())
+
+
+def cuda_redraw_tick() -> float | None:
+    """Timer: redraw the preferences once the probe has its answer (the probe thread must not touch the UI)."""
+    if deps.cuda_state()[0] in ("unknown", "probing"):
+        return 0.5
+    wm = bpy.context.window_manager
+    for win in (wm.windows if wm is not None else []):
+        for area in win.screen.areas:
+            if area.type == "PREFERENCES":
+                area.tag_redraw()
+    return None
+
+
+TIMERS = (cuda_redraw_tick,)
+
+
 def cuda_text(state: str, detail: str) -> str:
-    return {"unknown": "not checked yet", "probing": "checking ...", "yes": f"available ({detail})",
+    return {"unknown": "checking ...", "probing": "checking ...", "yes": f"available ({detail})",
             "no": f"not available ({detail})"}.get(state, state)
 
 

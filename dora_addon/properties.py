@@ -20,9 +20,9 @@ def _mesh_poll(self, obj):
 
 def _update_world(self, context):
     # Live HDRI strength/rotation: only touches our own world, if it exists.
-    from . import scene
+    from .builders import worlds
 
-    scene.update_world_settings(context.scene)
+    worlds.update_world_settings(context.scene)
 
 
 class DORA_PG_settings(bpy.types.PropertyGroup):
@@ -51,7 +51,8 @@ class DORA_PG_settings(bpy.types.PropertyGroup):
     pad: IntProperty(name="Pad", default=-1, min=-1, description="Patch padding p_pad; -1: default")
     zeta: FloatProperty(name="Zeta'", default=DEFAULT_ZETA, min=0.0, soft_max=30.0,
                         description="Guidance step size zeta' (zeta_t = zeta' / sqrt(L_pho))")
-    views: IntProperty(name="Views", default=20, min=1, description="Training views V, sampled uniformly")
+    views: IntProperty(name="Views", default=0, min=0,
+                       description="Training views V, sampled uniformly; 0: all frames, at most 20")
     seed: IntProperty(name="Seed", default=0, min=0)
     overwrite: BoolProperty(name="Overwrite", default=True,
                             description="Replace earlier maps in the output folder (the images update in place)")

@@ -11,6 +11,13 @@ def abspath(p: str) -> Path | None:
     return Path(bpy.path.abspath(p)).resolve() if p else None
 
 
+def core_error(e: Exception) -> str:
+    """A core error as the panel user reads it: the panel's field names instead of CLI flags."""
+    from ..dora_addon.messages import for_blender
+
+    return for_blender(str(e))
+
+
 def report_later(level: str, message: str) -> None:
     """A report from a timer (the operator that started the job has returned): via DORA_OT_report."""
     print(f"DoRA {level}: {message}")

@@ -5,8 +5,9 @@ from __future__ import annotations
 import bpy
 
 from ..core.errors import DoraError
-from ..dora_addon import scene
-from ._common import abspath
+from ..dora_addon.builders import materials
+from ..dora_addon.output_dir import default_output_dir
+from ._common import abspath, core_error
 
 
 class DORA_OT_build_material(bpy.types.Operator):
@@ -30,11 +31,11 @@ class DORA_OT_build_material(bpy.types.Operator):
 
     def execute(self, context):
         s = context.scene.dora
-        folder = abspath(self.directory) or scene.default_output_dir(s)
+        folder = abspath(self.directory) or default_output_dir(s)
         try:
-            mat = scene.build_material(s.target, folder)
+            mat = materials.build_material(s.target, folder)
         except DoraError as e:
-            self.report({"ERROR"}, str(e))
+            self.report({"ERROR"}, core_error(e))
             return {"CANCELLED"}
         self.report({"INFO"}, f"{mat.name}: maps from {folder}")
         return {"FINISHED"}

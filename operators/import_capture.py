@@ -5,8 +5,9 @@ from __future__ import annotations
 import bpy
 
 from ..core.errors import DoraError
-from ..dora_addon import deps, jobs, preferences, scene
-from ._common import abspath
+from ..dora_addon import deps, jobs, preferences
+from ..dora_addon.builders import importer
+from ._common import abspath, core_error
 
 
 class DORA_OT_import_capture(bpy.types.Operator):
@@ -39,18 +40,21 @@ class DORA_OT_import_capture(bpy.types.Operator):
             return {"CANCELLED"}
         try:
             capture = load_capture(folder, ict_dir=abspath(prefs.ict_dir))
-            result = scene.import_capture(context, capture)
+            result = importer.import_capture(context, capture)
         except DoraError as e:
-            self.report({"ERROR"}, str(e))
+            self.report({"ERROR"}, core_error(e))
             return {"CANCELLED"}
         s.target = result.face
+        context.view_layer.update()  # the removed factory objects leave the view layer's list
         for ob in context.view_layer.objects:
-            ob.select_set(False)
+            if ob is not None:
+                ob.select_set(False)
         if result.face.name in context.view_layer.objects:
             result.face.select_set(True)
             context.view_layer.objects.active = result.face
+        removed = f"; removed the factory {', '.join(result.removed_defaults)}" if result.removed_defaults else ""
         self.report({"INFO"}, f"Imported {result.face.name} ({len(result.face.data.vertices)} vertices) and "
-                              f"{len(result.cameras)} cameras from {folder}")
+                              f"{len(result.cameras)} cameras from {folder}{removed}")
         return {"FINISHED"}
 
 

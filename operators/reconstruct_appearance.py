@@ -8,13 +8,30 @@ and the same reports.
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from pathlib import Path
 
 import bpy
 
 from ..core.errors import DoraError, SettingsError
-from ..dora_addon import deps, jobs, preferences, scene
-from ._common import abspath, report_later
+from ..dora_addon import deps, jobs, messages, preferences
+from ..dora_addon.builders import materials
+from ..dora_addon.output_dir import default_output_dir
+from ._common import abspath, core_error, report_later
+
+
+def default_views(capture: Path, most: int) -> int:
+    """Views = 0 in the panel: all of the capture's frames, at most `most` (the core's default).
+
+    Counted from transforms.json without loading anything; when it cannot be read, `most`, and the
+    core then reports what is wrong with the file.
+    """
+    try:
+        frames = json.loads((capture / "transforms.json").read_text()).get("frames")
+    except (OSError, ValueError, AttributeError):
+        return most
+    return max(1, min(most, len(frames))) if isinstance(frames, list) and frames else most
 
 
 def build_config(settings, prefs):
@@ -48,11 +65,14 @@ def build_config(settings, prefs):
                                 "preferences, or use the method Optimize.")
         if prior is not None and not prior.is_file():
             raise SettingsError(f"{prior}: prior checkpoint not found. Fix: choose an existing .safetensors file.")
+    if prefs.device == "cuda" and deps.cuda_state()[0] == "unknown":
+        deps.probe_cuda()  # in the background; until it answers, the core checks the device on the worker
     if prefs.device == "cuda" and deps.cuda_state()[0] == "no":
         raise SettingsError(f"Device CUDA is chosen, but {deps.cuda_state()[1]}. Fix: choose CPU in the preferences.")
+    most_views = next(f.default for f in dataclasses.fields(api.ReconstructConfig) if f.name == "views")
     return api.ReconstructConfig(
         capture=capture,
-        out=scene.default_output_dir(settings),
+        out=default_output_dir(settings),
         prior=prior,
         resolution=settings.resolution or None,
         method=settings.method,
@@ -61,7 +81,7 @@ def build_config(settings, prefs):
         patch=settings.patch or None,
         pad=None if settings.pad < 0 else settings.pad,
         zeta=settings.zeta,
-        views=settings.views,
+        views=settings.views or default_views(capture, most_views),
         seed=settings.seed,
         device=prefs.device,
         threads=prefs.threads or None,
@@ -90,7 +110,7 @@ def apply_result(target_name: str, roughness_default: float = 0.4):
             raise DoraError(f"The face object '{target_name}' was deleted during the reconstruction; the maps are in "
                             f"{result.out_dir}. Fix: Build Material from that folder.")
         rough = float((getattr(result, "lighting", None) or {}).get("roughness", roughness_default))
-        scene.build_material(obj, result.out_dir, roughness=rough)
+        materials.build_material(obj, result.out_dir, roughness=rough)
         wm = getattr(bpy.context.window_manager, "dora_job", None)
         if wm is not None:
             wm.output_dir = str(result.out_dir)
@@ -113,7 +133,7 @@ def start_job(context, work=None, wait: bool | None = None) -> jobs.Job:
             report_later(level, f"Reconstruct Appearance {job.state}: {job.message}")
 
     job = jobs.Job("Reconstruct", work or reconstruct_work(cfg), on_done=apply_result(s.target.name),
-                   on_finish=on_finish)
+                   on_finish=on_finish, translate=messages.for_blender)
     job.config = cfg
     return jobs.start(job, interactive=interactive)
 
@@ -148,7 +168,7 @@ class DORA_OT_reconstruct_appearance(bpy.types.Operator):
         try:
             job = start_job(context)
         except DoraError as e:
-            self.report({"ERROR"}, str(e))
+            self.report({"ERROR"}, core_error(e))
             return {"CANCELLED"}
         if not bpy.app.background:
             self.report({"INFO"}, f"Reconstruction started; maps go to {job.config.out}")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import bpy
 
 from ..dora_addon import ROOT_PACKAGE, deps, jobs
+from ..dora_addon.builders import materials
 
 
 class _DoraPanel:
@@ -63,6 +64,12 @@ class DORA_PT_reconstruct(_DoraPanel, bpy.types.Panel):
                 icon = {"DONE": "CHECKMARK", "CANCELLED": "CANCEL", "FAILED": "ERROR"}.get(st.state, "INFO")
                 layout.label(text=f"{st.state.title()}: {st.message}", icon=icon)
         layout.operator("dora.build_material", icon="MATERIAL")
+        mat = materials.face_material(s.target)
+        if materials.has_confidence(mat):
+            shown = materials.confidence_shown(mat)
+            op = layout.operator("dora.show_confidence", text="Hide Confidence" if shown else "Show Confidence",
+                                 icon="HIDE_OFF" if shown else "HIDE_ON", depress=shown)
+            op.show = not shown
 
 
 class DORA_PT_preview(_DoraPanel, bpy.types.Panel):

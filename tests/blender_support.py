@@ -177,7 +177,7 @@ def leftovers(root: str) -> list[str]:
                     found.append(f"handler {attr}:{fn.__name__}")
     for mod_name, mod in list(sys.modules.items()):
         if mod_name.startswith(root) and mod is not None:
-            for fn_name in ("_tick", "install_tick"):
+            for fn_name in ("_tick", "install_tick", "cuda_redraw_tick"):
                 fn = getattr(mod, fn_name, None)
                 if callable(fn) and bpy.app.timers.is_registered(fn):
                     found.append(f"timer {mod_name}.{fn_name}")
@@ -185,7 +185,7 @@ def leftovers(root: str) -> list[str]:
         if "site-packages" in p and root.split(".")[-1] in p and ".user" in p:
             found.append(f"sys.path {p}")
     for op in ("import_capture", "reconstruct_appearance", "cancel_job", "preview_hdri", "install_dependencies",
-               "build_material", "report"):
+               "build_material", "show_confidence", "report"):
         try:
             getattr(bpy.ops.dora, op).get_rna_type()
             found.append(f"operator dora.{op}")

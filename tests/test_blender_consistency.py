@@ -46,7 +46,7 @@ def child_plane(out: str, cases: list) -> dict:
     from mathutils import Matrix
 
     from dora_face.core.fileio import read_exr
-    from dora_face.dora_addon import scene
+    from dora_face.dora_addon.builders import cameras, lights, materials, renders, worlds
 
     sc = bpy.context.scene
     for ob in list(bpy.data.objects):
@@ -58,10 +58,10 @@ def child_plane(out: str, cases: list) -> dict:
     cam = bpy.data.objects.new("c", cd)
     sc.collection.objects.link(cam)
     intr = [16, 16, 4000.0, 4000.0, 8.0, 8.0]  # a narrow view: every pixel is at normal incidence (< 0.1 deg)
-    scene.apply_camera_params(cd, scene.camera_params(*intr))
+    cameras.apply_camera_params(cd, cameras.camera_params(*intr))
     cam.matrix_world = Matrix.Translation((0, 0, d))
     cam["dora_intrinsics"] = intr
-    scene.black_world(sc)
+    worlds.black_world(sc)
     out_vals = []
     for k, (kind, color, level, rough, flash) in enumerate(cases):
         mat = bpy.data.materials.new(kind)
@@ -76,16 +76,16 @@ def child_plane(out: str, cases: list) -> dict:
         else:  # the add-on's Principled settings
             b = nt.nodes.new("ShaderNodeBsdfPrincipled")
             b.distribution = "GGX"
-            b.inputs["IOR"].default_value = scene.SPECULAR_IOR
+            b.inputs["IOR"].default_value = materials.SPECULAR_IOR
             b.inputs["Base Color"].default_value = (*color, 1.0)
-            b.inputs["Specular IOR Level"].default_value = level * scene.SPECULAR_LEVEL_PER_S
+            b.inputs["Specular IOR Level"].default_value = level * materials.SPECULAR_LEVEL_PER_S
             b.inputs["Roughness"].default_value = rough
         nt.links.new(b.outputs[0], o.inputs[0])
         plane.data.materials.clear()
         plane.data.materials.append(mat)
-        scene.setup_flash(sc, cam, flash)
+        lights.setup_flash(sc, cam, flash)
         p = Path(out) / f"plane{k}.exr"
-        scene.render_still(sc, cam, p, samples=16, exr=True, max_bounces=0)
+        renders.render_still(sc, cam, p, samples=16, exr=True, max_bounces=0)
         out_vals.append(read_exr(p)[4:12, 4:12, :3].reshape(-1, 3).mean(0).tolist())
     return {"values": out_vals, "d": d}
 
@@ -119,21 +119,21 @@ def child_face_flash(capture: str, maps: list, out: str, frame: int) -> dict:
     import bpy
 
     from dora_face.core.capture import load_capture
-    from dora_face.dora_addon import scene
+    from dora_face.dora_addon.builders import importer, lights, materials, renders, worlds
 
     sc = bpy.context.scene
     for ob in list(bpy.data.objects):
         bpy.data.objects.remove(ob)
     cap = load_capture(capture)
-    res = scene.import_capture(bpy.context, cap)
+    res = importer.import_capture(bpy.context, cap)
     cam = res.cameras[frame]
-    scene.setup_flash(sc, cam, cap.lighting.flash_intensity)
-    scene.black_world(sc)
+    lights.setup_flash(sc, cam, cap.lighting.flash_intensity)
+    worlds.black_world(sc)
     for k, m in enumerate(maps):
-        scene.build_material(res.face, m)
+        materials.build_material(res.face, m)
         # filter width ~0: Cycles samples at the pixel centre, as the core's rasterizer does
-        with scene.render_settings(sc, cycles__filter_width=0.01):
-            scene.render_still(sc, cam, Path(out) / f"blender{k}.exr", samples=64, exr=True, max_bounces=0)
+        with renders.render_settings(sc, cycles__filter_width=0.01):
+            renders.render_still(sc, cam, Path(out) / f"blender{k}.exr", samples=64, exr=True, max_bounces=0)
     return {"n": len(maps)}
 
 

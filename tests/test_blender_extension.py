@@ -40,7 +40,7 @@ def test_blender_tool_and_fallback_builder_make_the_same_zip(tmp_path):
 def test_zip_holds_the_extension_and_the_core_but_no_dev_files(built_zip):
     names = set(zipfile.ZipFile(built_zip).namelist())
     for required in ("blender_manifest.toml", "__init__.py", "batch.py", "core/api.py", "core/mesh.py",
-                     "dora_addon/registration.py", "operators/reconstruct_appearance.py", "panels/main.py"):
+                     "dora_addon/builders/materials.py", "operators/reconstruct_appearance.py", "panels/main.py"):
         assert required in names, required
     for n in names:
         assert not n.startswith(("tests/", "docs/", ".venv/", ".git/", ".ci/", "scripts/", "dist/")), n

@@ -1,4 +1,4 @@
-"""Capture import, cameras, material and HDRI world in real bpy 4.5 (dora_addon.scene), headless."""
+"""Capture import, cameras, material and HDRI world in real bpy 4.5 (dora_addon.builders), headless."""
 
 from __future__ import annotations
 
@@ -43,17 +43,17 @@ def child_projection(intrinsics, points, c2w) -> dict:
     from bpy_extras.object_utils import world_to_camera_view
     from mathutils import Matrix, Vector
 
-    from dora_face.dora_addon import scene
+    from dora_face.dora_addon.builders import cameras
 
     out = []
     for (w, h, fx, fy, cx, cy) in intrinsics:
         cd = bpy.data.cameras.new("c")
         ob = bpy.data.objects.new("c", cd)
         bpy.context.scene.collection.objects.link(ob)
-        scene.apply_camera_params(cd, scene.camera_params(w, h, fx, fy, cx, cy))
+        cameras.apply_camera_params(cd, cameras.camera_params(w, h, fx, fy, cx, cy))
         ob.matrix_world = Matrix(c2w)
         ob["dora_intrinsics"] = [w, h, fx, fy, cx, cy]
-        scene.use_camera(bpy.context.scene, ob)
+        cameras.use_camera(bpy.context.scene, ob)
         bpy.context.view_layer.update()
         px = []
         for p in points:
@@ -90,7 +90,7 @@ def child_render_markers(intr, points, out_exr) -> dict:
     import bpy
     from mathutils import Matrix
 
-    from dora_face.dora_addon import scene
+    from dora_face.dora_addon.builders import cameras, renders
 
     sc = bpy.context.scene
     for ob in list(bpy.data.objects):  # the factory cube would enclose the camera
@@ -99,7 +99,7 @@ def child_render_markers(intr, points, out_exr) -> dict:
     cd = bpy.data.cameras.new("c")
     cam = bpy.data.objects.new("c", cd)
     sc.collection.objects.link(cam)
-    scene.apply_camera_params(cd, scene.camera_params(w, h, fx, fy, cx, cy))
+    cameras.apply_camera_params(cd, cameras.camera_params(w, h, fx, fy, cx, cy))
     cam.matrix_world = Matrix.Identity(4)
     cam["dora_intrinsics"] = list(intr)
     mat = bpy.data.materials.new("glow")
@@ -117,8 +117,8 @@ def child_render_markers(intr, points, out_exr) -> dict:
     world.use_nodes = True
     world.node_tree.nodes["Background"].inputs["Strength"].default_value = 0.0
     sc.world = world
-    with scene.render_settings(sc, cycles__filter_width=0.5):
-        scene.render_still(sc, cam, out_exr, samples=32, exr=True, max_bounces=0)
+    with renders.render_settings(sc, cycles__filter_width=0.5):
+        renders.render_still(sc, cam, out_exr, samples=32, exr=True, max_bounces=0)
     return {"ok": True}
 
 
@@ -147,10 +147,10 @@ def child_import(capture: str) -> dict:
     import bpy
 
     from dora_face.core.capture import load_capture
-    from dora_face.dora_addon import scene
+    from dora_face.dora_addon.builders import cameras, importer
 
     cap = load_capture(capture)
-    res = scene.import_capture(bpy.context, cap)
+    res = importer.import_capture(bpy.context, cap)
     me = res.face.data
     co = np.empty(len(me.vertices) * 3)
     me.vertices.foreach_get("co", co)
@@ -166,7 +166,7 @@ def child_import(capture: str) -> dict:
     idx = np.arange(0, len(cap.mesh.vertices), 97)
     proj_err = 0.0
     for ob, fr in zip(res.cameras, cap.frames):
-        scene.use_camera(bpy.context.scene, ob)
+        cameras.use_camera(bpy.context.scene, ob)
         c = fr.camera
         want, _ = c.project(cap.mesh.vertices[idx])
         for k, vi in enumerate(idx):
@@ -188,7 +188,7 @@ def child_import(capture: str) -> dict:
     }
     face_name = res.face.name
     out["counts1"] = {k: len(getattr(bpy.data, k)) for k in ("objects", "meshes", "cameras", "images", "collections")}
-    res2 = scene.import_capture(bpy.context, load_capture(capture))  # again: replaces, no duplicates
+    res2 = importer.import_capture(bpy.context, load_capture(capture))  # again: replaces, no duplicates
     out["counts2"] = {k: len(getattr(bpy.data, k)) for k in ("objects", "meshes", "cameras", "images", "collections")}
     out["same_face"] = res2.face.name == face_name
     return out
@@ -249,10 +249,10 @@ def child_material(capture: str, second: str) -> dict:
     import bpy
 
     from dora_face.core.capture import load_capture
-    from dora_face.dora_addon import scene
+    from dora_face.dora_addon.builders import importer, materials
 
-    res = scene.import_capture(bpy.context, load_capture(capture))
-    mat = scene.build_material(res.face, Path(capture) / "gt")
+    res = importer.import_capture(bpy.context, load_capture(capture))
+    mat = materials.build_material(res.face, Path(capture) / "gt")
     nt = mat.node_tree
 
     def src(node, socket):
@@ -284,7 +284,7 @@ def child_material(capture: str, second: str) -> dict:
     img = nt.nodes["DoRA diffuse"].image
     before = np.array(img.pixels[:8])
     n_images, n_mats = len(bpy.data.images), len(bpy.data.materials)
-    mat2 = scene.build_material(res.face, second)  # a second run: images replaced in place
+    mat2 = materials.build_material(res.face, second)  # a second run: images replaced in place
     img2 = mat2.node_tree.nodes["DoRA diffuse"].image
     out["rerun"] = {
         "same_material": mat2 == mat, "same_image": img2 == img,
@@ -294,7 +294,7 @@ def child_material(capture: str, second: str) -> dict:
     }
     del px
     try:
-        scene.build_material(res.face, Path(capture) / "image")
+        materials.build_material(res.face, Path(capture) / "image")
         out["missing_error"] = None
     except Exception as e:
         out["missing_error"] = str(e)
@@ -339,7 +339,9 @@ def child_world_alignment(out_png: str, up: list) -> dict:
     import bpy
     from mathutils import Matrix
 
-    from dora_face.dora_addon import scene
+    from dora_face.dora_addon import image_io
+
+    from dora_face.dora_addon.builders import cameras, renders, worlds
 
     sc = bpy.context.scene
     for ob in list(bpy.data.objects):
@@ -360,14 +362,14 @@ def child_world_alignment(out_png: str, up: list) -> dict:
     cd = bpy.data.cameras.new("c")
     cam = bpy.data.objects.new("c", cd)
     sc.collection.objects.link(cam)
-    scene.apply_camera_params(cd, scene.camera_params(32, 32, 40.0, 40.0, 16.0, 16.0))
+    cameras.apply_camera_params(cd, cameras.camera_params(32, 32, 40.0, 40.0, 16.0, 16.0))
     cam.matrix_world = Matrix.Translation((0, 0, 6))  # looking along -Z at the sphere; +Y is up in the image
     cam["dora_intrinsics"] = [32, 32, 40.0, 40.0, 16.0, 16.0]
-    world = scene.setup_world(sc, path, strength=1.0, rotation=0.0, up=tuple(up))
-    scene.render_still(sc, cam, out_png, samples=16)
-    a = scene.read_image_pixels(out_png)[..., :3].mean(-1)
+    world = worlds.setup_world(sc, path, strength=1.0, rotation=0.0, up=tuple(up))
+    renders.render_still(sc, cam, out_png, samples=16)
+    a = image_io.read_image_pixels(out_png)[..., :3].mean(-1)
     top, bottom = float(a[8:12, 12:20].mean()), float(a[20:24, 12:20].mean())
-    again = scene.setup_world(sc, path, strength=2.0, rotation=0.3, up=(0.0, 1.0, 0.0))
+    again = worlds.setup_world(sc, path, strength=2.0, rotation=0.3, up=(0.0, 1.0, 0.0))
     return {"top": top, "bottom": bottom, "same_world": again == world, "n_worlds": len(bpy.data.worlds),
             "strength": again.node_tree.nodes["DoRA background"].inputs["Strength"].default_value}
 
@@ -386,11 +388,12 @@ def test_studio_hdris_are_found(tmp_path):
 
 
 def child_studio_hdris() -> dict:
-    from dora_face.dora_addon import properties, scene
+    from dora_face.dora_addon import properties
+    from dora_face.dora_addon.builders import worlds
 
-    found = [n for n in properties.STUDIO_HDRIS if scene.studio_hdri(n).is_file()]
+    found = [n for n in properties.STUDIO_HDRIS if worlds.studio_hdri(n).is_file()]
     try:
-        scene.studio_hdri("no-such-hdri")
+        worlds.studio_hdri("no-such-hdri")
         err = None
     except Exception as e:
         err = str(e)

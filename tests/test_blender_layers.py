@@ -1,0 +1,114 @@
+"""The Blender side's layers (issue 13, item 5): imports point down only (root -> operators/panels ->
+dora_addon -> core), and the CUDA probe never runs torch on the UI thread."""
+
+from __future__ import annotations
+
+import ast
+import sys
+import threading
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import blender_support as bs  # noqa: E402
+
+LAYERS = {"root": 3, "operators": 2, "panels": 2, "dora_addon": 1, "core": 0}
+
+
+def _layer(rel: Path) -> str:
+    return "root" if len(rel.parts) == 1 else rel.parts[0]
+
+
+def _imports(path: Path):
+    """(target layer, line) of every import of this package inside `path` (relative imports resolved)."""
+    rel = path.relative_to(bs.REPO)
+    pkg = list(rel.parts[:-1])  # the module's package, as folders under the root
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.ImportFrom) and node.level > 0:
+            base = pkg[:len(pkg) - (node.level - 1)] if node.level > 1 else pkg
+            parts = base + (node.module.split(".") if node.module else [])
+            targets = [parts] if node.module else [parts + [a.name] for a in node.names]
+            for t in targets:
+                yield ("root" if not t or t[0] not in LAYERS else t[0]), node.lineno
+        elif isinstance(node, (ast.Import, ast.ImportFrom)) and getattr(node, "level", 0) == 0:
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else [node.module or ""]
+            for n in names:
+                parts = n.split(".")
+                if parts[0] == "dora_face" and len(parts) > 1 and parts[1] in LAYERS:
+                    yield parts[1], node.lineno
+
+
+def test_imports_point_down_only():
+    bad = []
+    files = [bs.REPO / "__init__.py", bs.REPO / "batch.py"]
+    for folder in ("operators", "panels", "dora_addon", "core"):
+        files += sorted((bs.REPO / folder).rglob("*.py"))
+    for path in files:
+        rel = path.relative_to(bs.REPO)
+        src = _layer(rel)
+        for target, line in _imports(path):
+            if target == src:
+                continue
+            if LAYERS[target] >= LAYERS[src]:  # sideways (operators <-> panels) or up
+                bad.append(f"{rel}:{line} ({src}) imports {target}")
+    assert bad == []
+    assert not (bs.REPO / "dora_addon" / "registration.py").exists()  # registration lives at the root
+    builders = {p.stem for p in (bs.REPO / "dora_addon" / "builders").glob("*.py")}
+    assert {"cameras", "meshes", "materials", "worlds", "lights", "renders", "importer"} <= builders
+
+
+# ----------------------------------------------------------------------------- the CUDA probe
+
+
+def child_cuda_probe() -> dict:
+    import time
+
+    import bpy  # noqa: F401
+    import torch  # noqa: F401 - loaded, as after a job: the case that used to ask torch on this thread
+
+    import dora_face
+    from dora_face.dora_addon import deps, preferences
+    from dora_face.operators import reconstruct_appearance
+    from test_blender_jobs import TorchCallWatch
+
+    dora_face.register()
+    main = threading.get_ident()
+    r = {}
+    try:
+        class Prefs(preferences._Defaults):
+            device = "cuda"
+
+        s = bpy.context.scene.dora
+        s.capture_dir = str(Path(bpy.app.tempdir or "/tmp"))  # no transforms.json: build_config stops early
+        with TorchCallWatch() as watch:
+            t0 = time.perf_counter()
+            r["first_line"] = preferences.cuda_line()  # what the preferences' draw shows
+            r["first_line_s"] = time.perf_counter() - t0
+            r["states_seen"] = [deps.cuda_state()[0]]
+            try:
+                reconstruct_appearance.build_config(s, Prefs())
+            except Exception as e:  # noqa: BLE001 - any report; what matters is where torch ran
+                r["build_error"] = type(e).__name__
+            deadline = time.monotonic() + 120
+            while deps.cuda_state()[0] in ("unknown", "probing") and time.monotonic() < deadline:
+                time.sleep(0.05)
+                preferences.cuda_line()  # draw keeps being called while the probe runs
+            r["states_seen"].append(deps.cuda_state()[0])
+            r["final_line"] = preferences.cuda_line()
+        r["torch_calls_main"] = watch.calls.get(main, 0)
+        r["torch_calls_other"] = sum(v for k, v in watch.calls.items() if k != main)
+        r["timer_registered"] = bpy.app.timers.is_registered(preferences.cuda_redraw_tick)
+    finally:
+        dora_face.unregister()
+    r["leftovers"] = bs.leftovers("dora_face")
+    return r
+
+
+def test_cuda_probe_runs_once_in_the_background_and_draw_shows_checking(tmp_path):
+    r = bs.run_child(__file__, "child_cuda_probe", tmp_path, clean_exit=True, timeout=240)
+    # The first draw starts the probe and returns at once; with torch loaded the probe may already have answered.
+    assert r["first_line"] in ("checking ...", r["final_line"]) and r["first_line_s"] < 0.5, r
+    assert r["states_seen"][1] in ("yes", "no"), r
+    assert r["final_line"].startswith(("available", "not available"))
+    assert r["torch_calls_main"] == 0, "torch was called on the UI thread"
+    assert r["torch_calls_other"] > 0  # the probe asked the loaded torch on its own thread
+    assert r["timer_registered"] and r["leftovers"] == []
