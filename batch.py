@@ -64,7 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--render", type=Path, help="write a Cycles preview PNG of frame --frame")
     p.add_argument("--turntable", type=Path, help="write a 2x2 sheet under four HDRI rotations")
     p.add_argument("--frame", type=int, default=0, help="the capture frame whose camera renders the preview")
-    p.add_argument("--samples", type=int, default=16)
+    p.add_argument("--samples", type=int, default=32, help="Cycles samples, denoised (default 32, as the add-on's "
+                   "previews: dora_addon/builders/renders.py)")
     p.add_argument("--percentage", type=int, default=50, help="render size in percent of the frame size")
     g = p.add_argument_group("reconstruction (as `dora reconstruct`)")
     g.add_argument("--prior", type=Path)
@@ -143,7 +144,7 @@ def run(args: argparse.Namespace) -> dict:
         def show(job, p):
             now = time.perf_counter()
             if p.stage == "done":  # main() says "done in" once, for the whole batch
-                _say(f"reconstruction {p.message}")
+                _say(f"maps reconstructed ({p.elapsed:.0f} s)")
             elif p.stage != "sample" or now - last[0] > 2.0 or p.step == p.total:
                 last[0] = now
                 eta = f", ETA {p.eta:.0f} s" if getattr(p, "eta", None) else ""

@@ -286,7 +286,7 @@ def child_confidence(capture: str, maps: str) -> dict:
 
     import dora_face
     from dora_face.core.fileio import read_exr
-    from dora_face.dora_addon.builders import cameras, materials, renders
+    from dora_face.dora_addon.builders import cameras, materials, renders, worlds
 
     dora_face.register()
     r = {}
@@ -318,9 +318,7 @@ def child_confidence(capture: str, maps: str) -> dict:
         r["active_shown"] = [n.name for n in nt.nodes if n.type == "OUTPUT_MATERIAL" and n.is_active_output]
         cam = cameras.face_camera(face, 1)
         sc = bpy.context.scene
-        for ob in list(sc.objects):
-            if ob.type == "LIGHT":
-                bpy.data.objects.remove(ob)
+        worlds.black_world(sc)  # nothing lights the scene: what shows is the emission of the confidence view
         p = renders.render_still(sc, cam, Path(maps) / "shown.exr", samples=4, exr=True, max_bounces=0)
         img = read_exr(p)[..., :3]
         lit = img.mean(-1) > 1e-3
@@ -342,7 +340,7 @@ def test_confidence_map_is_loaded_non_color_and_shown_on_demand_without_changing
     write_png(maps / "confidence.png", np.full((64, 64), 0.25), bits=16)  # 16-bit grey, linear [0, 1]
     r = bs.run_child(__file__, "child_confidence", tmp_path, capture=str(capture), maps=str(maps), timeout=300)
     assert r["poll_without"] is False and r["poll_with"] is True
-    assert r["node"] and r["colorspace"] == "Non-Color" and r["depth"] in (16, 48, 64), r
+    assert r["node"] and r["colorspace"] == "Non-Color" and r["depth"] > 8, r  # not cut to 8 bits
     assert r["feeds"] == ["DoRA confidence view"]  # an Emission for the view only, never the BSDF
     assert r["with_links"] == r["plain_links"]  # the material's look is unchanged
     assert r["active_before"] == ["Material Output"] and r["show"] == ["FINISHED"]

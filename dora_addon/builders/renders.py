@@ -3,6 +3,9 @@
 Previews are denoised with OpenImageDenoise when this Blender has it (the
 bpy 4.5 module and the official builds do; `denoiser_available()`), else they
 take 4x the samples: at 16 samples without a denoiser the skin is speckled.
+Measured on the 96x72 test face under "courtyard", RMS error against 1024
+samples: 16 plain 0.027 (0.7 s), 16 + OIDN 0.015 (1.1 s), 32 + OIDN 0.012
+(1.5 s), 64 plain 0.012 (1.7 s); so 32 + OIDN.
 Measurement renders (linear EXR, the consistency tests) are never denoised.
 `apply_preview_settings` writes the same settings into the scene itself, so a
 saved .blend renders (F12) as the previews do: Cycles, Standard view, not
@@ -23,7 +26,7 @@ from ...core.errors import DoraError
 from .. import image_io
 from . import cameras, worlds
 
-PREVIEW_SAMPLES = 16
+PREVIEW_SAMPLES = 32  # with OpenImageDenoise (see above)
 
 
 def denoiser_available() -> bool:
