@@ -46,11 +46,14 @@ def config(capture: Path, out: Path, steps: int, threads: int):
 
 
 def _process_main(capture, out, steps, threads, q):
+    t0 = time.perf_counter()
+    import torch  # noqa: F401 - timed apart: every worker process pays it
+
     from dora_face.core import api
 
-    t0 = time.perf_counter()
+    t1 = time.perf_counter()
     api.reconstruct(config(Path(capture), Path(out), steps, threads), progress=lambda p: q.put(("p", p.step)))
-    q.put(("done", time.perf_counter() - t0))
+    q.put(("done", (round(t1 - t0, 2), round(time.perf_counter() - t1, 2))))
 
 
 def ui_loop(busy, face, period=0.02):
@@ -133,10 +136,12 @@ def main():
 
                 return api.reconstruct(cfg, progress=progress, cancel=cancel)
 
+            first = "torch" not in sys.modules
             job = jobs.start(jobs.Job("bench", work), interactive=False)
             late = ui_loop(lambda: job.thread.is_alive(), res.face)
             job.wait()
             row["state"] = job.state
+            row["torch_imported_by_this_job"] = first
         else:
             ctx = mp.get_context("spawn")
             q = ctx.Queue()
@@ -154,12 +159,12 @@ def main():
             late = ui_loop(busy, res.face)
             p.join()
             row["state"] = "done" if done else f"exit {p.exitcode}"
-            row["job_in_child_s"] = round(done[0], 2) if done else None
+            row["child_import_s"], row["child_job_s"] = done[0] if done else (None, None)
         row["wall_s"] = round(time.perf_counter() - t0, 2)
         row.update(stats(late))
         row["os_threads_after"] = os_threads()
         row["render_after_s"] = render_seconds(cam, tmp / f"r_{mode}.png")
-        if "torch" in sys.modules:
+        if mode == "thread":
             row["torch_threads_in_blender"] = sys.modules["torch"].get_num_threads()
         print(row, flush=True)
     os._exit(0)  # bpy's exit would print its leak report; nothing is left to clean
