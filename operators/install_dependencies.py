@@ -16,6 +16,8 @@ def install_tick() -> float | None:
             for area in win.screen.areas:
                 if area.type == "PREFERENCES":
                     area.tag_redraw()
+    if job is not None and job.state == "done":
+        deps.probe_cuda(force=True)  # the cached "no torch" answer is stale now
     return None if job is None or job.finished else 0.5
 
 
