@@ -9,7 +9,10 @@ wherever they report a core error (batch.py keeps the flags: it has them).
 
 from __future__ import annotations
 
+import dataclasses
 import re
+
+from ..core.settings import ReconstructConfig
 
 # ReconstructConfig field -> (label, where); "panel" is View3D > Sidebar > DoRA.
 FIELD_LABELS: dict[str, tuple[str, str]] = {
@@ -32,7 +35,12 @@ FIELD_LABELS: dict[str, tuple[str, str]] = {
 }
 # ReconstructConfig fields Blender does not show (the CLI and batch.py have them): their flags stay as they are.
 NOT_IN_BLENDER = {"holdout", "no_overlap", "blend", "preview_every"}
-FLAG_FIELDS = {"out": "out", "ict-dir": "ict_dir"}  # CLI flag -> field where the names differ
+# CLI flag (without "--") -> field, and the choices of the fields that have some: read from core/settings.py,
+# which generates the CLI's options from the same fields.
+FLAG_FIELDS = {(f.metadata.get("flag") or "--" + f.name.replace("_", "-"))[2:]: f.name
+               for f in dataclasses.fields(ReconstructConfig)}
+ENUM_FLAGS = {flag: tuple(f.metadata["choices"]) for flag, name in FLAG_FIELDS.items()
+              for f in dataclasses.fields(ReconstructConfig) if f.name == name and f.metadata.get("choices")}
 _VALUE = r"([^\s,;:)]+?)(?=[\s,;:)]|\.(?:\s|$)|$)"
 
 
@@ -49,7 +57,6 @@ def _label(flag: str) -> tuple[str, str] | None:
     return f"'{label}'", (" in the add-on preferences" if where == "preferences" else "")
 
 
-ENUM_FLAGS = {"method": ("dps", "optimize"), "guidance": ("dps", "x0"), "device": ("cpu", "cuda")}
 
 
 def for_blender(message: str) -> str:

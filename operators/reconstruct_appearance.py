@@ -8,34 +8,21 @@ and the same reports.
 
 from __future__ import annotations
 
-import dataclasses
-import json
 from pathlib import Path
 
 import bpy
 
 from ..core.errors import DoraError, SettingsError
+from ..core.settings import DEFAULT_ROUGHNESS
 from ..dora_addon import deps, jobs, messages, preferences
 from ..dora_addon.builders import materials
 from ..dora_addon.output_dir import default_output_dir
 from ._common import abspath, core_error, report_later
 
 
-def default_views(capture: Path, most: int) -> int:
-    """Views = 0 in the panel: all of the capture's frames, at most `most` (the core's default).
-
-    Counted from transforms.json without loading anything; when it cannot be read, `most`, and the
-    core then reports what is wrong with the file.
-    """
-    try:
-        frames = json.loads((capture / "transforms.json").read_text()).get("frames")
-    except (OSError, ValueError, AttributeError):
-        return most
-    return max(1, min(most, len(frames))) if isinstance(frames, list) and frames else most
-
-
 def build_config(settings, prefs):
-    """A core.api.ReconstructConfig from the scene settings and preferences; raises DoraError on bad input.
+    """A core.settings.ReconstructConfig from the scene settings and preferences (settings.to_config()); raises
+    DoraError on bad input.
 
     Checks what can be checked without torch: the capture folder, the prior,
     the dependencies, the device. The core validates the rest (the mesh's ICT
@@ -69,25 +56,8 @@ def build_config(settings, prefs):
         deps.probe_cuda()  # in the background; until it answers, the core checks the device on the worker
     if prefs.device == "cuda" and deps.cuda_state()[0] == "no":
         raise SettingsError(f"Device CUDA is chosen, but {deps.cuda_state()[1]}. Fix: choose CPU in the preferences.")
-    most_views = next(f.default for f in dataclasses.fields(api.ReconstructConfig) if f.name == "views")
-    return api.ReconstructConfig(
-        capture=capture,
-        out=default_output_dir(settings),
-        prior=prior,
-        resolution=settings.resolution or None,
-        method=settings.method,
-        guidance=settings.guidance,
-        steps=settings.steps or None,
-        patch=settings.patch or None,
-        pad=None if settings.pad < 0 else settings.pad,
-        zeta=settings.zeta,
-        views=settings.views or default_views(capture, most_views),
-        seed=settings.seed,
-        device=prefs.device,
-        threads=prefs.threads or None,
-        force=settings.overwrite,
-        ict_dir=abspath(prefs.ict_dir),
-    )
+    return settings.to_config(capture=capture, out=default_output_dir(settings), prior=prior,
+                              device=prefs.device, threads=prefs.threads, ict_dir=abspath(prefs.ict_dir))
 
 
 def reconstruct_work(config):
@@ -101,7 +71,7 @@ def reconstruct_work(config):
     return work
 
 
-def apply_result(target_name: str, roughness_default: float = 0.4):
+def apply_result(target_name: str, roughness_default: float = DEFAULT_ROUGHNESS):
     """on_done: build the material from the maps the core wrote (main thread)."""
 
     def on_done(job, result):

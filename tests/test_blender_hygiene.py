@@ -200,7 +200,7 @@ def test_views_default_to_the_frames_and_messages_name_panel_fields(capture, tmp
 def test_every_reconstruct_setting_has_its_blender_name_and_flags_are_replaced():
     import dataclasses
 
-    from dora_face.core import api
+    from dora_face.core import settings as api  # the one home of ReconstructConfig
     from dora_face.dora_addon.messages import FIELD_LABELS, NOT_IN_BLENDER, for_blender
 
     fields = {f.name for f in dataclasses.fields(api.ReconstructConfig)}

@@ -29,18 +29,15 @@ from pathlib import Path
 import bpy
 
 from ...core.errors import DoraError
+from ...core.settings import MAP_FILES
 
 SPECULAR_IOR = 1.5
 SPECULAR_LEVEL_PER_S = 1.0  # Specular IOR Level = 1.0 * s  <=>  F0 = 0.04 * 2 * s = 0.08 s
 
 # role -> (file stem, colour space); PNGs first (EXR normals hold [-1, 1] vectors, which the
 # Normal Map node does not take), a linear EXR diffuse as the fallback.
-MAP_ROLES = {
-    "diffuse": ("diffuse_albedo", "sRGB"),
-    "specular": ("specular_albedo", "Non-Color"),
-    "roughness": ("roughness", "Non-Color"),
-    "normal": ("normal", "Non-Color"),
-}
+COLORSPACES = {"diffuse": "sRGB", "specular": "Non-Color", "roughness": "Non-Color", "normal": "Non-Color"}
+MAP_ROLES = {role: (MAP_FILES[role][0], cs) for role, cs in COLORSPACES.items()}  # stems: core/settings.py
 CONFIDENCE = ("confidence", "Non-Color")
 LINEAR_COLORSPACE = "Linear Rec.709"
 OUTPUT_NODE = "Material Output"  # the name tests and users look for
