@@ -349,3 +349,38 @@ def test_confidence_map_is_loaded_non_color_and_shown_on_demand_without_changing
     assert pixels > 100 and value == pytest.approx(0.25, abs=0.01), r["shown_values"]  # linear, not sRGB-decoded
     assert r["active_hidden"] == ["Material Output"]
     assert r["after_plain"] == [False, False]
+
+
+# ============================================================================ the scene's own render settings
+
+
+def child_preview_sets_the_scene(capture: str) -> dict:
+    import bpy
+
+    import dora_face
+    from dora_face.dora_addon.builders import renders
+
+    dora_face.register()
+    try:
+        sc = bpy.context.scene
+        before = [sc.render.engine, sc.view_settings.view_transform]
+        sc.dora.capture_dir = capture
+        bpy.ops.dora.import_capture()
+        bpy.ops.dora.preview_hdri(render=False)
+        want = renders.look_settings(renders.PREVIEW_SAMPLES)
+        got = {}
+        for dotted in want:
+            owner = sc
+            *path, attr = dotted.split("__")
+            for p in path:
+                owner = getattr(owner, p)
+            got[dotted] = getattr(owner, attr)
+    finally:
+        dora_face.unregister()
+    return {"before": before, "want": want, "got": got}
+
+
+def test_preview_under_hdri_gives_the_scene_the_previews_render_settings(capture, tmp_path):
+    r = bs.run_child(__file__, "child_preview_sets_the_scene", tmp_path, capture=str(capture))
+    assert r["before"] == ["BLENDER_EEVEE_NEXT", "AgX"]  # the factory scene
+    assert r["got"] == r["want"] and r["got"]["render__engine"] == "CYCLES", r  # F12 renders as the previews
