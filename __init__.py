@@ -23,11 +23,11 @@ _notice: list[str] = []  # the message of a job that opening a file cancelled, r
 def _modules():
     from .dora_addon import preferences, properties
     from .operators import (_common, build_material, cancel_job, import_capture, install_dependencies, preview_hdri,
-                            reconstruct_appearance, show_confidence)
+                            reconstruct_appearance, register_face, show_confidence)
     from .panels import main as panel_main
 
-    return (properties, preferences, _common, import_capture, reconstruct_appearance, cancel_job, preview_hdri,
-            install_dependencies, build_material, show_confidence, panel_main)
+    return (properties, preferences, _common, import_capture, register_face, reconstruct_appearance, cancel_job,
+            preview_hdri, install_dependencies, build_material, show_confidence, panel_main)
 
 
 def classes() -> list[type]:

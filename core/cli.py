@@ -23,6 +23,7 @@ COMMAND_MODULES = [
     "prior.import_prior",
     "prior.evaluate",
     "prior.procedural",
+    "registration.commands",
 ]
 
 
