@@ -54,7 +54,7 @@ def _package():
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="batch.py", description=__doc__.splitlines()[0])
-    p.add_argument("--capture", required=True, type=Path, help="capture folder (CAPTURE_FORMAT.md)")
+    p.add_argument("--capture", required=True, type=Path, help="capture folder (docs/capture_format.md)")
     p.add_argument("--out", required=True, type=Path, help="output folder for the maps, the .blend and renders")
     p.add_argument("--maps", type=Path, help="skip the reconstruction: build the material from these maps")
     p.add_argument("--blend", type=Path, help="the .blend to save (default: OUT/face.blend)")

@@ -1,10 +1,10 @@
-"""Capture folders (CAPTURE_FORMAT.md): reading, validation and writing.
+"""Capture folders (docs/capture_format.md): reading, validation and writing.
 
 A capture is frames + per-frame cameras (transforms.json, the NeRF/Blender
 convention: camera-to-world, camera looking along -Z, +Y up), a registered
 ICT mesh, optional skin masks and optional lighting.
 
-Readings where the contract is silent (documented in README.md):
+Readings where the contract is silent (documented in docs/capture_format.md):
 - `fl_x` may be replaced by NeRF's `camera_angle_x` (fl_x = w / 2 / tan(angle / 2));
   a missing `fl_y` equals `fl_x`; missing `cx`, `cy` are the image centre
   (w / 2, h / 2), as instant-ngp and nerfstudio read them; missing `w`, `h`
@@ -25,13 +25,14 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import CaptureError, SettingsError
+from .errors import FORMAT_DOC, CaptureError, SettingsError, describe, os_error
 from .fileio import read_image, read_json, write_json
 from .mesh import Mesh, Template, check_ict_topology, load_template, read_obj
 
 DEFAULT_SOFTPLUS_BETA = 10.0
 DEFAULT_TRANSFER = "srgb"
 DEFAULT_ROUGHNESS = 0.4
+LIGHTING_FIELDS = ("flash_intensity", "sh", "softplus_beta", "transfer", "roughness")
 
 
 @dataclass
@@ -93,6 +94,8 @@ class Lighting:
     softplus_beta: float = DEFAULT_SOFTPLUS_BETA
     transfer: str | float = DEFAULT_TRANSFER  # "srgb" or a display gamma g
     roughness: float = DEFAULT_ROUGHNESS
+    # the fields lighting.json gave (the others are estimated or defaults); not written by to_json
+    given: tuple[str, ...] = ()
 
     @property
     def complete(self) -> bool:
@@ -110,8 +113,8 @@ class Lighting:
     @staticmethod
     def from_json(data: dict, path: str | Path = "lighting.json") -> "Lighting":
         if not isinstance(data, dict):
-            raise CaptureError(path, "lighting.json must hold a JSON object.", "see CAPTURE_FORMAT.md, 'lighting.json'.")
-        lt = Lighting()
+            raise CaptureError(path, "lighting.json must hold a JSON object.", f"see {FORMAT_DOC}, 'lighting.json'.")
+        lt = Lighting(given=tuple(k for k in LIGHTING_FIELDS if data.get(k) is not None))
         if data.get("flash_intensity") is not None:
             f = _float_array(data["flash_intensity"], path, "flash_intensity")
             if f.shape == ():
@@ -156,7 +159,7 @@ def _float_array(value, path, field_name) -> np.ndarray:
         a = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
         raise CaptureError(path, f"'{field_name}' is not numeric: {str(value)[:60]}.",
-                           "see CAPTURE_FORMAT.md for the expected shape.") from None
+                           f"see {FORMAT_DOC} for the expected shape.") from None
     if not np.isfinite(a).all():
         raise CaptureError(path, f"'{field_name}' holds a non-finite value.", "write finite numbers.")
     return a
@@ -298,6 +301,9 @@ def _image_size(path: Path) -> tuple[int, int]:
     try:
         with open(path, "rb") as f:
             head = f.read(24)
+    except OSError as e:
+        raise os_error(path, e, "image") from None
+    try:
         if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
             return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
         if path.suffix.lower() == ".exr":
@@ -314,8 +320,35 @@ def _image_size(path: Path) -> tuple[int, int]:
     except CaptureError:
         raise
     except Exception as e:
-        raise CaptureError(path, f"cannot read the image ({type(e).__name__}).",
+        raise CaptureError(path, f"cannot read the image: it is damaged or not an image ({describe(e)}).",
                            "re-export it as 8/16-bit PNG or JPEG.") from None
+
+
+def _kind(path: Path, what: str) -> str | None:
+    """"file", "dir", "other" or None (absent); an unreadable folder on the way is one clear CaptureError."""
+    import stat
+
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return None
+    except NotADirectoryError:
+        return None
+    except OSError as e:
+        # EACCES on a path means a folder above it cannot be searched: the deepest one that can be stat'ed
+        parent = next((p for p in path.parents if _searchable(p)), path.parent)
+        raise CaptureError(parent, f"cannot open the folder to read the {what} {path.name} ({describe(e)}).",
+                           "check the folder's permissions (it must be readable and searchable, e.g. chmod u+rx)."
+                           ) from None
+    return "dir" if stat.S_ISDIR(st.st_mode) else "file" if stat.S_ISREG(st.st_mode) else "other"
+
+
+def _searchable(folder: Path) -> bool:
+    try:
+        folder.stat()
+        return True
+    except OSError:
+        return False
 
 
 def load_capture(folder: str | Path, template: Template | None = None, require_ict: bool = True,
@@ -329,18 +362,19 @@ def load_capture(folder: str | Path, template: Template | None = None, require_i
     Raises CaptureError naming the file, the field and the fix.
     """
     folder = Path(folder)
-    if not folder.is_dir():
+    kind = _kind(folder, "capture folder")
+    if kind is None:
         raise CaptureError(folder, "the capture folder does not exist.", "pass the folder that holds transforms.json.")
+    if kind != "dir":
+        raise CaptureError(folder, "is a file, not a folder.", "pass the capture folder (the one that holds "
+                           "transforms.json), not a file in it.")
     tpath = folder / "transforms.json"
-    if not tpath.is_file():
+    if _kind(tpath, "file") is None:
         raise CaptureError(tpath, "transforms.json is missing.",
-                           "write the cameras and frames as in CAPTURE_FORMAT.md (NeRF/Blender convention).")
-    try:
-        top = read_json(tpath)
-    except Exception as e:
-        raise CaptureError(tpath, f"not valid JSON ({e}).", "fix the JSON syntax.") from None
+                           f"write the cameras and frames as in {FORMAT_DOC} (NeRF/Blender convention).")
+    top = read_json(tpath)  # its errors already name the file and the fix
     if not isinstance(top, dict):
-        raise CaptureError(tpath, "must hold a JSON object with 'frames'.", "see CAPTURE_FORMAT.md.")
+        raise CaptureError(tpath, "must hold a JSON object with 'frames'.", f"see {FORMAT_DOC}.")
     frames_json = top.get("frames")
     if not isinstance(frames_json, list) or not frames_json:
         raise CaptureError(tpath, "'frames' is missing or empty.", "list the frames with file_path and transform_matrix.")
@@ -349,8 +383,14 @@ def load_capture(folder: str | Path, template: Template | None = None, require_i
     seen: dict[str, int] = {}
     for i, fr in enumerate(frames_json):
         label = f"frames[{i}]"
-        if not isinstance(fr, dict) or not isinstance(fr.get("file_path"), str) or not fr["file_path"]:
+        if not isinstance(fr, dict):
+            raise CaptureError(tpath, f"{label} is {type(fr).__name__}, not an object.",
+                               'write each frame as {"file_path": ..., "transform_matrix": ...}.')
+        if fr.get("file_path") in (None, ""):
             raise CaptureError(tpath, f"{label}: 'file_path' is missing.", 'add "file_path": "image/00000.png".')
+        if not isinstance(fr["file_path"], str):
+            raise CaptureError(tpath, f"{label}: 'file_path' is {fr['file_path']!r}, not a string.",
+                               'write the image path as a string, e.g. "file_path": "image/00000.png".')
         fp = fr["file_path"]
         rel = fp[2:] if fp.startswith("./") else fp
         if not Path(rel).suffix:
@@ -361,8 +401,12 @@ def load_capture(folder: str | Path, template: Template | None = None, require_i
             raise CaptureError(tpath, f"{label}: duplicate frame: '{fp}' is also frames[{seen[key]}].",
                                "list every image once.")
         seen[key] = i
-        if not img.is_file():
+        kind = _kind(img, "image")
+        if kind is None:
             raise CaptureError(img, f"the frame image of {label} does not exist.",
+                               "check 'file_path' (relative to the capture folder).")
+        if kind != "file":
+            raise CaptureError(img, f"the frame image of {label} is a folder, not a file.",
                                "check 'file_path' (relative to the capture folder).")
         size = _image_size(img)
         cam = _parse_camera(fr, top, tpath, label, size)
@@ -370,7 +414,7 @@ def load_capture(folder: str | Path, template: Template | None = None, require_i
             raise CaptureError(img, f"the image is {size[0]}x{size[1]} but transforms.json says {cam.w}x{cam.h}.",
                                "resize the image or correct 'w'/'h' (and the intrinsics).")
         mpath = folder / "mask" / img.name
-        if not mpath.is_file():
+        if _kind(mpath, "mask") is None:
             mpath = None
         else:
             msize = _image_size(mpath)
@@ -401,7 +445,8 @@ def load_capture(folder: str | Path, template: Template | None = None, require_i
                 mesh = unwrap_xatlas(mesh)
 
     lpath = folder / "lighting.json"
-    lighting = Lighting.from_json(read_json(lpath), lpath) if lpath.is_file() else Lighting()
+    # anything named lighting.json (even a folder) is read, so that a broken one is reported, never ignored
+    lighting = Lighting.from_json(read_json(lpath), lpath) if _kind(lpath, "file") is not None else Lighting()
     gt = folder / "gt"
     return Capture(folder=folder, frames=frames, mesh=mesh, lighting=lighting,
                    gt_dir=gt if gt.is_dir() else None, ict=ict,

@@ -7,7 +7,13 @@ The CLI prints it as one line; the Blender operators show it as a report.
 
 from __future__ import annotations
 
+import errno
+import signal
 from pathlib import Path
+
+# Where messages send people for the format: the repository has no website in its manifest, so the path
+# inside the repository (and inside the extension zip, which ships docs/capture_format.md).
+FORMAT_DOC = "docs/capture_format.md"
 
 
 class DoraError(Exception):
@@ -15,7 +21,7 @@ class DoraError(Exception):
 
 
 class CaptureError(DoraError, ValueError):
-    """A capture folder that does not follow CAPTURE_FORMAT.md."""
+    """A capture folder (or another input file) that does not follow docs/capture_format.md."""
 
     def __init__(self, path: str | Path, problem: str, fix: str = ""):
         self.path = str(path)
@@ -37,3 +43,39 @@ class TemplateError(DoraError, FileNotFoundError):
 
 class Cancelled(DoraError):
     """Raised from a progress callback when the user cancelled a job."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM turned into an exception, so every `finally` and cleanup runs as for Ctrl-C.
+
+    A KeyboardInterrupt (not an Exception) so that no `except Exception` swallows it."""
+
+    def __init__(self, signum: int = signal.SIGINT):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = int(signum)
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum  # the shell's convention: 130 for SIGINT, 143 for SIGTERM
+
+
+def describe(e: BaseException) -> str:
+    """'Name: text' once: some libraries (pypng) already start their message with the class name."""
+    name = type(e).__name__
+    text = str(e.strerror if isinstance(e, OSError) and e.strerror else e).strip()
+    if not text:
+        return name
+    return text if text.startswith(name) else f"{name}: {text}"
+
+
+def os_error(path: str | Path, e: OSError, what: str = "file") -> CaptureError:
+    """One clear message (with the right fix) for an OS error while reading `path`."""
+    if isinstance(e, PermissionError) or e.errno in (errno.EACCES, errno.EPERM):
+        return CaptureError(path, f"cannot read the {what} (permission denied).",
+                            "check its permissions (and those of the folders above it).")
+    if isinstance(e, IsADirectoryError):
+        a = "an" if what[:1] in "aeiou" else "a"
+        return CaptureError(path, f"is a folder, not {a} {what}.", f"replace it with the {what}, or remove it.")
+    if isinstance(e, FileNotFoundError):
+        return CaptureError(path, f"the {what} does not exist.", "check the path.")
+    return CaptureError(path, f"cannot read the {what} ({describe(e)}).", "check the disk and the file.")

@@ -21,7 +21,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from .errors import DoraError
+from .errors import CaptureError, DoraError, describe, os_error
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".exr", ".tif", ".tiff")
 
@@ -67,38 +67,62 @@ def _json_default(o: Any) -> Any:
 
 
 def read_json(path: str | Path) -> Any:
+    """Parse a JSON file; every failure is one CaptureError naming the file and the fix."""
     path = Path(path)
     try:
-        return json.loads(path.read_text())
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise CaptureError(path, "is not a UTF-8 text file, so not JSON.", "save it as UTF-8 JSON.") from None
+    except OSError as e:
+        raise os_error(path, e, "JSON file") from None
+    try:
+        return json.loads(text)
     except json.JSONDecodeError as e:
-        raise DoraError(f"{path}: not valid JSON ({e.msg} at line {e.lineno}). Fix: correct the file.") from None
+        raise CaptureError(path, f"not valid JSON ({e.msg} at line {e.lineno}, column {e.colno}).",
+                           "fix the JSON syntax there.") from None
 
 
 # ----------------------------------------------------------------------------- images
 
 
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+_EXR_MAGIC = b"\x76\x2f\x31\x01"
+_TIFF_MAGIC = (b"II*\x00", b"MM\x00*")
+
+
 def read_image(path: str | Path) -> np.ndarray:
     """Read an image as float32 `[H, W, C]`, code values in [0, 1] (EXR: raw floats).
 
-    Raises DoraError naming the file when it is missing or unreadable.
+    The decoder is chosen by the file's content, not its extension (a JPEG saved as .png reads as the JPEG
+    it is). Raises CaptureError naming the file when it is missing, unreadable or damaged.
     """
     path = Path(path)
-    if not path.is_file():
-        raise DoraError(f"{path}: file not found.")
-    ext = path.suffix.lower()
     try:
-        if ext == ".exr":
+        with open(path, "rb") as f:
+            head = f.read(8)
+    except OSError as e:
+        raise os_error(path, e, "image") from None
+    try:
+        if head.startswith(_EXR_MAGIC):
             return read_exr(path)
-        if ext == ".png":
+        if head.startswith(_PNG_MAGIC):
             return _read_png(path)
-        if ext in (".tif", ".tiff"):
+        if head[:4] in _TIFF_MAGIC:
             return _read_tiff(path)
         return _read_pillow(path)
     except DoraError:
         raise
+    except OSError as e:
+        if isinstance(e, (PermissionError, IsADirectoryError, FileNotFoundError)):
+            raise os_error(path, e, "image") from None
+        raise _damaged(path, e) from None
     except Exception as e:  # decoder errors of every kind: one clear message
-        raise DoraError(f"{path}: cannot read the image ({type(e).__name__}: {e}). "
-                        "Fix: re-export it as 8/16-bit PNG, JPEG or EXR.") from None
+        raise _damaged(path, e) from None
+
+
+def _damaged(path: Path, e: BaseException) -> CaptureError:
+    return CaptureError(path, f"cannot read the image: it is damaged, truncated or not an image ({describe(e)}).",
+                        "re-export it as 8/16-bit PNG, JPEG or EXR.")
 
 
 def _read_pillow(path: Path) -> np.ndarray:

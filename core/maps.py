@@ -11,7 +11,7 @@ Array conventions
 - The prior works on 7 "model" channels in [-1, 1] (LAYOUT): diffuse sRGB
   encoded then scaled, specular linear then scaled, normal xyz as is.
 
-Files follow the table in CAPTURE_FORMAT.md ("Reflectance maps").
+Files follow the table in docs/capture_format.md ("Reflectance maps").
 """
 
 from __future__ import annotations
@@ -156,7 +156,7 @@ def read_map(folder: str | Path, name: str, resolution: int | None = None, requi
         if not required:
             return None
         raise DoraError(f"{folder}: no {stem}.png/.exr/.tif found. Fix: add the {name} map "
-                        f"(file names as in CAPTURE_FORMAT.md, 'Reflectance maps').")
+                        f"(file names as in docs/capture_format.md, 'Reflectance maps').")
     a = read_image(path)
     if a.shape[0] != a.shape[1]:
         raise DoraError(f"{path}: the map is {a.shape[1]}x{a.shape[0]}; maps must be square (the UV tile). "

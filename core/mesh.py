@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import CaptureError, TemplateError
+from .errors import CaptureError, TemplateError, os_error
 
 ICT_FACE_VERTICES = 9409
 ICT_FACE_POLYGONS = 9230
@@ -285,8 +285,17 @@ def read_obj(path: str | Path) -> Mesh:
     Raises CaptureError naming the file and line for malformed content.
     """
     path = Path(path)
+    if path.is_dir():
+        raise CaptureError(path, "is a folder, not a file.", "replace it with the registered ICT mesh (an OBJ file).")
     if not path.is_file():
         raise CaptureError(path, "mesh file not found.", "put the registered ICT mesh there as mesh.obj.")
+    try:
+        return _parse_obj(path)
+    except OSError as e:
+        raise os_error(path, e, "mesh file") from None
+
+
+def _parse_obj(path: Path) -> Mesh:
     verts: list[list[float]] = []
     uvs: list[list[float]] = []
     normals: list[list[float]] = []

@@ -585,7 +585,7 @@ def add_reconstruct_arguments(p: argparse.ArgumentParser) -> None:
 
 def add_commands(sub) -> None:
     p = sub.add_parser("reconstruct", help="reconstruct reflectance maps from a capture folder",
-                       description="Reconstruct diffuse albedo, specular albedo and normal maps (CAPTURE_FORMAT.md).")
+                       description="Reconstruct diffuse albedo, specular albedo and normal maps (docs/capture_format.md).")
     p.add_argument("capture", type=Path)
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--force", action="store_true", help="replace the result files in a non-empty --out")

@@ -1,4 +1,4 @@
-"""The differentiable texture-space renderer (CAPTURE_FORMAT.md, "The image formation model").
+"""The differentiable texture-space renderer (docs/capture_format.md, "The image formation model").
 
 Pipeline: G-buffers (core.raster, computed once) -> a `PixelSet` that stacks
 the covered pixels of many views -> mipmapped texture lookups that are
@@ -44,7 +44,7 @@ from .fileio import linear_to_srgb
 
 MATERIAL_CHANNELS = 8  # diffuse 3, specular 1, normal 3, roughness 1
 
-# Real SH basis up to degree 2, order k = l^2 + l + m (CAPTURE_FORMAT.md).
+# Real SH basis up to degree 2, order k = l^2 + l + m (docs/capture_format.md).
 SH_C0 = 0.282095
 SH_C1 = 0.488603
 SH_C2 = 1.092548

@@ -5,7 +5,7 @@ ground-truth reflectance maps (core/prior/procedural.py), filmed by a handheld p
 +-70 deg, pitch +-25 deg, 35-45 cm from the face, slight roll, always facing
 the face) with the co-located flash plus a dim, asymmetric SH ambient, then
 sensor noise and 8-bit quantization. Rendering uses the project's renderer,
-i.e. exactly the image formation model of CAPTURE_FORMAT.md. Everything is
+i.e. exactly the image formation model of docs/capture_format.md. Everything is
 deterministic for a seed.
 
 Written as a capture folder (transforms.json, image/, mask/, mesh.obj,
@@ -221,7 +221,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
 def add_commands(sub) -> None:
     p = sub.add_parser("synth", help="write a synthetic capture with ground-truth maps",
-                       description="Write a synthetic capture folder (CAPTURE_FORMAT.md) with gt/ maps.")
+                       description="Write a synthetic capture folder (docs/capture_format.md) with gt/ maps.")
     p.add_argument("out", type=Path, help="output capture folder")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--views", type=int, default=30)

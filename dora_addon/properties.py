@@ -27,7 +27,7 @@ def _update_world(self, context):
 
 class DORA_PG_settings(bpy.types.PropertyGroup):
     capture_dir: StringProperty(name="Capture", subtype="DIR_PATH",
-                                description="Capture folder with transforms.json, image/, mesh.obj (CAPTURE_FORMAT.md)")
+                                description="Capture folder with transforms.json, image/, mesh.obj (docs/capture_format.md)")
     target: PointerProperty(name="Face", type=bpy.types.Object, poll=_mesh_poll,
                             description="The face object that receives the material (set by Import Capture)")
     output_dir: StringProperty(name="Output", subtype="DIR_PATH",

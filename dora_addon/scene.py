@@ -14,7 +14,7 @@ Camera intrinsics (derived in docs/blender.md, tested by projecting points):
 with sensor fit HORIZONTAL and sensor width S, Blender maps a camera-space
 point to the pixel x = w/2 + lens/S * w * X/-Z - shift_x * w, and in y (up)
 with a pixel aspect ycor = aspect_y / aspect_x: y_up = h/2 + lens/S * w / ycor * Y/-Z
-- shift_y * w / ycor. Matching CAPTURE_FORMAT's x = cx + fl_x X/-Z and
+- shift_y * w / ycor. Matching docs/capture_format.md's x = cx + fl_x X/-Z and
 y_down = cy - fl_y Y/-Z (y_up = h - y_down) gives
 
     lens = fl_x * S / w,   ycor = fl_x / fl_y,
@@ -63,7 +63,7 @@ WORLD_NAME = "DoRA HDRI"
 
 def camera_params(w: int, h: int, fl_x: float, fl_y: float, cx: float, cy: float,
                   sensor_width: float = SENSOR_WIDTH) -> dict:
-    """Blender camera and render settings that reproduce a pinhole camera of CAPTURE_FORMAT.md."""
+    """Blender camera and render settings that reproduce a pinhole camera of docs/capture_format.md."""
     ycor = fl_x / fl_y  # = pixel_aspect_y / pixel_aspect_x
     if ycor >= 1.0:
         aspect_x, aspect_y = 1.0, ycor
@@ -249,7 +249,7 @@ def find_map_files(folder: str | Path) -> dict[str, tuple[Path, str]]:
     missing = [MAP_ROLES[r][0] + ".png" for r in ("diffuse", "specular", "normal") if r not in out]
     if missing:
         raise DoraError(f"{folder}: no {', '.join(missing)} found. Fix: choose the folder a reconstruction wrote "
-                        "(file names as in CAPTURE_FORMAT.md, 'Reflectance maps').")
+                        "(file names as in docs/capture_format.md, 'Reflectance maps').")
     return out
 
 
@@ -479,7 +479,7 @@ def set_material_preview(context) -> int:
 
 # Cycles' point light of power P (W) has the radiant intensity P / (4 pi) (measured in
 # tests/test_blender_consistency.py: a Lambertian plane under a point light reads P / (4 pi) / d^2 / pi),
-# and CAPTURE_FORMAT's flash term is L / d^2 * f * cos, so P = 4 pi L.
+# and docs/capture_format.md's flash term is L / d^2 * f * cos, so P = 4 pi L.
 WATTS_PER_FLASH_UNIT = 4.0 * math.pi
 
 

@@ -39,7 +39,7 @@ def build_config(settings, prefs):
         raise SettingsError(f"{capture}: the capture folder does not exist. Fix: choose the folder that holds "
                             "transforms.json.")
     if not (capture / "transforms.json").is_file():
-        raise SettingsError(f"{capture}: no transforms.json. Fix: choose a capture folder (CAPTURE_FORMAT.md).")
+        raise SettingsError(f"{capture}: no transforms.json. Fix: choose a capture folder (docs/capture_format.md).")
     prior = abspath(settings.prior) or abspath(prefs.prior)  # None: the core loads the shipped demo prior
     if settings.method == "dps":
         if prior is None and preferences.shipped_prior() is None:

@@ -1,7 +1,7 @@
 """The patch reflectance dataset (paper Sec. 4.1): random p x p crops of scans with their UV patch.
 
 A dataset folder holds one folder per subject, each with the contract's maps
-(CAPTURE_FORMAT.md, "Reflectance maps": `diffuse_albedo`, `specular_albedo`,
+(docs/capture_format.md, "Reflectance maps": `diffuse_albedo`, `specular_albedo`,
 `normal` as PNG/EXR/TIFF, 8/16-bit or float; read by `core.maps.read_map`) in
 the ICT UV layout, at any resolution. Every subject is resampled to the
 prior's map resolution N and kept in memory in model space (`[7, N, N]`,
@@ -54,7 +54,7 @@ def load_subject(folder: str | Path, resolution: int) -> torch.Tensor:
     missing = [MAP_FILES[n][0] for n in REQUIRED if find_map_file(folder, MAP_FILES[n][0]) is None]
     if missing:
         raise DoraError(f"{folder}: missing map(s) {', '.join(missing)} (.png/.exr/.tif). Fix: every subject "
-                        "needs diffuse_albedo, specular_albedo and normal (CAPTURE_FORMAT.md, 'Reflectance maps').")
+                        "needs diffuse_albedo, specular_albedo and normal (docs/capture_format.md, 'Reflectance maps').")
     raw = {n: read_map(folder, n) for n in REQUIRED}
     sizes = {MAP_FILES[n][0]: tuple(t.shape[1:]) for n, t in raw.items()}
     if len(set(sizes.values())) > 1:

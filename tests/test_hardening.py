@@ -1,0 +1,181 @@
+"""Issues 12 (sections 1-2) and 16: bad input gives one line naming the file, the field and the fix; a result
+folder is never a mix of two runs. Each test failed on the code before its fix."""
+
+from __future__ import annotations
+
+import builtins
+import io
+import json
+import os
+import re
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dora_face.core.capture import load_capture
+from dora_face.core.cli import main as cli_main
+from dora_face.core.errors import CaptureError, DoraError
+
+
+@pytest.fixture
+def cap(tiny_capture_dir, tmp_path):
+    d = tmp_path / "cap"
+    shutil.copytree(tiny_capture_dir, d, ignore=shutil.ignore_patterns(".dora_cache"))
+    return d
+
+
+@pytest.fixture
+def deny(monkeypatch, request):
+    """deny(path) makes `path` unreadable. As a normal user with chmod; as root (who may read anything), the
+    OS's answer to a chmod 000 is reproduced: opening the file, or stat-ing or listing inside the folder,
+    raises EACCES."""
+    return lambda path: _deny(Path(path), monkeypatch, request)
+
+
+def _deny(path: Path, monkeypatch, request) -> None:
+    if os.geteuid() != 0:
+        mode = path.stat().st_mode
+        path.chmod(0)
+        request.addfinalizer(lambda: path.chmod(mode))
+        return
+    target = str(path.resolve())
+    folder = path.is_dir()
+
+    def hit(p, inside_only):
+        try:
+            s = os.path.abspath(os.fspath(p))
+        except TypeError:
+            return False
+        return s.startswith(target + os.sep) if inside_only else (s == target or s.startswith(target + os.sep))
+
+    def wrap(fn, inside_only):
+        def f(p, *a, **k):
+            if hit(p, inside_only):
+                raise PermissionError(13, "Permission denied", os.fspath(p))
+            return fn(p, *a, **k)
+        return f
+
+    monkeypatch.setattr(builtins, "open", wrap(builtins.open, False))
+    monkeypatch.setattr(io, "open", wrap(io.open, False))
+    if folder:
+        monkeypatch.setattr(os, "stat", wrap(os.stat, True))
+        monkeypatch.setattr(os, "scandir", wrap(os.scandir, False))
+        monkeypatch.setattr(os, "listdir", wrap(os.listdir, False))
+
+
+def one_line_error(capsys, rc, *fragments):
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert "Traceback" not in err and err.count("\n") == 1, err
+    for f in fragments:
+        assert f in err, err
+    return err
+
+
+def no_doubled_names(msg: str) -> None:
+    assert not re.search(r"\b(\w+(?:Error|Exception)): \1\b", msg), msg
+
+
+# ============================================================================ messages (issue 12 section 2, 16.2-4)
+
+
+def test_truncated_png_names_the_decoder_error_once(cap):
+    p = cap / "image" / "00001.png"
+    p.write_bytes(p.read_bytes()[:200])
+    c = load_capture(cap)
+    with pytest.raises(CaptureError) as e:
+        c.load_image(1)
+    msg = str(e.value)
+    no_doubled_names(msg)
+    assert "00001.png" in msg and "Fix:" in msg and "truncated" in msg
+
+
+def test_jpeg_bytes_in_a_png_file_are_read_as_jpeg(cap):
+    from PIL import Image
+
+    p = cap / "image" / "00002.png"
+    ref = np.asarray(Image.open(p).convert("RGB"))
+    Image.fromarray(ref).save(p, format="JPEG", quality=95)  # JPEG bytes under the .png name
+    img = load_capture(cap).load_image(2)
+    assert img.shape == ref.shape and abs(img * 255 - ref).mean() < 6
+
+
+def test_unreadable_mesh_is_one_line(cap, deny):
+    deny(cap / "mesh.obj")
+    with pytest.raises(CaptureError, match="mesh.obj.*permission denied.*check its permissions"):
+        load_capture(cap)
+
+
+def test_unreadable_lighting_is_told_to_check_permissions(cap, deny):
+    deny(cap / "lighting.json")
+    with pytest.raises(CaptureError) as e:
+        load_capture(cap)
+    msg = str(e.value)
+    assert "lighting.json" in msg and "permission" in msg and "JSON syntax" not in msg and "re-export" not in msg
+
+
+def test_unreadable_image_folder_is_one_line(cap, deny):
+    deny(cap / "image")
+    with pytest.raises(CaptureError) as e:
+        load_capture(cap)
+    msg = str(e.value)
+    assert msg.startswith(str(cap / "image")) and "permissions" in msg and "does not exist" not in msg
+
+
+def test_unreadable_image_file_is_told_to_check_permissions(cap, deny):
+    deny(cap / "image" / "00003.png")
+    with pytest.raises(CaptureError) as e:
+        load_capture(cap)
+    assert "permission denied" in str(e.value) and "re-export" not in str(e.value)
+
+
+def test_invalid_json_has_one_fix(cap):
+    (cap / "transforms.json").write_text('{"frames": [}')
+    with pytest.raises(CaptureError) as e:
+        load_capture(cap)
+    msg = str(e.value)
+    assert msg.count("Fix:") == 1 and msg.count("not valid JSON") == 1 and "line 1" in msg, msg
+
+
+def test_file_path_of_the_wrong_type_is_not_called_missing(cap):
+    t = json.loads((cap / "transforms.json").read_text())
+    t["frames"][0]["file_path"] = 5
+    (cap / "transforms.json").write_text(json.dumps(t))
+    with pytest.raises(CaptureError) as e:
+        load_capture(cap)
+    assert "not a string" in str(e.value) and "missing" not in str(e.value)
+
+
+def test_capture_path_that_is_a_file(cap):
+    with pytest.raises(CaptureError) as e:
+        load_capture(cap / "transforms.json")
+    assert "is a file, not a folder" in str(e.value) and "does not exist" not in str(e.value)
+
+
+def test_lighting_json_folder_is_an_error(cap):
+    (cap / "lighting.json").unlink()
+    (cap / "lighting.json").mkdir()
+    with pytest.raises(CaptureError, match=r"lighting\.json: is a folder, not a JSON file"):
+        load_capture(cap)
+
+
+def test_mesh_folder_is_named_as_a_folder(cap):
+    (cap / "mesh.obj").unlink()
+    (cap / "mesh.obj").mkdir()
+    with pytest.raises(CaptureError) as e:
+        load_capture(cap)
+    assert "is a folder, not a file" in str(e.value) and "not found" not in str(e.value)
+
+
+def test_format_messages_point_to_the_shipped_doc(cap):
+    (cap / "transforms.json").write_text("[1, 2]")
+    with pytest.raises(CaptureError) as e:
+        load_capture(cap)
+    assert "docs/capture_format.md" in str(e.value)
+    root = Path(__file__).resolve().parents[1]
+    assert (root / "docs" / "capture_format.md").is_file()
+    stale = [str(p.relative_to(root)) for p in root.rglob("*.py")
+             if "CAPTURE_FORMAT" in p.read_text() and not {".venv", "tests"} & set(p.relative_to(root).parts)]
+    assert stale == []
