@@ -220,7 +220,7 @@ def _case_reconstruct(q, resolution: int, steps: int, prior_path, patch, pad, vi
     t0 = time.perf_counter()
     cap = load_capture(bench_capture(resolution, views))
     idx = list(range(views))
-    gbs = rasterize_views(cap.mesh, [cap.frames[i].camera for i in idx], default_cache_dir(cap.folder))
+    gbs = rasterize_views(cap.mesh, [cap.frames[i].camera for i in idx], default_cache_dir())
     px = PixelSet.from_gbuffers(gbs, [cap.load_image(i) for i in idx], [cap.load_mask(i) for i in idx])
     del gbs
     lights = Lights.from_lighting(cap.lighting)

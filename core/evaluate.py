@@ -66,7 +66,7 @@ def normal_angle_deg(a: torch.Tensor, b: torch.Tensor, mask: np.ndarray) -> floa
 
 def observed_texels(capture: Capture, frames: list[int], resolution: int) -> np.ndarray:
     """bool [N, N]: texels seen by masked pixels of the given frames."""
-    gbs = rasterize_views(capture.mesh, [capture.frames[i].camera for i in frames], default_cache_dir(capture.folder))
+    gbs = rasterize_views(capture.mesh, [capture.frames[i].camera for i in frames], default_cache_dir())
     obs = np.zeros(resolution * resolution, bool)
     for i, gb in zip(frames, gbs):
         m = capture.load_mask(i)

@@ -269,47 +269,53 @@ def view_key(mesh_hash: str, camera) -> str:
     return h.hexdigest()[:24]
 
 
-def default_cache_dir(capture_folder: Path) -> Path:
-    """Next to the capture (`<capture>/.dora_cache`), or the user cache when the capture is read-only."""
-    import os
+def default_cache_dir(capture_folder: Path | None = None, root: str | Path | None = None) -> Path:
+    """The G-buffer cache: `<user cache>/gbuffers` (core/cache.py), never inside the capture. `capture_folder`
+    is ignored (kept for callers of the old signature); `root` is --cache-dir."""
+    from .cache import cache_dir
 
-    d = Path(capture_folder) / ".dora_cache"
-    try:
-        d.mkdir(exist_ok=True)
-        if os.access(d, os.W_OK):
-            return d
-    except OSError:
-        pass
-    base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "dora_face" / "gbuffers"
-    base.mkdir(parents=True, exist_ok=True)
-    return base
+    return cache_dir("gbuffers", root)
 
 
 def rasterize_views(mesh: Mesh, cameras: list, cache_dir: Path | None = None,
-                    progress=None) -> list[GBuffer]:
-    """G-buffers for many views, cached on disk (keyed by a hash of mesh and camera) when cache_dir is set."""
+                    progress=None, max_cache_bytes: int | None = None) -> list[GBuffer]:
+    """G-buffers for many views, cached on disk (keyed by a hash of mesh and camera) when cache_dir is set.
+    After writing new entries the cache is pruned to max_cache_bytes (default cache.DEFAULT_MAX_BYTES), least
+    recently used first, never dropping this call's entries."""
+    from . import cache
     from .fileio import atomic_path
 
     mh = _mesh_hash(mesh) if cache_dir is not None else ""
     out = []
+    used: set[Path] = set()
+    wrote = False
     for i, cam in enumerate(cameras):
         gb = None
         path = None
         if cache_dir is not None:
             path = Path(cache_dir) / f"gbuffer_{view_key(mh, cam)}.npz"
+            used.add(path)
             if path.is_file():
                 try:
                     with np.load(path) as d:
                         gb = GBuffer.from_arrays(d)
+                    cache.touch(path)
                 except Exception:
-                    gb = None  # a damaged cache file is simply rebuilt
+                    gb = None  # a damaged (or concurrently pruned) cache file is simply rebuilt
         if gb is None:
             gb = rasterize_view(mesh, cam)
             if path is not None:
-                with atomic_path(path) as tmp:
-                    with open(tmp, "wb") as f:
-                        np.savez(f, **gb.to_arrays())
+                try:
+                    with atomic_path(path) as tmp:
+                        with open(tmp, "wb") as f:
+                            np.savez(f, **gb.to_arrays())
+                    wrote = True
+                except OSError:
+                    pass  # a full or vanished cache costs speed, never the job
         out.append(gb)
         if progress is not None:
             progress(i + 1, len(cameras))
+    if wrote:
+        cache.prune(Path(cache_dir), cache.DEFAULT_MAX_BYTES if max_cache_bytes is None else max_cache_bytes, used,
+                    pattern="gbuffer_*.npz")
     return out

@@ -179,3 +179,47 @@ def test_format_messages_point_to_the_shipped_doc(cap):
     stale = [str(p.relative_to(root)) for p in root.rglob("*.py")
              if "CAPTURE_FORMAT" in p.read_text() and not {".venv", "tests"} & set(p.relative_to(root).parts)]
     assert stale == []
+
+
+# ============================================================================ the G-buffer cache (issue 12 section 1)
+
+
+def test_gbuffer_cache_is_in_the_user_cache_not_the_capture(cap, monkeypatch, tmp_path):
+    from dora_face.core.raster import default_cache_dir
+
+    monkeypatch.delenv("DORA_CACHE_DIR", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    d = default_cache_dir(cap)
+    assert d == tmp_path / "xdg" / "dora-face" / "gbuffers" and d.is_dir()
+    assert not (cap / ".dora_cache").exists()
+    assert default_cache_dir(cap, root=tmp_path / "mine") == tmp_path / "mine" / "gbuffers"
+
+
+def test_gbuffer_cache_is_bounded_least_recently_used_first(cap, tmp_path):
+    import time
+
+    from dora_face.core.raster import rasterize_views
+
+    c = load_capture(cap)
+    cams = [f.camera for f in c.frames[:2]]
+    d = tmp_path / "cache"
+    d.mkdir()
+    rasterize_views(c.mesh, cams, d)
+    first = sorted(d.glob("gbuffer_*.npz"))
+    one = first[0].stat().st_size
+    assert len(first) == 2
+    time.sleep(0.05)
+    c.mesh.vertices[0] += 0.01  # editing one vertex makes a second full set of entries
+    rasterize_views(c.mesh, cams, d, max_cache_bytes=int(2.5 * one))
+    now = sorted(d.glob("gbuffer_*.npz"))
+    assert len(now) == 2 and not set(now) & set(first)  # the old set went, the one just used stayed
+
+
+def test_unwritable_cache_folder_is_one_line_with_the_fix(tmp_path):
+    from dora_face.core.errors import SettingsError
+    from dora_face.core.raster import default_cache_dir
+
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    with pytest.raises(SettingsError, match="cache folder cannot be written.*--cache-dir"):
+        default_cache_dir(root=blocker / "cache")
