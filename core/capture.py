@@ -453,6 +453,21 @@ def load_capture(folder: str | Path, template: Template | None = None, require_i
                    meta={k: v for k, v in top.items() if k != "frames"})
 
 
+def capture_fingerprint(folder: str | Path) -> str:
+    """sha256 of transforms.json and mesh.obj: what a reconstruction depends on besides the images (which the
+    cameras name). Lets `dora evaluate` tell a moved or copied capture (same print) from another one."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for name in ("transforms.json", "mesh.obj"):
+        h.update(name.encode() + b"\0")
+        try:
+            h.update((Path(folder) / name).read_bytes())
+        except OSError:
+            h.update(b"<unreadable>")
+    return h.hexdigest()
+
+
 # ============================================================================ writing
 
 

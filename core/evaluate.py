@@ -10,13 +10,20 @@
   mean angle between normals, over the texels the training views observe.
 - Seam score: the mean gradient magnitude across patch-window borders divided
   by the same on lines 3-6 texels to either side (1.0 = no seam), on the
-  diffuse map (sRGB) and the normal map, over observed texels.
+  diffuse map (sRGB) and the normal map, over observed texels. A map that was
+  one tile has no borders: the score is None (JSON null, printed "n/a").
+
+The reconstruction must come from the capture given: report.json's
+`capture_fingerprint` (transforms.json and mesh.obj) must match, so a moved or
+copied capture is fine and another one is refused.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
+import sys
 import time
 from pathlib import Path
 
@@ -25,8 +32,8 @@ import torch
 import torch.nn.functional as F
 
 from .api import DEFAULT_ZETA
-from .capture import Capture, Lighting, load_capture
-from .errors import DoraError
+from .capture import Capture, Lighting, capture_fingerprint, load_capture
+from .errors import DoraError, SettingsError
 from .fileio import linear_to_srgb, read_json, write_json
 from .maps import read_maps
 from .raster import default_cache_dir, rasterize_views
@@ -126,6 +133,26 @@ def seam_score(x: torch.Tensor, borders: list[int], mask: np.ndarray, offsets=(8
     return float(mean_on(at) / mean_on(ref).clamp_min(1e-12))
 
 
+def check_same_capture(report: dict, rpath: Path, capture_dir: str | Path, warn=None) -> None:
+    """Refuse a reconstruction of another capture (fingerprints differ); warn when an old report without a
+    fingerprint names another folder."""
+    given = Path(capture_dir).resolve()
+    made_from = report.get("capture")
+    fp = report.get("capture_fingerprint")
+    if fp is not None:
+        if fp != capture_fingerprint(given):
+            raise DoraError(f"{rpath}: this reconstruction was made from {made_from}, whose transforms.json and "
+                            f"mesh.obj differ from those of {given}. Fix: evaluate it against the capture it was "
+                            "made from.")
+    elif made_from is not None and Path(made_from) != given:
+        (warn or _warn)(f"{rpath} names the capture {made_from}, not {given}, and has no fingerprint to compare; "
+                        "the metrics are only meaningful if both are the same capture.")
+
+
+def _warn(msg: str) -> None:
+    print(f"dora: warning: {msg}", file=sys.stderr)
+
+
 def evaluate(capture_dir: str | Path, recon_dir: str | Path, max_views: int = 8) -> dict:
     recon_dir = Path(recon_dir)
     rpath = recon_dir / "report.json"
@@ -133,6 +160,7 @@ def evaluate(capture_dir: str | Path, recon_dir: str | Path, max_views: int = 8)
         raise DoraError(f"{rpath} is missing: {recon_dir} is not the output of `dora reconstruct`.")
     report = read_json(rpath)
     capture = load_capture(capture_dir, require_ict=False)
+    check_same_capture(report, rpath, capture_dir)
     maps = read_maps(recon_dir)
     lighting = Lighting.from_json(read_json(recon_dir / "lighting.json"), recon_dir / "lighting.json")
     n = maps.resolution
@@ -167,11 +195,13 @@ def evaluate(capture_dir: str | Path, recon_dir: str | Path, max_views: int = 8)
         out["specular_psnr"] = psnr(maps.specular.numpy()[0], gt.specular.numpy()[0], obs)
         out["normal_angle_deg"] = normal_angle_deg(maps.normal, gt.normal, obs)
     borders = patch_borders(n, report)
-    out["seam_score_diffuse"] = seam_score(linear_to_srgb(maps.diffuse), borders, obs)
-    out["seam_score_normal"] = seam_score(maps.normal, borders, obs)
+    # one tile (or no observed texel on a border): no seam to score; None is JSON null, never NaN
+    score = lambda x: (lambda v: v if borders and math.isfinite(v) else None)(seam_score(x, borders, obs))
+    out["seam_score_diffuse"] = score(linear_to_srgb(maps.diffuse))
+    out["seam_score_normal"] = score(maps.normal)
     if capture.gt_dir is not None:
         gt = read_maps(capture.gt_dir, resolution=n)
-        out["seam_score_diffuse_gt"] = seam_score(linear_to_srgb(gt.diffuse), borders, obs)
+        out["seam_score_diffuse_gt"] = score(linear_to_srgb(gt.diffuse))
     return out
 
 
@@ -182,17 +212,41 @@ def format_metrics(m: dict) -> str:
         lines.append(f"maps vs truth (observed texels, {100 * m['observed_texel_fraction']:.0f}% of the map): "
                      f"diffuse PSNR {m['diffuse_psnr']:.2f} dB, specular PSNR {m['specular_psnr']:.2f} dB, "
                      f"normal error {m['normal_angle_deg']:.2f} deg")
-    lines.append(f"seam score (1.0 = no seam): diffuse {m['seam_score_diffuse']:.3f}, "
-                 f"normal {m['seam_score_normal']:.3f}"
-                 + (f" (truth: {m['seam_score_diffuse_gt']:.3f})" if "seam_score_diffuse_gt" in m else ""))
+    if m["seam_score_diffuse"] is None:
+        lines.append("seam score: n/a (one tile)")
+    else:
+        gt = m.get("seam_score_diffuse_gt")
+        lines.append(f"seam score (1.0 = no seam): diffuse {m['seam_score_diffuse']:.3f}, "
+                     f"normal {m['seam_score_normal']:.3f}" + (f" (truth: {gt:.3f})" if gt is not None else ""))
     return "\n".join(lines)
 
 
+def check_json_target(path: Path | None) -> None:
+    """--json must name a file that can be written: checked before the (minutes of) evaluation."""
+    if path is None:
+        return
+    path = Path(path)
+    if path.is_dir():
+        raise SettingsError(f"--json {path}: is a folder. Fix: give a file name, e.g. --json {path / 'metrics.json'}.")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise SettingsError(f"--json {path}: the folder {parent} does not exist. Fix: create it, or choose another "
+                            "path.")
+    if not os.access(parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise SettingsError(f"--json {path}: cannot be written (permission denied). Fix: check the permissions, or "
+                            "choose another path.")
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> int:
+    check_json_target(args.json)
     m = evaluate(args.capture, args.recon)
     print(format_metrics(m))
     if args.json:
-        write_json(args.json, m)
+        try:
+            write_json(args.json, m)
+        except OSError as e:
+            raise SettingsError(f"--json {args.json}: cannot be written ({e.strerror or e}). Fix: choose another "
+                                "path.") from None
     return 0
 
 

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from .api import DEFAULT_ZETA, Progress, ProgressFn, ReconstructConfig, ReconstructResult
-from .capture import Capture, Lighting, load_capture
+from .capture import Capture, Lighting, capture_fingerprint, load_capture
 from .errors import Cancelled, DoraError, SettingsError
 from .fileio import linear_to_srgb, write_image_8bit, write_json
 from .maps import LAYOUT, Maps, model_to_maps, write_maps
@@ -342,6 +342,7 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
         report = {
             "dora_face_version": _version(),
             "capture": str(Path(cfg.capture).resolve()),
+            "capture_fingerprint": capture_fingerprint(cfg.capture),
             "method": cfg.method,
             "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()} | settings_used,
             "resolution": resolution,

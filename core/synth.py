@@ -148,6 +148,9 @@ def make_synthetic_capture(out: str | Path, cfg: SynthConfig | None = None, temp
     out = Path(out)
     if cfg.views < 1 or cfg.width < 16 or cfg.height < 16 or cfg.map_resolution < 16:
         raise SettingsError("synth: views >= 1, width/height >= 16 and map resolution >= 16 are required.")
+    if out.exists() and not out.is_dir():
+        raise SettingsError(f"{out} is a file, not a folder. Fix: give the name of the capture folder to write "
+                            "(it is created), not an existing file.")
     if out.exists() and any(out.iterdir()) and not force:
         raise SettingsError(f"{out} is not empty; pass --force to overwrite it, or choose another folder.")
     template = template or load_template()

@@ -223,3 +223,52 @@ def test_unwritable_cache_folder_is_one_line_with_the_fix(tmp_path):
     blocker.write_text("not a folder")
     with pytest.raises(SettingsError, match="cache folder cannot be written.*--cache-dir"):
         default_cache_dir(root=blocker / "cache")
+
+
+# ============================================================================ dora evaluate and dora synth
+
+
+@pytest.fixture(scope="module")
+def one_tile_recon(tiny_capture_dir, tmp_path_factory):
+    """An optimize run at 32^2: the default tiling makes the whole map one tile."""
+    from dora_face.core import api
+
+    out = tmp_path_factory.mktemp("recon") / "r32"
+    api.reconstruct(api.ReconstructConfig(capture=tiny_capture_dir, out=out, method="optimize", resolution=32,
+                                          steps=3, views=5, holdout=2))
+    return out
+
+
+def test_seam_score_of_one_tile_is_na_and_null(tiny_capture_dir, one_tile_recon, tmp_path, capsys):
+    js = tmp_path / "m.json"
+    rc = cli_main(["evaluate", str(tiny_capture_dir), str(one_tile_recon), "--json", str(js)])
+    out = capsys.readouterr().out
+    assert rc == 0 and "seam score: n/a (one tile)" in out and "nan" not in out
+    m = json.loads(js.read_text())  # strict JSON: NaN would not parse as null
+    assert m["seam_score_diffuse"] is None and m["seam_score_normal"] is None
+
+
+def test_evaluate_json_into_a_folder_is_one_line(tiny_capture_dir, one_tile_recon, tmp_path, capsys):
+    rc = cli_main(["evaluate", str(tiny_capture_dir), str(one_tile_recon), "--json", str(tmp_path)])
+    one_line_error(capsys, rc, "--json", "is a folder", "metrics.json")
+
+
+def test_evaluate_refuses_a_reconstruction_of_another_capture(cap, one_tile_recon, capsys):
+    t = json.loads((cap / "transforms.json").read_text())
+    t["frames"][1]["transform_matrix"][0][3] += 0.5  # another capture (one camera moved)
+    (cap / "transforms.json").write_text(json.dumps(t))
+    rc = cli_main(["evaluate", str(cap), str(one_tile_recon)])
+    one_line_error(capsys, rc, "report.json", "made from", "Fix:")
+
+
+def test_evaluate_accepts_a_copy_of_the_same_capture(cap, one_tile_recon, capsys):
+    rc = cli_main(["evaluate", str(cap), str(one_tile_recon)])  # `cap` is a byte-identical copy
+    assert rc == 0 and "PSNR" in capsys.readouterr().out
+
+
+def test_synth_into_an_existing_file_is_one_line(tmp_path, capsys):
+    f = tmp_path / "taken.txt"
+    f.write_text("mine")
+    rc = cli_main(["synth", str(f), "--views", "1", "--width", "32", "--height", "32", "--map-resolution", "16"])
+    one_line_error(capsys, rc, "taken.txt", "not a folder")
+    assert f.read_text() == "mine"
