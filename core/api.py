@@ -49,6 +49,7 @@ class ReconstructConfig:
     force: bool = False  # overwrite a non-empty output folder
     ict_dir: Path | None = None  # None: $DORA_ICT_DIR or ../shared/ict
     preview_every: int = 5  # steps between live previews (0: none)
+    cache_dir: Path | None = None  # G-buffer cache root; None: $DORA_CACHE_DIR or $XDG_CACHE_HOME/dora-face
 
 
 @dataclass

@@ -2,17 +2,21 @@
 
 Every module in COMMAND_MODULES exposes `add_commands(subparsers)`, which adds
 its sub-commands with `set_defaults(func=...)`. User errors (DoraError) are
-printed as one line with exit code 2; Ctrl-C exits with 130 after the command
-has cleaned up.
+printed as one line with exit code 2. SIGINT (Ctrl-C) and SIGTERM become
+`errors.Interrupted`, so the command cleans up as on any error (a result
+folder keeps its previous result: core/outdir.py), then exit 130 or 143.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import signal
 import sys
+import threading
 
-from .errors import Cancelled, DoraError
+from .errors import Cancelled, DoraError, Interrupted
 
 COMMAND_MODULES = [
     "synth",
@@ -33,13 +37,36 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+@contextlib.contextmanager
+def _signals_raise():
+    """SIGINT and SIGTERM raise Interrupted in the main thread while a command runs."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise Interrupted(signum)
+
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return int(args.func(args) or 0)
+        with _signals_raise():
+            return int(args.func(args) or 0)
     except Cancelled as e:
         print(f"dora: cancelled{': ' + str(e) if str(e) else ''}", file=sys.stderr)
         return 130
+    except Interrupted as e:
+        print(f"dora: stopped by {signal.Signals(e.signum).name}; cleaned up (an output folder keeps its previous "
+              "result)", file=sys.stderr)
+        return e.exit_code
     except KeyboardInterrupt:
         print("dora: cancelled by Ctrl-C", file=sys.stderr)
         return 130

@@ -1,13 +1,14 @@
 """`dora reconstruct`: capture folder -> reflectance maps, through the one typed entry `reconstruct()`.
 
-Stages: load and validate the capture, pick V training views (and K held-out
-ones), rasterize them once (cached next to the capture), estimate the lighting
-when lighting.json lacks it, then either patch-level DPS with the prior
-(`method="dps"`, the product) or direct Adam optimization of the maps without a
-prior (`method="optimize"`, the CoRA-like baseline), and write the contract's
-output files. Everything is written into a staging folder inside the output
-folder and renamed into place only when complete, so a cancelled or failed run
-leaves no final files behind (and an existing result is untouched until then).
+Stages: check the settings and --out, load and validate the capture (every
+training frame and mask is decoded before anything is written), pick V training
+views (and K held-out ones), rasterize them once (cached in the user cache
+folder, core/cache.py), estimate the lighting when lighting.json lacks it, then
+either patch-level DPS with the prior (`method="dps"`, the product) or direct
+Adam optimization of the maps without a prior (`method="optimize"`, the
+CoRA-like baseline), and write the contract's output files into a staging
+folder that core/outdir.py publishes all or nothing: the output folder holds
+the previous result or the complete new one, never a mix, whatever stops the run.
 """
 
 from __future__ import annotations
@@ -27,8 +28,9 @@ import numpy as np
 import torch
 
 from .api import DEFAULT_ZETA, Progress, ProgressFn, ReconstructConfig, ReconstructResult
-from .capture import Capture, Lighting, capture_fingerprint, load_capture
-from .errors import Cancelled, DoraError, SettingsError
+from .capture import LIGHTING_FIELDS, Capture, Lighting, capture_fingerprint, load_capture
+from . import outdir
+from .errors import Cancelled, CaptureError, DoraError, SettingsError
 from .fileio import linear_to_srgb, write_image_8bit, write_json
 from .maps import LAYOUT, Maps, model_to_maps, write_maps
 from .mesh import ICT_TEMPLATE_ID
@@ -88,6 +90,10 @@ def _check_settings(cfg: ReconstructConfig) -> None:
         raise SettingsError(f"--zeta must be a finite number >= 0 (got {cfg.zeta}).")
     if cfg.resolution is not None and (cfg.resolution < 16 or cfg.resolution & (cfg.resolution - 1)):
         raise SettingsError(f"--resolution must be a power of two >= 16 (got {cfg.resolution}).")
+    if cfg.patch is not None and cfg.patch < 1:
+        raise SettingsError(f"--patch must be at least 1 (got {cfg.patch}); leave it out for the default tiling.")
+    if cfg.pad is not None and cfg.pad < 0:
+        raise SettingsError(f"--pad must be >= 0 (got {cfg.pad}).")
     if cfg.patch is not None and cfg.pad is not None and cfg.pad >= cfg.patch:
         raise SettingsError(f"--pad ({cfg.pad}) must be smaller than --patch ({cfg.patch}).")
     if cfg.device not in ("cpu", "cuda"):
@@ -97,32 +103,45 @@ def _check_settings(cfg: ReconstructConfig) -> None:
                             "a CUDA build of torch.")
 
 
-def _prepare_output(out: Path, force: bool) -> Path:
-    """Refuse a non-empty output folder without force; return a fresh staging folder inside it."""
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise SettingsError(f"{out} exists and is not a folder. Choose another --out.")
-    if out.is_dir():
-        existing = [p for p in out.iterdir() if not p.name.startswith(".dora_staging")]
-        if existing and not force:
-            raise SettingsError(f"{out} is not empty ({len(existing)} entries); pass --force to replace the result "
-                                "files in it, or choose another --out.")
-    out.mkdir(parents=True, exist_ok=True)
-    staging = out / f".dora_staging_{os.getpid()}_{threading.get_ident()}"
-    if staging.exists():
-        shutil.rmtree(staging)
-    staging.mkdir()
-    return staging
+def check_tiling(resolution: int, p: int, pad: int, multiple: int) -> None:
+    """Refuse a tiling that cannot work, naming the sizes that do: p at most the map, the window p + 2 p_pad
+    inside the map (unless p is the whole map: one tile) and a multiple of the U-Net's downsampling."""
+    def ok(q: int) -> bool:
+        if q == resolution:
+            return True  # one tile: the window is the map
+        return pad < q and q + 2 * pad <= resolution and (q + 2 * pad) % multiple == 0
+
+    works = [q for q in (2**k for k in range(1, resolution.bit_length())) if q <= resolution and ok(q)]
+    hint = (f"Fix: with --pad {pad} on a {resolution}^2 map and this prior (multiples of {multiple}), use --patch "
+            + ", ".join(map(str, works)) + "." if works else f"Fix: use a smaller --pad (and --patch a multiple of "
+            f"{multiple}).")
+    if p > resolution:
+        raise SettingsError(f"--patch {p} is larger than the {resolution}^2 map (it would silently be one tile). "
+                            + hint)
+    if p == resolution:
+        return
+    if pad >= p:
+        raise SettingsError(f"--pad ({pad}) must be smaller than --patch ({p}). " + hint)
+    if p + 2 * pad > resolution:
+        raise SettingsError(f"--patch {p} with --pad {pad} makes {p + 2 * pad}^2 windows, larger than the "
+                            f"{resolution}^2 map. " + hint)
+    if (p + 2 * pad) % multiple:
+        raise SettingsError(f"--patch {p} with --pad {pad} makes {p + 2 * pad}^2 windows, but the prior's U-Net "
+                            f"needs multiples of {multiple}. " + hint)
 
 
-def _publish(staging: Path, out: Path) -> dict[str, Path]:
-    files = {}
-    for p in sorted(staging.iterdir()):
-        dst = out / p.name
-        os.replace(p, dst)
-        files[p.name] = dst
-    staging.rmdir()
-    return files
+def _tiling(cfg: ReconstructConfig, resolution: int, device: torch.device) -> tuple[int, int]:
+    p_def, pad_def = default_tiling(resolution, device.type)
+    p = cfg.patch or p_def
+    pad = cfg.pad if cfg.pad is not None else min(pad_def, max(p - 1, 0))
+    return p, pad
+
+
+def _check_masks(capture: Capture, idx: list[int], masks: list) -> None:
+    for i, m in zip(idx, masks):
+        if m is not None and not m.any():
+            raise CaptureError(capture.frames[i].mask_path, "the mask is all black: no skin pixel to fit.",
+                               "paint the skin white (> 127), or delete the mask to use every pixel the mesh covers.")
 
 
 def _select_device_and_threads(cfg: ReconstructConfig) -> torch.device:
@@ -191,7 +210,7 @@ def estimate_lighting(px: PixelSet, given: Lighting, steps: int = 400, resolutio
         opt.step()
         sched.step()
         history.append(float(loss.detach()))
-    flash_v = np.repeat(math.exp(float(log_flash)), 3) if est_flash else np.asarray(given.flash_intensity, float)
+    flash_v = np.repeat(math.exp(float(log_flash.detach())), 3) if est_flash else np.asarray(given.flash_intensity, float)
     out = Lighting(flash_intensity=flash_v, sh=sh.detach().cpu().double().numpy(), softplus_beta=given.softplus_beta,
                    transfer=given.transfer, roughness=given.roughness)
     return out, {"estimated": [k for k, v in (("flash_intensity", est_flash), ("sh", given.sh is None)) if v],
@@ -272,6 +291,7 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
     """Run a reconstruction (see the module docstring). Raises DoraError subclasses for user mistakes and
     Cancelled when `cancel` is set; in both cases nothing is left in the output folder but what was there."""
     _check_settings(cfg)
+    outdir.check_target(cfg.out, cfg.capture, cfg.force, OUTPUT_FILES)
     clock = _Clock()
     emit = progress or (lambda p: None)
 
@@ -291,17 +311,23 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
         prior = _load_checked_prior(cfg.prior, device)
         resolution = resolution or int(prior.config.map_resolution)
     resolution = resolution or 1024
+    if prior is not None:
+        p, pad = _tiling(cfg, resolution, device)
+        check_tiling(resolution, p, 0 if cfg.no_overlap else pad, multiple=prior.config.downsampling)
     train_idx, held_idx = capture.select_views(cfg.views, cfg.holdout)
-    staging = _prepare_output(cfg.out, cfg.force)
+    cache = default_cache_dir(root=cfg.cache_dir)
+    # every frame and mask is decoded here, before anything is written: a damaged file fails now
+    images = [capture.load_image(i) for i in train_idx]
+    masks = [capture.load_mask(i) for i in train_idx]
+    _check_masks(capture, train_idx, masks)
+    for i in held_idx:
+        capture.load_image(i)
+    clock.mark("load", t)
+    staging = None
     try:
-        images = [capture.load_image(i) for i in train_idx]
-        masks = [capture.load_mask(i) for i in train_idx]
-        clock.mark("load", t)
-
         report_stage("raster", f"rasterizing {len(train_idx)} views (once; cached)")
         t = time.perf_counter()
-        gbs = rasterize_views(capture.mesh, [capture.frames[i].camera for i in train_idx],
-                              default_cache_dir(capture.folder))
+        gbs = rasterize_views(capture.mesh, [capture.frames[i].camera for i in train_idx], cache)
         px = PixelSet.from_gbuffers(gbs, images, masks, device=device)
         del gbs, images
         if int(px.mask.sum()) == 0:
@@ -310,12 +336,17 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
         clock.mark("raster", t)
 
         t = time.perf_counter()
-        lighting_info: dict = {"source": "lighting.json"}
+        lighting_info: dict = {"source": "lighting.json", "estimated": []}
         lighting = capture.lighting
         if not lighting.complete:
             report_stage("lighting", "estimating the lighting from the frames")
             lighting, lighting_info = estimate_lighting(px, lighting, seed=cfg.seed, cancel=cancel)
             lighting_info["source"] = "estimated"
+        given = list(capture.lighting.given)
+        # where each lighting.json field came from, so that an estimate never passes for a measurement
+        lighting_info = {"given": given, "estimated": lighting_info["estimated"],
+                         "defaults": [f for f in LIGHTING_FIELDS if f not in given
+                                      and f not in lighting_info["estimated"]]} | lighting_info
         lights = Lights.from_lighting(lighting, device=device)
         clock.mark("lighting", t)
 
@@ -333,11 +364,12 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
 
         report_stage("write", f"writing maps to {cfg.out}")
         t = time.perf_counter()
+        staging = outdir.prepare(cfg.out)
         maps = model_to_maps(x.cpu(), lighting.roughness)
-        write_maps(staging, maps)
-        write_json(staging / "lighting.json", lighting.to_json())
-        preview_path = staging / "preview.png"
-        write_preview(preview_path, maps, capture, train_idx, held_idx, lighting)
+        write_maps(staging.path, maps)
+        write_json(staging.path / "lighting.json", lighting.to_json())
+        preview_path = staging.path / "preview.png"
+        write_preview(preview_path, maps, capture, train_idx, held_idx, lighting, cache_dir=cache)
         clock.mark("write", t)
         report = {
             "dora_face_version": _version(),
@@ -360,10 +392,11 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
                         "cpu": platform.processor() or platform.machine()},
             "texels_observed": int(_observed_texels(px, resolution).sum()),
         }
-        write_json(staging / "report.json", report)
-        files = _publish(staging, Path(cfg.out))
+        write_json(staging.path / "report.json", report)
+        files = outdir.publish(staging, OUTPUT_FILES)
     except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
+        if staging is not None:
+            staging.discard()
         raise
     emit(Progress(stage="done", message=f"done in {clock.elapsed:.0f} s", elapsed=clock.elapsed))
     return ReconstructResult(out_dir=Path(cfg.out), files=files, report=report, lighting=lighting.to_json())
@@ -415,11 +448,7 @@ def _load_checked_prior(path: Path | None, device: torch.device):
 def _run_dps(cfg, prior, px, lights, resolution, roughness, losses, step_times, emit, clock, cancel, device):
     from .posterior import DPSSettings, PatchDPS
 
-    p_def, pad_def = default_tiling(resolution, device.type)
-    p = cfg.patch or p_def
-    pad = cfg.pad if cfg.pad is not None else min(pad_def, max(p - 1, 0))
-    if pad >= p:
-        raise SettingsError(f"--pad ({pad}) must be smaller than --patch ({p}).")
+    p, pad = _tiling(cfg, resolution, device)
     steps = cfg.steps or DEFAULT_DPS_STEPS
     s = DPSSettings(steps=steps, p=p, p_pad=pad, zeta=cfg.zeta, guidance=cfg.guidance, no_overlap=cfg.no_overlap,
                     blend=cfg.blend, seed=cfg.seed, roughness=roughness, bf16=_bf16_helps(device),
@@ -486,9 +515,11 @@ def _diffuse_preview(x0: torch.Tensor, size: int = 256) -> np.ndarray:
 # ============================================================================ preview
 
 
-def render_views(maps: Maps, capture: Capture, indices: list[int], lighting: Lighting) -> list[np.ndarray]:
-    """Re-render frames `indices` of a capture from maps (no cache writes; used for previews and evaluation)."""
-    gbs = rasterize_views(capture.mesh, [capture.frames[i].camera for i in indices], default_cache_dir(capture.folder))
+def render_views(maps: Maps, capture: Capture, indices: list[int], lighting: Lighting,
+                 cache_dir: Path | None = None) -> list[np.ndarray]:
+    """Re-render frames `indices` of a capture from maps (used for previews and evaluation)."""
+    gbs = rasterize_views(capture.mesh, [capture.frames[i].camera for i in indices],
+                          cache_dir or default_cache_dir())
     px = PixelSet.from_gbuffers(gbs)
     mat = torch.cat([maps.diffuse, maps.specular, maps.normal, maps.roughness], 0)
     with torch.no_grad():
@@ -497,7 +528,7 @@ def render_views(maps: Maps, capture: Capture, indices: list[int], lighting: Lig
 
 
 def write_preview(path: Path, maps: Maps, capture: Capture, train_idx: list[int], held_idx: list[int],
-                  lighting: Lighting, tile: int = 320) -> None:
+                  lighting: Lighting, tile: int = 320, cache_dir: Path | None = None) -> None:
     """One picture: diffuse, specular, normal; then a frame next to its re-render (held-out if any)."""
     from PIL import Image
 
@@ -521,7 +552,7 @@ def write_preview(path: Path, maps: Maps, capture: Capture, train_idx: list[int]
             fit(hwc((maps.normal + 1) / 2))]
     view = held_idx[0] if held_idx else train_idx[len(train_idx) // 2]
     frame = capture.load_image(view)
-    rendered = render_views(maps, capture, [view], lighting)[0]
+    rendered = render_views(maps, capture, [view], lighting, cache_dir)[0]
     row2 = [fit(frame), fit(rendered), fit(np.abs(frame - rendered) * 4)]
     write_image_8bit(path, np.concatenate([np.concatenate(row1, 1), np.concatenate(row2, 1)], 0))
 
@@ -536,7 +567,8 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
                             method=args.method, guidance=args.guidance, steps=args.steps, patch=args.patch,
                             pad=args.pad, zeta=args.zeta, views=args.views, holdout=args.holdout,
                             no_overlap=args.no_overlap, blend=args.blend, seed=args.seed, device=args.device,
-                            threads=args.threads, force=args.force, ict_dir=args.ict_dir, preview_every=0)
+                            threads=args.threads, force=args.force, ict_dir=args.ict_dir, preview_every=0,
+                            cache_dir=getattr(args, "cache_dir", None))
     bar = None
 
     def progress(p: Progress) -> None:
@@ -558,7 +590,19 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
     rep = res.report
     print(f"wrote {len(res.files)} files to {res.out_dir} in {rep['timings_s']['total']:.0f} s "
           f"(peak RSS {rep['peak_rss_gb']:.2f} GB); preview: {res.files.get('preview.png')}")
+    print(lighting_summary(rep["lighting"], res.out_dir))
     return 0
+
+
+def lighting_summary(info: dict, out: Path) -> str:
+    """One line: which lighting fields the capture gave, which were estimated (and where that went)."""
+    parts = [f"given by lighting.json: {', '.join(info['given']) or 'nothing'}"]
+    if info["estimated"]:
+        parts.append(f"estimated from the frames: {', '.join(info['estimated'])} (written to "
+                     f"{Path(out) / 'lighting.json'} only)")
+    if info["defaults"]:
+        parts.append(f"defaults: {', '.join(info['defaults'])}")
+    return "lighting: " + "; ".join(parts)
 
 
 def add_reconstruct_arguments(p: argparse.ArgumentParser) -> None:
@@ -582,6 +626,9 @@ def add_reconstruct_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     p.add_argument("--threads", type=int, default=None, help="CPU threads for torch")
     p.add_argument("--ict-dir", type=Path, default=None, help="ICT template folder (default: $DORA_ICT_DIR)")
+    p.add_argument("--cache-dir", type=Path, default=None,
+                   help="folder for the rasterization cache (default: $DORA_CACHE_DIR, else "
+                        "$XDG_CACHE_HOME/dora-face; bounded to 4 GiB, least recently used first)")
 
 
 def add_commands(sub) -> None:
