@@ -129,6 +129,7 @@ def run(args: argparse.Namespace) -> dict:
 
     if args.maps is not None:
         maps_dir = args.maps.resolve()
+        importlib.import_module(pkg.__name__ + ".core.outdir").recover(maps_dir)  # never a half-published folder
         lighting = {}
     else:
         cfg = core_api.ReconstructConfig(

@@ -155,6 +155,11 @@ def _warn(msg: str) -> None:
 
 def evaluate(capture_dir: str | Path, recon_dir: str | Path, max_views: int = 8) -> dict:
     recon_dir = Path(recon_dir)
+    from .outdir import recover
+
+    note = recover(recon_dir)  # a publish cut short by SIGKILL is undone before anything is read
+    if note:
+        _warn(note)
     rpath = recon_dir / "report.json"
     if not rpath.is_file():
         raise DoraError(f"{rpath} is missing: {recon_dir} is not the output of `dora reconstruct`.")

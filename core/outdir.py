@@ -219,7 +219,7 @@ def _hook(name: str) -> None:
     if target != name:
         return
     if action == "pause":
-        print(f"dora-test: publishing paused at {name}", file=sys.stderr, flush=True)
+        print(f"\ndora-test: publishing paused at {name}", file=sys.stderr, flush=True)
         time.sleep(60)
     elif action == "fail":
         raise OSError(errno.EIO, f"test hook: failing at {name}")

@@ -238,7 +238,10 @@ def capture_up(cams) -> tuple[float, float, float]:
 
 def find_map_files(folder: str | Path) -> dict[str, tuple[Path, str]]:
     """role -> (file, colour space) for the maps present in an output folder."""
+    from ..core.outdir import recover
+
     folder = Path(folder)
+    recover(folder)  # a publish cut short by SIGKILL is undone first: never a mix of two runs
     out: dict[str, tuple[Path, str]] = {}
     for role, (stem, cs) in MAP_ROLES.items():
         png = folder / f"{stem}.png"

@@ -272,3 +272,206 @@ def test_synth_into_an_existing_file_is_one_line(tmp_path, capsys):
     rc = cli_main(["synth", str(f), "--views", "1", "--width", "32", "--height", "32", "--map-resolution", "16"])
     one_line_error(capsys, rc, "taken.txt", "not a folder")
     assert f.read_text() == "mine"
+
+
+# ============================================================================ dora reconstruct: --out and validation
+
+
+@pytest.fixture(scope="module")
+def tiny_prior(tmp_path_factory):
+    """An untrained tiny prior for 64^2 maps (U-Net downsampling 2): the tiling checks in milliseconds."""
+    import torch
+
+    from dora_face.core.prior.checkpoint import save_prior
+    from dora_face.core.prior.config import get_config
+    from dora_face.core.prior.edm import Prior
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("prior") / "tiny.safetensors"
+    save_prior(Prior(get_config("tiny", map_resolution=64)), path)
+    return path
+
+
+FAST = ["--method", "optimize", "--resolution", "32", "--steps", "2", "--views", "4"]
+
+
+def snapshot(folder: Path) -> dict[str, bytes]:
+    """Every entry of a folder (hidden ones too) with its bytes; folders map to None."""
+    return {str(p.relative_to(folder)): (p.read_bytes() if p.is_file() else None) for p in sorted(folder.rglob("*"))}
+
+
+@pytest.fixture
+def old_result(cap, tmp_path):
+    """A finished result (seed 1) in tmp_path/out, and its snapshot."""
+    out = tmp_path / "out"
+    assert cli_main(["reconstruct", str(cap), "--out", str(out), "--seed", "1"] + FAST) == 0
+    return out, snapshot(out)
+
+
+def test_out_equal_to_the_capture_is_refused_and_the_capture_untouched(cap, capsys):
+    before = snapshot(cap)
+    rc = cli_main(["reconstruct", str(cap), "--out", str(cap), "--force"] + FAST)
+    one_line_error(capsys, rc, "--out", "the capture folder", "Fix:")
+    rc = cli_main(["reconstruct", str(cap), "--out", str(cap / "image" / "res"), "--force"] + FAST)
+    one_line_error(capsys, rc, "inside the capture folder")
+    assert snapshot(cap) == before
+
+
+@pytest.mark.parametrize("case", ["truncated_png", "black_mask", "pad_200", "patch_37", "patch_0", "patch_128"])
+def test_bad_input_is_refused_before_the_output_folder_exists(cap, tiny_prior, tmp_path, capsys, case):
+    out = tmp_path / "new_out"
+    argv = ["reconstruct", str(cap), "--out", str(out), "--prior", str(tiny_prior), "--steps", "1", "--views", "4"]
+    if case == "truncated_png":
+        p = cap / "image" / "00000.png"
+        p.write_bytes(p.read_bytes()[:300])
+        fragments = ["00000.png", "truncated"]
+    elif case == "black_mask":
+        from dora_face.core.fileio import write_image_8bit
+
+        write_image_8bit(cap / "mask" / "00000.png", np.zeros((72, 96)))
+        fragments = ["mask", "00000.png", "all black"]
+    elif case == "pad_200":
+        argv += ["--pad", "200"]
+        fragments = ["--pad (200)", "--patch"]
+    elif case == "patch_37":
+        argv += ["--patch", "37", "--pad", "8"]  # a 53^2 window: the tiny U-Net needs multiples of 2
+        fragments = ["--patch 37", "multiples of 2", "use --patch 16, 32, 64"]
+    elif case == "patch_0":
+        argv += ["--patch", "0"]
+        fragments = ["--patch must be at least 1"]
+    else:
+        argv += ["--patch", "128"]  # larger than the 64^2 map: was silently one tile
+        fragments = ["--patch 128", "larger than the 64^2 map", "use --patch"]
+    rc = cli_main(argv)
+    one_line_error(capsys, rc, *fragments)
+    assert not out.exists()
+
+
+def test_a_failure_after_the_work_removes_the_output_folder_it_created(cap, tmp_path, monkeypatch):
+    from dora_face.core import api
+
+    monkeypatch.setenv("DORA_TEST_PUBLISH_HOOK", "fail:normal.png")
+    out = tmp_path / "fresh" / "out"
+    with pytest.raises(OSError, match="test hook"):
+        api.reconstruct(api.ReconstructConfig(capture=cap, out=out, method="optimize", resolution=32, steps=2,
+                                              views=4))
+    assert not out.exists()
+
+
+# ============================================================================ publishing: all or nothing
+
+
+def test_a_folder_named_like_a_result_file_stops_the_run_before_anything_moves(cap, old_result, capsys):
+    out, before = old_result
+    (out / "diffuse_albedo.png").unlink()
+    (out / "diffuse_albedo.png").mkdir()
+    before = snapshot(out)
+    rc = cli_main(["reconstruct", str(cap), "--out", str(out), "--seed", "2", "--force"] + FAST)
+    one_line_error(capsys, rc, "diffuse_albedo.png", "is a folder", "Fix:")
+    assert snapshot(out) == before
+
+
+def test_an_error_while_publishing_restores_the_old_result(cap, old_result, monkeypatch):
+    from dora_face.core import api
+
+    out, before = old_result
+    monkeypatch.setenv("DORA_TEST_PUBLISH_HOOK", "fail:normal.png")
+    with pytest.raises(OSError, match="test hook"):
+        api.reconstruct(api.ReconstructConfig(capture=cap, out=out, method="optimize", resolution=32, steps=2,
+                                              views=4, seed=2, force=True))
+    assert snapshot(out) == before
+
+
+def _run_until_paused(cap, out, at="normal.png"):
+    import subprocess
+    import sys
+
+    env = dict(os.environ, DORA_TEST_PUBLISH_HOOK=f"pause:{at}",
+               PYTHONPATH=str(Path(__file__).resolve().parents[2]) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.Popen([sys.executable, "-m", "dora_face.core.cli", "reconstruct", str(cap), "--out", str(out),
+                             "--seed", "2", "--force"] + FAST + ["--steps", "3"], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    lines = []
+    for line in proc.stderr:
+        lines.append(line)
+        if "dora-test: publishing paused" in line:
+            return proc, lines
+    proc.wait()
+    raise AssertionError("the run never reached publishing:\n" + "".join(lines))
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_a_signal_while_publishing_leaves_the_old_result_and_a_clean_exit(cap, old_result, sig):
+    import signal
+
+    out, before = old_result
+    proc, _ = _run_until_paused(cap, out)
+    assert (out / "diffuse_albedo.png").read_bytes() != before["diffuse_albedo.png"]  # the new one is in place
+    proc.send_signal(getattr(signal, sig))
+    err = proc.stderr.read()
+    rc = proc.wait(timeout=60)
+    assert rc == {"SIGINT": 130, "SIGTERM": 143}[sig], err
+    assert f"stopped by {sig}" in err and "Traceback" not in err, err
+    assert snapshot(out) == before  # wholly old, nothing hidden left behind
+
+
+def test_after_sigkill_while_publishing_every_reader_sees_the_old_result(cap, old_result, capsys):
+    import signal
+
+    out, before = old_result
+    proc, _ = _run_until_paused(cap, out)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=60)
+    left = {p.name for p in out.iterdir()}
+    assert ".dora_publish.json" in left  # the journal says the folder is mid-publish
+    rc = cli_main(["evaluate", str(cap), str(out)])
+    assert rc == 0 and "previous result is back" in capsys.readouterr().err
+    assert snapshot(out) == before
+
+
+def test_stale_staging_of_dead_processes_is_removed_by_the_next_run(cap, old_result):
+    import subprocess
+
+    out, _ = old_result
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    stale = out / f".dora_staging_{dead.pid}_1"
+    stale.mkdir()
+    (stale / "diffuse_albedo.png").write_bytes(b"half")
+    assert cli_main(["reconstruct", str(cap), "--out", str(out), "--seed", "2", "--force"] + FAST) == 0
+    assert not [p.name for p in out.iterdir() if p.name.startswith(".dora")]
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["settings"]["seed"] == 2
+
+
+# ============================================================================ lighting: never an estimate passed off as given
+
+
+def test_estimated_lighting_is_named_in_the_report_and_summary_and_never_written_to_the_capture(cap, tmp_path,
+                                                                                             capsys):
+    import warnings
+
+    lt = json.loads((cap / "lighting.json").read_text())
+    (cap / "lighting.json").write_text(json.dumps({"transfer": lt.get("transfer", "srgb")}))  # flash and sh missing
+    before = snapshot(cap)
+    out = tmp_path / "est"
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        rc = cli_main(["reconstruct", str(cap), "--out", str(out)] + FAST)
+    printed = capsys.readouterr().out
+    assert rc == 0
+    ours = [w for w in caught if issubclass(w.category, UserWarning)]
+    assert not ours, [str(w.message) for w in ours]  # issue 16.5: no library warning for our own code
+    info = json.loads((out / "report.json").read_text())["lighting"]
+    assert info["given"] == ["transfer"] and sorted(info["estimated"]) == ["flash_intensity", "sh"]
+    assert set(info["defaults"]) == {"softplus_beta", "roughness"}
+    assert "estimated from the frames: flash_intensity, sh" in printed and "given by lighting.json: transfer" in printed
+    assert snapshot(cap) == before  # the estimate went to the result only
+    assert "sh" in json.loads((out / "lighting.json").read_text())
+
+
+def test_reconstruct_keeps_its_cache_out_of_the_capture_and_honours_cache_dir(cap, tmp_path):
+    out = tmp_path / "o"
+    assert cli_main(["reconstruct", str(cap), "--out", str(out), "--cache-dir", str(tmp_path / "cc")] + FAST) == 0
+    assert not (cap / ".dora_cache").exists()
+    assert len(list((tmp_path / "cc" / "gbuffers").glob("gbuffer_*.npz"))) >= 4
