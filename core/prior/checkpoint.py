@@ -24,7 +24,7 @@ from typing import Any
 import torch
 
 from ..api import DEMO_PRIOR  # one definition, importable without torch
-from ..errors import DoraError
+from ..errors import DoraError, describe
 from ..fileio import atomic_path
 from ..maps import LAYOUT
 from .config import PriorConfig
@@ -60,7 +60,7 @@ def _open(path: Path, what: str):
             meta = f.metadata() or {}
             tensors = {k: f.get_tensor(k) for k in f.keys()}
     except Exception as e:  # safetensors raises several error types for a broken header or file
-        raise DoraError(f"{path}: not a valid safetensors {what} ({type(e).__name__}: {e}). "
+        raise DoraError(f"{path}: not a valid safetensors {what} ({describe(e)}). "
                         "Fix: re-download or re-train it; pickled .pt/.ckpt files are not accepted.") from None
     return tensors, meta
 
