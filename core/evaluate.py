@@ -71,9 +71,9 @@ def normal_angle_deg(a: torch.Tensor, b: torch.Tensor, mask: np.ndarray) -> floa
     return float(torch.rad2deg(torch.acos(cos)).numpy()[mask].mean())
 
 
-def observed_texels(capture: Capture, frames: list[int], resolution: int) -> np.ndarray:
-    """bool [N, N]: texels seen by masked pixels of the given frames."""
-    gbs = rasterize_views(capture.mesh, [capture.frames[i].camera for i in frames], default_cache_dir())
+def observed_texels(capture: Capture, frames: list[int], resolution: int, cache_dir: Path | None = None) -> np.ndarray:
+    """bool [N, N]: texels seen by masked pixels of the given frames (cache_dir: the G-buffer folder)."""
+    gbs = rasterize_views(capture.mesh, [capture.frames[i].camera for i in frames], cache_dir or default_cache_dir())
     obs = np.zeros(resolution * resolution, bool)
     for i, gb in zip(frames, gbs):
         m = capture.load_mask(i)
@@ -153,7 +153,8 @@ def _warn(msg: str) -> None:
     print(f"dora: warning: {msg}", file=sys.stderr)
 
 
-def evaluate(capture_dir: str | Path, recon_dir: str | Path, max_views: int = 8) -> dict:
+def evaluate(capture_dir: str | Path, recon_dir: str | Path, max_views: int = 8,
+             cache_dir: str | Path | None = None) -> dict:
     recon_dir = Path(recon_dir)
     from .outdir import recover
 
@@ -179,7 +180,8 @@ def evaluate(capture_dir: str | Path, recon_dir: str | Path, max_views: int = 8)
     views = held if held else train[:max_views]
     out["image_metrics_on"] = "held-out views" if held else "training views (no --holdout was used)"
     ps, ss = [], []
-    renders = render_views(maps, capture, views, lighting)
+    cache = default_cache_dir(root=cache_dir)
+    renders = render_views(maps, capture, views, lighting, cache)
     for i, r in zip(views, renders):
         img = capture.load_image(i)
         m = capture.load_mask(i)
@@ -191,7 +193,7 @@ def evaluate(capture_dir: str | Path, recon_dir: str | Path, max_views: int = 8)
     out["ssim"] = float(np.mean(ss))
     out["per_view"] = [{"frame": i, "psnr": p, "ssim": s} for i, p, s in zip(views, ps, ss)]
 
-    obs = observed_texels(capture, train, n)
+    obs = observed_texels(capture, train, n, cache)
     out["observed_texel_fraction"] = float(obs.mean())
     if capture.gt_dir is not None:
         gt = read_maps(capture.gt_dir, resolution=n)
@@ -244,7 +246,7 @@ def check_json_target(path: Path | None) -> None:
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     check_json_target(args.json)
-    m = evaluate(args.capture, args.recon)
+    m = evaluate(args.capture, args.recon, cache_dir=args.cache_dir)
     print(format_metrics(m))
     if args.json:
         try:
@@ -294,6 +296,7 @@ def add_commands(sub) -> None:
     p.add_argument("capture", type=Path)
     p.add_argument("recon", type=Path, help="the output folder of `dora reconstruct`")
     p.add_argument("--json", type=Path, default=None, help="also write the metrics as JSON")
+    p.add_argument("--cache-dir", type=Path, default=None, help="rasterization cache folder (as dora reconstruct's)")
     p.set_defaults(func=_cmd_evaluate)
 
     d = sub.add_parser("demo", help="the main job on a built-in synthetic subject: synth -> reconstruct -> evaluate")
