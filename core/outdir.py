@@ -158,8 +158,8 @@ def publish(staging: Staging, names: tuple[str, ...] | list[str]) -> dict[str, P
     backup = out / f"{BACKUP_PREFIX}{os.getpid()}_{threading.get_ident()}"
     journal = {"pid": os.getpid(), "host": socket.gethostname(), "time": time.time(), "staging": src.name,
                "backup": backup.name, "files": names, "old": old}
-    _create_journal(out, journal)
     try:
+        _create_journal(out, journal)
         backup.mkdir(exist_ok=True)
         for n in sorted(old, key=lambda n: n != "report.json"):  # report.json goes aside first
             os.replace(out / n, backup / n)
@@ -168,7 +168,8 @@ def publish(staging: Staging, names: tuple[str, ...] | list[str]) -> dict[str, P
             os.replace(src / n, out / n)
     except BaseException:
         with _signals_deferred():
-            _roll_back(out, journal)
+            if _holds_journal(out, journal):  # not when it failed to get the journal (another publisher has it)
+                _roll_back(out, journal)
         raise
     with _signals_deferred():
         (out / JOURNAL).unlink()  # the commit
@@ -211,6 +212,14 @@ def _create_journal(out: Path, journal: dict) -> None:
     finally:
         with contextlib.suppress(OSError):
             tmp.unlink()
+
+
+def _holds_journal(out: Path, journal: dict) -> bool:
+    try:
+        j = json.loads((out / JOURNAL).read_text())
+    except (OSError, ValueError):
+        return False
+    return j.get("pid") == journal["pid"] and j.get("backup") == journal["backup"] and j.get("time") == journal["time"]
 
 
 def _hook(name: str) -> None:

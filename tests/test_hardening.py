@@ -475,3 +475,38 @@ def test_reconstruct_keeps_its_cache_out_of_the_capture_and_honours_cache_dir(ca
     assert cli_main(["reconstruct", str(cap), "--out", str(out), "--cache-dir", str(tmp_path / "cc")] + FAST) == 0
     assert not (cap / ".dora_cache").exists()
     assert len(list((tmp_path / "cc" / "gbuffers").glob("gbuffer_*.npz"))) >= 4
+
+
+def test_recovery_after_a_crash_at_every_rename_of_a_publish(tmp_path):
+    """Replays publish's renames up to each point a SIGKILL could stop it; recover() always restores the old."""
+    import subprocess
+
+    from dora_face.core import outdir
+
+    names = ["a.png", "b.exr", "new_only.json", "report.json"]
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    for k in range(0, 2 * len(names)):
+        out = tmp_path / f"out{k}"
+        staging = out / f".dora_staging_{dead.pid}_7"
+        backup = out / f".dora_previous_{dead.pid}_7"
+        staging.mkdir(parents=True)
+        backup.mkdir()
+        old = [n for n in names if n != "new_only.json"]
+        for n in old:
+            (out / n).write_text("old " + n)
+        (out / "mine.txt").write_text("the user's")
+        for n in names:
+            (staging / n).write_text("new " + n)
+        before = snapshot(out)
+        before = {k2: v for k2, v in before.items() if not k2.startswith(".dora")}
+        order = sorted(names, key=lambda n: n == "report.json")
+        journal = {"pid": dead.pid, "host": __import__("socket").gethostname(), "time": 1.0,
+                   "staging": staging.name, "backup": backup.name, "files": order, "old": old}
+        (out / ".dora_publish.json").write_text(json.dumps(journal))
+        steps = [(out / n, backup / n) for n in sorted(old, key=lambda n: n != "report.json")]
+        steps += [(staging / n, out / n) for n in order]
+        for src, dst in steps[:k]:
+            os.replace(src, dst)
+        assert outdir.recover(out) is not None
+        assert snapshot(out) == before, k
