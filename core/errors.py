@@ -11,8 +11,8 @@ import errno
 import signal
 from pathlib import Path
 
-# Where messages send people for the format: the repository has no website in its manifest, so the path
-# inside the repository (and inside the extension zip, which ships docs/capture_format.md).
+# Where messages send people for the format. blender_manifest.toml names no website, so this is the path in the
+# repository; once the project has a public URL, put docs/capture_format.md's URL here (every message uses this).
 FORMAT_DOC = "docs/capture_format.md"
 
 
