@@ -510,3 +510,27 @@ def test_recovery_after_a_crash_at_every_rename_of_a_publish(tmp_path):
             os.replace(src, dst)
         assert outdir.recover(out) is not None
         assert snapshot(out) == before, k
+
+
+def test_sigterm_while_sampling_exits_143_and_creates_no_output_folder(cap, tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    out = tmp_path / "never"
+    env = dict(os.environ,
+               PYTHONPATH=str(Path(__file__).resolve().parents[2]) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.Popen([sys.executable, "-m", "dora_face.core.cli", "reconstruct", str(cap), "--out", str(out)]
+                            + FAST + ["--steps", "100000"], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    seen = []
+    for line in proc.stdout:  # the progress bar appears once sampling runs
+        seen.append(line)
+        if "optimize:" in line:
+            break
+    proc.send_signal(signal.SIGTERM)
+    rest = proc.stdout.read()
+    rc = proc.wait(timeout=60)
+    assert rc == 143, "".join(seen) + rest
+    assert "stopped by SIGTERM" in rest and "Traceback" not in rest
+    assert not out.exists()
