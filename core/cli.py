@@ -24,6 +24,7 @@ COMMAND_MODULES = [
     "reconstruct",
     "evaluate",
     "prior.train",
+    "prior.import_prior",
     "prior.evaluate",
     "prior.procedural",
 ]

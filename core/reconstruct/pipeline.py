@@ -27,7 +27,7 @@ import torch
 from ..capture import LIGHTING_FIELDS, Capture, capture_fingerprint, load_capture
 from ..errors import Cancelled, CaptureError, DoraError, SettingsError
 from ..fileio import write_json
-from ..maps import LAYOUT, model_to_maps, write_maps
+from ..maps import LAYOUT, LAYOUTS, model_to_maps, write_maps
 from ..mesh import ICT_TEMPLATE_ID
 from ..raster import default_cache_dir, rasterize_views
 from ..render import Lights, PixelSet, observed_texels
@@ -107,7 +107,7 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
         resolution = resolution or int(prior.config.map_resolution)
     resolution = resolution or 1024
     if prior is not None:  # the tiling against the map and the U-Net, before any work
-        resolve_tiling(resolution, device.type, cfg.patch, cfg.pad, multiple=prior.config.downsampling,
+        resolve_tiling(resolution, device.type, cfg.patch, cfg.pad, prior.config, multiple=_size_multiple(prior),
                        no_overlap=cfg.no_overlap)
     train_idx, held_idx = capture.select_views(cfg.views, cfg.holdout)
     cache = default_cache_dir(root=cfg.cache_dir)
@@ -158,7 +158,7 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
         report_stage("write", f"writing maps to {cfg.out}")
         t = time.perf_counter()
         staging = publish.prepare(cfg.out)
-        maps = model_to_maps(x.cpu(), lighting.roughness)
+        maps = model_to_maps(x.cpu(), lighting.roughness, getattr(prior, "layout", None))
         write_maps(staging.path, maps)
         write_json(staging.path / "lighting.json", lighting.to_json())
         preview_path = staging.path / "preview.png"
@@ -195,6 +195,12 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
     return ReconstructResult(out_dir=Path(cfg.out), files=files, report=report, lighting=lighting.to_json())
 
 
+def _size_multiple(prior) -> int:
+    """Window sides must be multiples of this: our U-Net's config says it, an imported prior's network does."""
+    return int(getattr(prior.config, "downsampling", None) or getattr(getattr(prior, "net", None), "downsampling",
+                                                                      None) or 1)
+
+
 def _check_masks(capture: Capture, idx: list[int], masks: list) -> None:
     for i, m in zip(idx, masks):
         if m is not None and not m.any():
@@ -223,7 +229,7 @@ def _load_checked_prior(path: Path | None, device: torch.device):
 
     prior = load_prior(path, device=device)
     c = prior.config
-    if getattr(c, "layout", LAYOUT["id"]) != LAYOUT["id"]:
+    if getattr(c, "layout", LAYOUT["id"]) not in LAYOUTS:
         raise SettingsError(f"the prior {path or '(demo)'} was trained for the channel layout {c.layout!r}; this "
                             f"version reconstructs {LAYOUT['id']!r}. Retrain it with `dora train-prior`.")
     if getattr(c, "template_id", ICT_TEMPLATE_ID) != ICT_TEMPLATE_ID:
@@ -238,14 +244,19 @@ def _load_checked_prior(path: Path | None, device: torch.device):
 def _run_dps(cfg, prior, px, lights, resolution, roughness, *, emit, clock, cancel, device) -> SampleRun:
     from ..posterior import DPSSettings, PatchDPS
 
-    p, pad = resolve_tiling(resolution, device.type, cfg.patch, cfg.pad, multiple=prior.config.downsampling,
-                            no_overlap=cfg.no_overlap)
+    p, pad = resolve_tiling(resolution, device.type, cfg.patch, cfg.pad, prior.config,
+                            multiple=_size_multiple(prior), no_overlap=cfg.no_overlap)
     losses: list[float] = []
     step_times: list[dict] = []
     steps = cfg.steps or DEFAULT_DPS_STEPS
     s = DPSSettings(steps=steps, p=p, p_pad=pad, zeta=cfg.zeta, guidance=cfg.guidance, no_overlap=cfg.no_overlap,
                     blend=cfg.blend, seed=cfg.seed, roughness=roughness, bf16=_bf16_helps(device),
                     batch=4 if device.type == "cpu" else 8)
+    if s.bf16 and hasattr(prior, "set_weight_dtype"):  # an imported prior: a large network, bf16 weights
+        prior.set_weight_dtype(torch.bfloat16)
+    for k in ("sigma_min", "sigma_max"):  # an imported prior's own noise range (its config.json)
+        if getattr(prior.config, k, None):
+            setattr(s, k, float(getattr(prior.config, k)))
     dps = PatchDPS(prior, px, lights, resolution, s, device=device)
     t_start = time.perf_counter()
 
@@ -256,7 +267,7 @@ def _run_dps(cfg, prior, px, lights, resolution, roughness, *, emit, clock, canc
         el = time.perf_counter() - t_start
         preview = None
         if info.x0 is not None:
-            preview = _diffuse_preview(info.x0)
+            preview = _diffuse_preview(info.x0, getattr(prior, "layout", None))
         emit(Progress(stage="sample", step=done, total=steps, loss=info.loss, elapsed=clock.elapsed,
                       eta=el / done * (steps - done), preview=preview,
                       message=f"step {done}/{steps}, L_pho {info.loss:.4g}"))
