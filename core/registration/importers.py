@@ -1,7 +1,7 @@
 """Camera importers: COLMAP models, Metashape camera XML, nerfstudio / instant-ngp transforms.json.
 
 Every importer returns `ImportedCameras`: per frame the source image path and a
-`core.capture.Camera` in our convention (CAPTURE_FORMAT.md: camera-to-world,
+`core.capture.Camera` in our convention (docs/capture_format.md: camera-to-world,
 the camera looks along -Z with +Y up, pixel centres at +0.5). `write_capture_cameras`
 then copies the images into a capture folder and writes its transforms.json.
 

@@ -40,7 +40,7 @@ def skin_masks(template, mesh, cameras, progress=None) -> list[np.ndarray]:
 
 
 def write_masks(folder: str | Path, frames, masks: list[np.ndarray]) -> None:
-    """mask/<frame file name> (CAPTURE_FORMAT.md: the frame's own name; a JPEG frame gets a JPEG mask, which
+    """mask/<frame file name> (docs/capture_format.md: the frame's own name; a JPEG frame gets a JPEG mask, which
     the loader's > 127 threshold reads back exactly for a black/white image)."""
     folder = Path(folder)
     for fr, m in zip(frames, masks):
