@@ -5,7 +5,7 @@ ground-truth reflectance maps (core/prior/procedural.py), filmed by a handheld p
 +-70 deg, pitch +-25 deg, 35-45 cm from the face, slight roll, always facing
 the face) with the co-located flash plus a dim, asymmetric SH ambient, then
 sensor noise and 8-bit quantization. Rendering uses the project's renderer,
-i.e. exactly the image formation model of CAPTURE_FORMAT.md. Everything is
+i.e. exactly the image formation model of docs/capture_format.md. Everything is
 deterministic for a seed.
 
 Written as a capture folder (transforms.json, image/, mask/, mesh.obj,
@@ -148,6 +148,9 @@ def make_synthetic_capture(out: str | Path, cfg: SynthConfig | None = None, temp
     out = Path(out)
     if cfg.views < 1 or cfg.width < 16 or cfg.height < 16 or cfg.map_resolution < 16:
         raise SettingsError("synth: views >= 1, width/height >= 16 and map resolution >= 16 are required.")
+    if out.exists() and not out.is_dir():
+        raise SettingsError(f"{out} is a file, not a folder. Fix: give the name of the capture folder to write "
+                            "(it is created), not an existing file.")
     if out.exists() and any(out.iterdir()) and not force:
         raise SettingsError(f"{out} is not empty; pass --force to overwrite it, or choose another folder.")
     template = template or load_template()
@@ -221,7 +224,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
 def add_commands(sub) -> None:
     p = sub.add_parser("synth", help="write a synthetic capture with ground-truth maps",
-                       description="Write a synthetic capture folder (CAPTURE_FORMAT.md) with gt/ maps.")
+                       description="Write a synthetic capture folder (docs/capture_format.md) with gt/ maps.")
     p.add_argument("out", type=Path, help="output capture folder")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--views", type=int, default=30)

@@ -1,18 +1,21 @@
 """`reconstruct()`: capture folder -> reflectance maps (the engine behind core.api.reconstruct).
 
-Stages: load and validate the capture, pick V training views (and K held-out
-ones), rasterize them once (cached next to the capture), estimate the lighting
+Stages: check the settings and --out, load and validate the capture (every
+training frame and mask is decoded before anything is written), pick V training
+views (and K held-out ones), rasterize them once (cached in the user cache
+folder, core/cache.py), estimate the lighting
 when lighting.json lacks it (lighting.py), then either patch-level DPS with the
 prior (`method="dps"`, the product) or direct Adam optimization of the maps
 without a prior (`method="optimize"`, baseline.py), and write the contract's
-output files through a staging folder (publish.py).
+output files through a staging folder that publish.py (core/outdir.py) publishes
+all or nothing: the output folder holds the previous result or the complete new
+one, never a mix, whatever stops the run.
 """
 
 from __future__ import annotations
 
 import platform
 import resource
-import shutil
 import threading
 import time
 from dataclasses import asdict, dataclass, field
@@ -21,19 +24,19 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..capture import load_capture
-from ..errors import Cancelled, DoraError, SettingsError
+from ..capture import LIGHTING_FIELDS, Capture, capture_fingerprint, load_capture
+from ..errors import Cancelled, CaptureError, DoraError, SettingsError
 from ..fileio import write_json
 from ..maps import LAYOUT, LAYOUTS, model_to_maps, write_maps
 from ..mesh import ICT_TEMPLATE_ID
 from ..raster import default_cache_dir, rasterize_views
 from ..render import Lights, PixelSet, observed_texels
 from ..results import Progress, ProgressFn, ReconstructResult
-from ..settings import DEFAULT_DPS_STEPS, DEFAULT_OPTIMIZE_STEPS, ReconstructConfig, resolve_tiling
+from ..settings import DEFAULT_DPS_STEPS, DEFAULT_OPTIMIZE_STEPS, OUTPUT_FILES, ReconstructConfig, resolve_tiling
 from .baseline import LR, SMOOTHNESS, optimize_maps
 from .lighting import estimate_lighting
 from .preview import _diffuse_preview, write_preview
-from .publish import _prepare_output, _publish
+from . import publish
 
 
 @dataclass
@@ -83,6 +86,7 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
     """Run a reconstruction (see the module docstring). Raises DoraError subclasses for user mistakes and
     Cancelled when `cancel` is set; in both cases nothing is left in the output folder but what was there."""
     _check_settings(cfg)
+    publish.check_target(cfg.out, cfg.capture, cfg.force, OUTPUT_FILES)
     clock = _Clock()
     emit = progress or (lambda p: None)
 
@@ -102,17 +106,23 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
         prior = _load_checked_prior(cfg.prior, device)
         resolution = resolution or int(prior.config.map_resolution)
     resolution = resolution or 1024
+    if prior is not None:  # the tiling against the map and the U-Net, before any work
+        resolve_tiling(resolution, device.type, cfg.patch, cfg.pad, prior.config, multiple=_size_multiple(prior),
+                       no_overlap=cfg.no_overlap)
     train_idx, held_idx = capture.select_views(cfg.views, cfg.holdout)
-    staging = _prepare_output(cfg.out, cfg.force)
+    cache = default_cache_dir(root=cfg.cache_dir)
+    # every frame and mask is decoded here, before anything is written: a damaged file fails now
+    images = [capture.load_image(i) for i in train_idx]
+    masks = [capture.load_mask(i) for i in train_idx]
+    _check_masks(capture, train_idx, masks)
+    for i in held_idx:
+        capture.load_image(i)
+    clock.mark("load", t)
+    staging = None
     try:
-        images = [capture.load_image(i) for i in train_idx]
-        masks = [capture.load_mask(i) for i in train_idx]
-        clock.mark("load", t)
-
         report_stage("raster", f"rasterizing {len(train_idx)} views (once; cached)")
         t = time.perf_counter()
-        gbs = rasterize_views(capture.mesh, [capture.frames[i].camera for i in train_idx],
-                              default_cache_dir(capture.folder))
+        gbs = rasterize_views(capture.mesh, [capture.frames[i].camera for i in train_idx], cache)
         px = PixelSet.from_gbuffers(gbs, images, masks, device=device)
         del gbs, images
         if int(px.mask.sum()) == 0:
@@ -121,12 +131,17 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
         clock.mark("raster", t)
 
         t = time.perf_counter()
-        lighting_info: dict = {"source": "lighting.json"}
+        lighting_info: dict = {"source": "lighting.json", "estimated": []}
         lighting = capture.lighting
         if not lighting.complete:
             report_stage("lighting", "estimating the lighting from the frames")
             lighting, lighting_info = estimate_lighting(px, lighting, seed=cfg.seed, cancel=cancel)
             lighting_info["source"] = "estimated"
+        given = list(capture.lighting.given)
+        # where each lighting.json field came from, so that an estimate never passes for a measurement
+        lighting_info = {"given": given, "estimated": lighting_info["estimated"],
+                         "defaults": [f for f in LIGHTING_FIELDS if f not in given
+                                      and f not in lighting_info["estimated"]]} | lighting_info
         lights = Lights.from_lighting(lighting, device=device)
         clock.mark("lighting", t)
 
@@ -142,15 +157,17 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
 
         report_stage("write", f"writing maps to {cfg.out}")
         t = time.perf_counter()
+        staging = publish.prepare(cfg.out)
         maps = model_to_maps(x.cpu(), lighting.roughness, getattr(prior, "layout", None))
-        write_maps(staging, maps)
-        write_json(staging / "lighting.json", lighting.to_json())
-        preview_path = staging / "preview.png"
-        write_preview(preview_path, maps, capture, train_idx, held_idx, lighting)
+        write_maps(staging.path, maps)
+        write_json(staging.path / "lighting.json", lighting.to_json())
+        preview_path = staging.path / "preview.png"
+        write_preview(preview_path, maps, capture, train_idx, held_idx, lighting, cache_dir=cache)
         clock.mark("write", t)
         report = {
             "dora_face_version": _version(),
             "capture": str(Path(cfg.capture).resolve()),
+            "capture_fingerprint": capture_fingerprint(cfg.capture),
             "method": cfg.method,
             "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()} | settings_used,
             "resolution": resolution,
@@ -168,13 +185,27 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
                         "cpu": platform.processor() or platform.machine()},
             "texels_observed": int(observed_texels(px, resolution).sum()),
         }
-        write_json(staging / "report.json", report)
-        files = _publish(staging, Path(cfg.out))
+        write_json(staging.path / "report.json", report)
+        files = publish.publish(staging, OUTPUT_FILES)
     except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
+        if staging is not None:
+            staging.discard()  # and OUT itself when this run created it
         raise
     emit(Progress(stage="done", message=f"done in {clock.elapsed:.0f} s", elapsed=clock.elapsed))
     return ReconstructResult(out_dir=Path(cfg.out), files=files, report=report, lighting=lighting.to_json())
+
+
+def _size_multiple(prior) -> int:
+    """Window sides must be multiples of this: our U-Net's config says it, an imported prior's network does."""
+    return int(getattr(prior.config, "downsampling", None) or getattr(getattr(prior, "net", None), "downsampling",
+                                                                      None) or 1)
+
+
+def _check_masks(capture: Capture, idx: list[int], masks: list) -> None:
+    for i, m in zip(idx, masks):
+        if m is not None and not m.any():
+            raise CaptureError(capture.frames[i].mask_path, "the mask is all black: no skin pixel to fit.",
+                               "paint the skin white (> 127), or delete the mask to use every pixel the mesh covers.")
 
 
 def _version() -> str:
@@ -213,7 +244,8 @@ def _load_checked_prior(path: Path | None, device: torch.device):
 def _run_dps(cfg, prior, px, lights, resolution, roughness, *, emit, clock, cancel, device) -> SampleRun:
     from ..posterior import DPSSettings, PatchDPS
 
-    p, pad = resolve_tiling(resolution, device.type, cfg.patch, cfg.pad, prior.config)
+    p, pad = resolve_tiling(resolution, device.type, cfg.patch, cfg.pad, prior.config,
+                            multiple=_size_multiple(prior), no_overlap=cfg.no_overlap)
     losses: list[float] = []
     step_times: list[dict] = []
     steps = cfg.steps or DEFAULT_DPS_STEPS

@@ -1,9 +1,9 @@
-"""Cameras: a CAPTURE_FORMAT.md pinhole camera as a Blender camera plus render size and pixel aspect.
+"""Cameras: a docs/capture_format.md pinhole camera as a Blender camera plus render size and pixel aspect.
 
 With sensor fit HORIZONTAL and sensor width S, Blender maps a camera-space
 point to the pixel x = w/2 + lens/S * w * X/-Z - shift_x * w, and in y (up)
 with a pixel aspect ycor = aspect_y / aspect_x: y_up = h/2 + lens/S * w / ycor * Y/-Z
-- shift_y * w / ycor. Matching CAPTURE_FORMAT's x = cx + fl_x X/-Z and
+- shift_y * w / ycor. Matching docs/capture_format.md's x = cx + fl_x X/-Z and
 y_down = cy - fl_y Y/-Z (y_up = h - y_down) gives (derived in docs/blender.md)
 
     lens = fl_x * S / w,   ycor = fl_x / fl_y,
@@ -20,7 +20,7 @@ SENSOR_WIDTH = 36.0  # mm; any value works, only lens / sensor_width matters
 
 def camera_params(w: int, h: int, fl_x: float, fl_y: float, cx: float, cy: float,
                   sensor_width: float = SENSOR_WIDTH) -> dict:
-    """Blender camera and render settings that reproduce a pinhole camera of CAPTURE_FORMAT.md."""
+    """Blender camera and render settings that reproduce a pinhole camera of docs/capture_format.md."""
     ycor = fl_x / fl_y  # = pixel_aspect_y / pixel_aspect_x
     if ycor >= 1.0:
         aspect_x, aspect_y = 1.0, ycor

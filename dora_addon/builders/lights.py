@@ -2,7 +2,7 @@
 
 Cycles' point light of power P (W) has the radiant intensity P / (4 pi) (measured in
 tests/test_blender_consistency.py: a Lambertian plane under a point light reads P / (4 pi) / d^2 / pi),
-and CAPTURE_FORMAT's flash term is L / d^2 * f * cos, so P = 4 pi L.
+and docs/capture_format.md's flash term is L / d^2 * f * cos, so P = 4 pi L.
 """
 
 from __future__ import annotations

@@ -46,7 +46,10 @@ CONFIDENCE_OUTPUT_NODE = "DoRA confidence output"
 
 def find_map_files(folder: str | Path) -> dict[str, tuple[Path, str]]:
     """role -> (file, colour space) for the maps present in an output folder (with "confidence" if there)."""
+    from ...core.outdir import recover
+
     folder = Path(folder)
+    recover(folder)  # a publish cut short by SIGKILL is undone first: never a mix of two runs
     out: dict[str, tuple[Path, str]] = {}
     for role, (stem, cs) in MAP_ROLES.items():
         png = folder / f"{stem}.png"
@@ -57,7 +60,7 @@ def find_map_files(folder: str | Path) -> dict[str, tuple[Path, str]]:
     missing = [MAP_ROLES[r][0] + ".png" for r in ("diffuse", "specular", "normal") if r not in out]
     if missing:
         raise DoraError(f"{folder}: no {', '.join(missing)} found. Fix: choose the folder a reconstruction wrote "
-                        "(file names as in CAPTURE_FORMAT.md, 'Reflectance maps').")
+                        "(file names as in docs/capture_format.md, 'Reflectance maps').")
     conf = folder / f"{CONFIDENCE[0]}.png"
     if conf.is_file():
         out["confidence"] = (conf, CONFIDENCE[1])
