@@ -14,7 +14,7 @@ Array conventions
   linear diffuse); it declares its layout and model_to_maps / maps_to_model
   take it, so the sampler, renderer and files treat every prior alike.
 
-Files follow the table in CAPTURE_FORMAT.md ("Reflectance maps").
+Files follow the table in docs/capture_format.md ("Reflectance maps").
 """
 
 from __future__ import annotations
@@ -186,7 +186,7 @@ def read_map(folder: str | Path, name: str, resolution: int | None = None, requi
         if not required:
             return None
         raise DoraError(f"{folder}: no {stem}.png/.exr/.tif found. Fix: add the {name} map "
-                        f"(file names as in CAPTURE_FORMAT.md, 'Reflectance maps').")
+                        f"(file names as in docs/capture_format.md, 'Reflectance maps').")
     a = read_image(path)
     if a.shape[0] != a.shape[1]:
         raise DoraError(f"{path}: the map is {a.shape[1]}x{a.shape[0]}; maps must be square (the UV tile). "

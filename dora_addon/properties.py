@@ -7,6 +7,9 @@ read from core/settings.py (torch-free), the one definition the CLI and batch.py
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import bpy
 from bpy.props import (BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty)
 
@@ -17,20 +20,33 @@ _default = core_settings.default_of
 STUDIO_HDRIS = ["forest", "city", "courtyard", "interior", "night", "studio", "sunrise", "sunset"]
 
 
+def default_views(capture: Path, most: int) -> int:
+    """Views = 0 in the panel: all of the capture's frames, at most `most` (the core's default).
+
+    Counted from transforms.json without loading anything; when it cannot be read, `most`, and the
+    core then reports what is wrong with the file.
+    """
+    try:
+        frames = json.loads((capture / "transforms.json").read_text()).get("frames")
+    except (OSError, ValueError, AttributeError):
+        return most
+    return max(1, min(most, len(frames))) if isinstance(frames, list) and frames else most
+
+
 def _mesh_poll(self, obj):
     return obj.type == "MESH"
 
 
 def _update_world(self, context):
     # Live HDRI strength/rotation: only touches our own world, if it exists.
-    from . import scene
+    from .builders import worlds
 
-    scene.update_world_settings(context.scene)
+    worlds.update_world_settings(context.scene)
 
 
 class DORA_PG_settings(bpy.types.PropertyGroup):
     capture_dir: StringProperty(name="Capture", subtype="DIR_PATH",
-                                description="Capture folder with transforms.json, image/, mesh.obj (CAPTURE_FORMAT.md)")
+                                description="Capture folder with transforms.json, image/, mesh.obj (docs/capture_format.md)")
     target: PointerProperty(name="Face", type=bpy.types.Object, poll=_mesh_poll,
                             description="The face object that receives the material (set by Import Capture)")
     output_dir: StringProperty(name="Output", subtype="DIR_PATH",
@@ -54,7 +70,8 @@ class DORA_PG_settings(bpy.types.PropertyGroup):
     pad: IntProperty(name="Pad", default=-1, min=-1, description="Patch padding p_pad; -1: default")
     zeta: FloatProperty(name="Zeta'", default=_default("zeta"), min=0.0, soft_max=30.0,
                         description="Guidance step size zeta' (zeta_t = zeta' / sqrt(L_pho))")
-    views: IntProperty(name="Views", default=_default("views"), min=1, description="Training views V, sampled uniformly")
+    views: IntProperty(name="Views", default=0, min=0,
+                       description=f"Training views V, sampled uniformly; 0: all frames, at most {_default('views')}")
     seed: IntProperty(name="Seed", default=_default("seed"), min=0)
     overwrite: BoolProperty(name="Overwrite", default=True,
                             description="Replace earlier maps in the output folder (the images update in place)")
@@ -78,7 +95,7 @@ class DORA_PG_settings(bpy.types.PropertyGroup):
             patch=self.patch or None,
             pad=None if self.pad < 0 else self.pad,
             zeta=self.zeta,
-            views=self.views,
+            views=self.views or default_views(Path(capture), _default("views")),
             seed=self.seed,
             device=device,
             threads=threads or None,

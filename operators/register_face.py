@@ -6,7 +6,8 @@ from __future__ import annotations
 import bpy
 
 from ..core.errors import DoraError
-from ..dora_addon import jobs, preferences, scene
+from ..dora_addon import jobs, preferences
+from ..dora_addon.builders import importer
 from ._common import abspath, report_later
 
 
@@ -33,7 +34,7 @@ def import_result(capture_dir, ict_dir):
     def on_done(job, report):
         from ..core.capture import load_capture
 
-        result = scene.import_capture(bpy.context, load_capture(capture_dir, ict_dir=ict_dir))
+        result = importer.import_capture(bpy.context, load_capture(capture_dir, ict_dir=ict_dir))
         bpy.context.scene.dora.target = result.face
         job.message = (f"{report['frames_used']} frames used, reprojection error median "
                        f"{report['residual_px']['median']:.1f} px; imported {result.face.name}")
