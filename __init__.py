@@ -68,6 +68,19 @@ def _timers():
     return (jobs._tick, *preferences.TIMERS, *install_dependencies.TIMERS)
 
 
+def _use_blender_cache_dir() -> None:
+    """Installed as an extension, the G-buffer cache lives in the extension's user folder (kept across updates,
+    removed with the extension), unless $DORA_CACHE_DIR names one."""
+    import os
+
+    import bpy
+
+    from .core import cache
+
+    if __package__.startswith("bl_ext.") and not os.environ.get(cache.CACHE_ENV):
+        cache.set_cache_root(bpy.utils.extension_path_user(__package__, path="cache", create=True))
+
+
 def register() -> None:
     import bpy
 
@@ -77,6 +90,7 @@ def register() -> None:
         return
     deps.add_site_packages()
     deps.status(refresh=True)
+    _use_blender_cache_dir()
     try:
         for cls in classes():
             bpy.utils.register_class(cls)
