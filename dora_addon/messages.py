@@ -34,7 +34,7 @@ FIELD_LABELS: dict[str, tuple[str, str]] = {
     "ict_dir": ("ICT Template Folder", "preferences"),
 }
 # ReconstructConfig fields Blender does not show (the CLI and batch.py have them): their flags stay as they are.
-NOT_IN_BLENDER = {"holdout", "no_overlap", "blend", "preview_every"}
+NOT_IN_BLENDER = {"holdout", "no_overlap", "blend", "preview_every", "cache_dir"}  # cache: the extension folder
 # CLI flag (without "--") -> field, and the choices of the fields that have some: read from core/settings.py,
 # which generates the CLI's options from the same fields.
 FLAG_FIELDS = {(f.metadata.get("flag") or "--" + f.name.replace("_", "-"))[2:]: f.name
