@@ -19,22 +19,46 @@ COMMAND_MODULES = [
     "bench",
     "reconstruct",
     "evaluate",
-    "prior.train",
-    "prior.evaluate",
-    "prior.procedural",
 ]
+# The training wing (dora_face.training, outside core: absent from the extension zip): make-dataset,
+# train-prior, eval-prior. Imported by name so that core never imports it.
+TRAINING_COMMANDS = {
+    "training.procedural": ["make-dataset"],
+    "training.train": ["train-prior"],
+    "training.prior_eval": ["eval-prior"],
+}
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dora", description="DoRA Face Capture: facial appearance capture at home.")
+    parser.missing = {}  # training commands whose package is absent: command -> error message
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMAND_MODULES:
         importlib.import_module(f"{__package__}.{name}").add_commands(sub)
+    root = __package__.rpartition(".")[0]  # dora_face
+    for name, commands in TRAINING_COMMANDS.items():
+        try:
+            module = importlib.import_module(f"{root}.{name}")
+        except ModuleNotFoundError as e:
+            if e.name not in (f"{root}.training", f"{root}.{name}"):
+                raise  # a missing dependency of training/, not training/ itself
+            for command in commands:
+                sub.add_parser(command, help="(needs the training package of a source checkout)")
+                parser.missing[command] = (
+                    f"{command}: the training package ({name.replace('.', '/')}.py) is not installed here (the "
+                    "Blender extension ships without it). Fix: run it from a source checkout (pip install -e .).")
+        else:
+            module.add_commands(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in parser.missing:  # before parsing: its options are unknown here
+        print(f"dora: error: {parser.missing[argv[0]]}", file=sys.stderr)
+        return 2
+    args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except Cancelled as e:

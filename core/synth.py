@@ -1,7 +1,7 @@
 """Synthetic captures with known truth (`dora synth`).
 
 A subject is the ICT template with a random identity and procedural
-ground-truth reflectance maps (core/prior/procedural.py), filmed by a handheld phone sweep (yaw about
+ground-truth reflectance maps (core/skin/), filmed by a handheld phone sweep (yaw about
 +-70 deg, pitch +-25 deg, 35-45 cm from the face, slight roll, always facing
 the face) with the co-located flash plus a dim, asymmetric SH ambient, then
 sensor noise and 8-bit quantization. Rendering uses the project's renderer,
@@ -181,9 +181,9 @@ def make_synthetic_capture(out: str | Path, cfg: SynthConfig | None = None, temp
 
 def ground_truth_maps(template: Template, resolution: int, seed: int) -> Maps:
     """The subject's true maps: the procedural Light-Stage-like skin of the prior's training data
-    (core/prior/procedural.py), at seeds the demo prior never saw (training uses seeds from 0 upward;
+    (core/skin/), at seeds the demo prior never saw (training uses seeds from 0 upward;
     synthetic subjects use 10^6 + seed)."""
-    from .prior.procedural import generate_subject
+    from .skin import generate_subject
 
     return generate_subject(1_000_000 + int(seed), resolution, template)
 

@@ -8,9 +8,9 @@ from dora_face.core.errors import DoraError
 from dora_face.core.fileio import write_exr, write_png
 from dora_face.core.maps import Maps, maps_to_model, uv_grid, write_maps
 from dora_face.core.prior.config import get_config
-from dora_face.core.prior.dataset import (ScanDataset, crop_coverage, face_mask, load_subject, patch_origin,
+from dora_face.training.dataset import (ScanDataset, crop_coverage, face_mask, load_subject, patch_origin,
                                           reference_uvs)
-from dora_face.core.prior.toydata import toy_subject, write_toy_dataset
+from dora_face.training.toydata import toy_subject, write_toy_dataset
 
 N = 128
 

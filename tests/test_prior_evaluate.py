@@ -9,11 +9,11 @@ import torch
 from dora_face.core.cli import main as dora_main
 from dora_face.core.prior.checkpoint import save_prior
 from dora_face.core.prior.config import get_config
-from dora_face.core.prior.dataset import REGIONS
+from dora_face.training.dataset import REGIONS
 from dora_face.core.prior.edm import Prior
-from dora_face.core.prior.evaluate import (radial_power_spectrum, redness, sample_grid, sample_regions, specular,
+from dora_face.training.prior_eval import (radial_power_spectrum, redness, sample_grid, sample_regions, specular,
                                            spectrum_distance)
-from dora_face.core.prior.toydata import write_toy_dataset
+from dora_face.training.toydata import write_toy_dataset
 
 
 def randomized(cond, seed=0):

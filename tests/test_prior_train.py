@@ -14,10 +14,10 @@ from safetensors.torch import load_file
 from dora_face.core.errors import SettingsError
 from dora_face.core.prior.checkpoint import load_prior, load_train_state, read_metadata, train_state_path
 from dora_face.core.prior.config import get_config
-from dora_face.core.prior.dataset import ScanDataset
+from dora_face.training.dataset import ScanDataset
 from dora_face.core.prior.edm import Prior
-from dora_face.core.prior.toydata import write_toy_dataset
-from dora_face.core.prior.train import TrainOptions, _validation_batch, ema_decay, train, validation_loss
+from dora_face.training.toydata import write_toy_dataset
+from dora_face.training.train import TrainOptions, _validation_batch, ema_decay, train, validation_loss
 
 
 @pytest.fixture(scope="module")
@@ -89,7 +89,7 @@ WORKER = textwrap.dedent("""
     import os, sys
     import torch
     from safetensors.torch import save_file
-    from dora_face.core.prior.train import TrainOptions, train
+    from dora_face.training.train import TrainOptions, train
     data, out = sys.argv[1], sys.argv[2]
     res = train(TrainOptions(data=data, out=out + "/ddp.safetensors", preset="tiny", steps=6, batch=8,
                              log_every=3, sample_every=0, val_every=0, progress=False, bf16=False))

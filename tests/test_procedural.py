@@ -1,4 +1,4 @@
-"""The procedural skin generator (core.prior.procedural): determinism, ranges, regional
+"""The procedural skin generator (core/skin, datasets in training/procedural.py): determinism, ranges, regional
 content at the template's landmarks, the normal's sign convention, datasets and the CLI."""
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from dora_face.core.errors import SettingsError
 from dora_face.core.fileio import read_image
 from dora_face.core.maps import read_maps
 from dora_face.core.mesh import load_template
-from dora_face.core.prior import procedural as P
+from dora_face.training import procedural as P
 
 RES = 256
 SEEDS = range(6)

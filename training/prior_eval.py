@@ -21,7 +21,6 @@ Also the sample grid used in training and the docs (`sample_grid`).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import tempfile
@@ -30,12 +29,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..errors import DoraError
-from ..fileio import srgb_to_linear, write_image_8bit
-from ..maps import LAYOUT, uv_grid
-from ..sampling import initial_noise, karras_sigmas, sample_ddim
+from ..core.fileio import srgb_to_linear, write_image_8bit
+from ..core.maps import LAYOUT, uv_grid
+from ..core.sampling import initial_noise, karras_sigmas, sample_ddim
+from ..core.prior.edm import Prior
 from .dataset import REGIONS, ScanDataset, patch_origin, reference_uvs
-from .edm import Prior
 
 # ----------------------------------------------------------------------------- sampling
 
@@ -273,12 +271,9 @@ def format_report(res: dict, prior: Prior, data_desc: str) -> str:
 
 
 def heldout_procedural(n_subjects: int, resolution: int, seed: int, folder: Path) -> Path:
-    """Write n procedural subjects (seeds distinct from training) for evaluation; needs core.prior.procedural."""
-    try:
-        from .procedural import write_dataset
-    except ImportError:
-        raise DoraError("no --data given and the procedural generator (core/prior/procedural.py) is not "
-                        "available. Fix: pass --data with held-out subject folders.") from None
+    """Write n procedural subjects (seeds distinct from training) for evaluation."""
+    from .procedural import write_dataset
+
     write_dataset(folder, n_subjects, resolution=resolution, seed=seed, progress=False)
     return folder
 
@@ -303,7 +298,7 @@ def add_commands(sub) -> None:
 
 
 def _cmd_eval(args) -> int:
-    from .checkpoint import DEMO_PRIOR, load_prior
+    from ..core.prior.checkpoint import DEMO_PRIOR, load_prior
 
     torch.manual_seed(args.seed)
     prior = load_prior(args.ckpt, device=args.device)
@@ -320,7 +315,7 @@ def _cmd_eval(args) -> int:
     write_grid(grid, res["samples"], res["real"])
     print(f"sample grid: {grid}")
     if args.json:
-        from ..fileio import write_json
+        from ..core.fileio import write_json
 
         write_json(args.json, {k: v for k, v in res.items() if k not in ("samples", "real")})
     return 0

@@ -1,7 +1,7 @@
 """Training the prior: `dora train-prior DATA_DIR --out CKPT` (one process or many, one code path).
 
     dora train-prior data/procedural --out runs/demo.safetensors --config demo
-    torchrun --nproc_per_node=2 -m dora_face.core.prior.train data/procedural --out runs/demo.safetensors
+    torchrun --nproc_per_node=2 -m dora_face.training.train data/procedural --out runs/demo.safetensors
 
 Recipe (k-diffusion's, scaled down): AdamW, linear learning-rate warm-up then
 constant, gradient-norm clipping, EMA of the weights with k-diffusion's
@@ -44,11 +44,11 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from ..errors import DoraError, SettingsError
-from .checkpoint import load_train_state, save_prior, save_train_state, train_state_path
-from .config import PRESETS, get_config
+from ..core.errors import DoraError, SettingsError
+from ..core.prior.checkpoint import load_train_state, save_prior, save_train_state, train_state_path
+from ..core.prior.config import PRESETS, get_config
+from ..core.prior.edm import Prior
 from .dataset import ScanDataset
-from .edm import Prior
 
 
 @dataclass
@@ -253,7 +253,7 @@ def train(opts: TrainOptions) -> dict:
             bar.write(f"step {step}: saved {out}" + (" (final)" if final else ""))
 
     def grid() -> None:
-        from .evaluate import real_regions, sample_regions, write_grid
+        from .prior_eval import real_regions, sample_regions, write_grid
 
         samples = sample_regions(ema, 4, seed=opts.seed, steps=opts.sample_steps, bf16=opts.bf16)
         real = real_regions(data, subjects=range(min(4, len(data))))
@@ -378,7 +378,7 @@ def add_commands(sub) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m dora_face.core.prior.train", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m dora_face.training.train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     _add_args(p)
     args = p.parse_args(argv)

@@ -1,4 +1,4 @@
-"""Size, FLOPs and speed of a prior: `python -m dora_face.core.prior.benchmark [--config demo]`.
+"""Size, FLOPs and speed of a prior: `python -m dora_face.training.benchmark [--config demo]`.
 
 Prints the parameter count, the FLOPs of one forward pass (torch's
 FlopCounterMode: matmuls, convolutions and attention, 2 FLOPs per
@@ -20,10 +20,10 @@ import argparse
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from ..bench import best_time
-from ..maps import uv_grid
-from .config import PRESETS, get_config
-from .edm import Prior
+from ..core.bench import best_time
+from ..core.maps import uv_grid
+from ..core.prior.config import PRESETS, get_config
+from ..core.prior.edm import Prior
 
 
 def forward_flops(prior: Prior, size: int) -> int:
@@ -57,7 +57,7 @@ def time_pass(prior: Prior, batch: int, size: int, mode: str, bf16: bool, reps: 
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m dora_face.core.prior.benchmark", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m dora_face.training.benchmark", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="demo", choices=sorted(PRESETS))
     p.add_argument("--sizes", default="8x64,1x320", help="comma-separated BATCHxSIZE cases")

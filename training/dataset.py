@@ -25,9 +25,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..errors import DoraError
-from ..maps import MAP_FILES, Maps, find_map_file, maps_to_model, read_map, resample, uv_grid
-from .config import PriorConfig
+from ..core.errors import DoraError
+from ..core.maps import MAP_FILES, Maps, find_map_file, maps_to_model, read_map, resample, uv_grid
+from ..core.prior.config import PriorConfig
 
 REQUIRED = ("diffuse", "specular", "normal")
 
@@ -72,8 +72,8 @@ def load_subject(folder: str | Path, resolution: int) -> torch.Tensor:
 
 def face_mask(resolution: int, template=None) -> torch.Tensor:
     """bool [N, N]: texels inside the template's UV layout (core.raster.uv_coverage)."""
-    from ..mesh import load_template
-    from ..raster import uv_coverage
+    from ..core.mesh import load_template
+    from ..core.raster import uv_coverage
 
     template = template or load_template()
     return torch.from_numpy(uv_coverage(template.mesh, resolution))
@@ -180,7 +180,7 @@ def reference_uvs(template=None) -> dict[str, tuple[float, float]]:
     middle (between 57 and 66); forehead: above the brows by the brow-eye
     distance; cheek: below the eye (36-41), halfway to the mouth corner (48).
     """
-    from ..mesh import load_template
+    from ..core.mesh import load_template
 
     lm = np.asarray((template or load_template()).landmark_uvs, dtype=np.float64)
     brows = lm[17:27].mean(0)

@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from ..maps import Maps, uv_grid, write_maps
+from ..core.maps import Maps, uv_grid, write_maps
 
 
 def toy_subject(resolution: int, seed: int, symmetric: bool = False, regions: dict | None = None) -> Maps:

@@ -1,4 +1,4 @@
-"""The training curve as a PNG, drawn with Pillow: `python -m dora_face.core.prior.plots NAME.loss.csv OUT.png`.
+"""The training curve as a PNG, drawn with Pillow: `python -m dora_face.training.plots NAME.loss.csv OUT.png`.
 
 Reads the loss log that `dora train-prior` writes (step, loss, val_loss, ...)
 and draws the training loss (thin, grey: mean over each log interval), its
@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..fileio import write_image_8bit
+from ..core.fileio import write_image_8bit
 
 
 def read_log(path: str | Path) -> dict[str, np.ndarray]:
@@ -75,7 +75,7 @@ def plot_loss(path: str | Path, out: str | Path, width: int = 720, height: int =
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m dora_face.core.prior.plots", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m dora_face.training.plots", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("log", type=Path)
     p.add_argument("out", type=Path)

@@ -1,0 +1,84 @@
+"""The training wing apart from the shipped model (issue 13.4): the generator split by feature gives the same maps
+bit for bit as the one-file generator it replaced; the extension zip holds core/skin but not training/, and there
+the training commands fail with a one-line message; nothing shipped imports training/."""
+
+from __future__ import annotations
+
+import importlib.util
+import subprocess
+import sys
+import zipfile
+
+import pytest
+import torch
+
+import blender_support as bs
+from dora_face.core import skin
+from dora_face.core.mesh import load_template
+
+# The last commit with the one-file generator, core/prior/procedural.py.
+BEFORE_SPLIT = "39ff889ded10fee2afe8ccd2cc496336e4f8e644"
+
+
+def _old_generator():
+    """core/prior/procedural.py as it was at BEFORE_SPLIT, imported from git history as a module of
+    dora_face.core.prior (its relative imports of errors, fileio, maps and mesh resolve to today's core)."""
+    try:
+        src = subprocess.run(["git", "-C", str(bs.REPO), "show", f"{BEFORE_SPLIT}:core/prior/procedural.py"],
+                             capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError) as e:
+        pytest.skip(f"the pre-split generator is not in this checkout's git history ({e}); "
+                    "the check needs a clone of the repository")
+    name = "dora_face.core.prior._procedural_before_split"
+    spec = importlib.util.spec_from_loader(name, loader=None)
+    mod = importlib.util.module_from_spec(spec)
+    mod.__package__ = "dora_face.core.prior"
+    sys.modules[name] = mod  # its dataclasses look their module up there
+    exec(compile(src, f"{BEFORE_SPLIT[:7]}:core/prior/procedural.py", "exec"), mod.__dict__)
+    return mod
+
+
+# seed 34: stubble, freckles, age spots, marionette lines (wrinkles 1.0); seed 7: no stubble, freckles, 4 moles
+@pytest.mark.parametrize("seed,res", [(34, 96), (7, 64)])
+def test_split_generator_is_bit_identical_to_the_one_file_generator(seed, res):
+    old = _old_generator()
+    template = load_template()
+    a, b = old.generate(seed, res, template), skin.generate(seed, res, template)
+    assert a.params.to_json() == b.params.to_json()
+    for field in ("diffuse", "specular", "normal", "roughness"):
+        x, y = getattr(a.maps, field), getattr(b.maps, field)
+        assert x.dtype == y.dtype and torch.equal(x, y), field
+    for field in ("height", "melanin", "blood"):
+        assert torch.equal(getattr(a, field), getattr(b, field)), field
+
+
+def test_nothing_shipped_imports_training():
+    from test_architecture import PKG, _graph
+
+    graph = _graph()[0]
+    assert f"{PKG}.training.train" in graph  # the graph sees the package
+    bad = [f"{m} imports {d}" for m, d_all in graph.items() if not m.startswith(f"{PKG}.training")
+           for d in d_all if d.startswith(f"{PKG}.training")]
+    assert not bad, bad
+
+
+def test_zip_ships_the_generator_but_not_training_and_the_commands_say_so(tmp_path):
+    z = bs.build_zip(tmp_path / "dist", tool="python")
+    names = zipfile.ZipFile(z).namelist()
+    assert "core/skin/generator.py" in names and "core/synth.py" in names
+    assert not [n for n in names if n.startswith("training/")]
+    assert not [n for n in names if n.startswith("core/prior/") and n.rsplit("/", 1)[-1] in
+                ("procedural.py", "dataset.py", "train.py", "evaluate.py", "plots.py", "benchmark.py", "toydata.py")]
+    root = tmp_path / "installed"
+    zipfile.ZipFile(z).extractall(root / "dora_face")
+    code = ("import sys; sys.path.insert(0, sys.argv[1]); from dora_face.core import cli, skin; "
+            "assert skin.generate_subject(1, 16).diffuse.shape == (3, 16, 16); "
+            "sys.exit(cli.main(sys.argv[2:]))")
+    for argv, command in ((["train-prior", "data", "--out", "x.safetensors"], "train-prior"),
+                          (["make-dataset", "--procedural", "2", "out"], "make-dataset"),
+                          (["eval-prior"], "eval-prior")):
+        r = subprocess.run([sys.executable, "-c", code, str(root), *argv], capture_output=True, text=True)
+        assert r.returncode == 2, r.stderr
+        err = r.stderr.strip()
+        assert "\n" not in err and "Traceback" not in err, err
+        assert err.startswith(f"dora: error: {command}: the training package") and "Fix:" in err, err
