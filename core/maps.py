@@ -9,13 +9,16 @@ Array conventions
   tangent-space normals (MikkTSpace, OpenGL: +X along increasing u, +Y along
   increasing v, +Z out); `Maps.roughness` [1, N, N] in [0, 1].
 - The prior works on 7 "model" channels in [-1, 1] (LAYOUT): diffuse sRGB
-  encoded then scaled, specular linear then scaled, normal xyz as is.
+  encoded then scaled, specular linear then scaled, normal xyz as is. A prior
+  may declare its own per-channel affine on top (`ModelSpace`, from its config's
+  `channel_scale` / `channel_center`): the conversions below apply it when given.
 
 Files follow the table in CAPTURE_FORMAT.md ("Reflectance maps").
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -72,19 +75,67 @@ class Maps:
 # ----------------------------------------------------------------------------- model space
 
 
-def maps_to_model(maps: Maps) -> torch.Tensor:
-    """[7, N, N] in [-1, 1]: the prior's data channels (LAYOUT)."""
+@dataclass(frozen=True)
+class ModelSpace:
+    """A prior's own channel scaling on top of LAYOUT: x_prior = (x_layout - center) * scale, per channel.
+
+    In LAYOUT units the specular variation and the normal's fine detail are a
+    few hundredths, so a denoiser trained with one loss over all channels
+    spends its capacity on the diffuse map; a scale > 1 on those channels
+    (with a center near their mean, so the values stay near [-1, 1]) weighs
+    them up in the training loss, and makes the prior's noise schedule reach
+    them at the same sigmas as the diffuse detail. Priors without
+    `channel_scale` in their config have no ModelSpace (None): nothing changes.
+    """
+
+    scale: tuple[float, ...]
+    center: tuple[float, ...]
+
+    def __post_init__(self):
+        if len(self.scale) != N_CHANNELS or len(self.center) != N_CHANNELS:
+            raise ValueError(f"ModelSpace needs {N_CHANNELS} scales and centers (LAYOUT channels), "
+                             f"got {len(self.scale)} and {len(self.center)}")
+        if not all(math.isfinite(v) and v > 0 for v in self.scale):
+            raise ValueError(f"ModelSpace scales must be finite and > 0, got {self.scale}")
+
+    @staticmethod
+    def of(prior_or_config) -> "ModelSpace | None":
+        """The ModelSpace a prior (or its PriorConfig) declares, or None (the plain LAYOUT)."""
+        cfg = getattr(prior_or_config, "config", prior_or_config)
+        scale = getattr(cfg, "channel_scale", None)
+        if scale is None:
+            return None
+        center = getattr(cfg, "channel_center", None)
+        return ModelSpace(tuple(float(v) for v in scale),
+                          tuple(float(v) for v in center) if center is not None else (0.0,) * len(scale))
+
+    def _view(self, v, x: torch.Tensor) -> torch.Tensor:
+        return torch.tensor(v, dtype=x.dtype, device=x.device).view(N_CHANNELS, 1, 1)  # broadcasts over [B, 7, H, W]
+
+    def to_prior(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self._view(self.center, x)) * self._view(self.scale, x)
+
+    def to_standard(self, x: torch.Tensor) -> torch.Tensor:
+        return x / self._view(self.scale, x) + self._view(self.center, x)
+
+
+def maps_to_model(maps: Maps, space: ModelSpace | None = None) -> torch.Tensor:
+    """[7, N, N] in [-1, 1]: the prior's data channels (LAYOUT), then the prior's own `space` if given."""
     d = linear_to_srgb(maps.diffuse) * 2 - 1
     s = maps.specular.clamp(0, 1) * 2 - 1
-    return torch.cat([d, s, maps.normal], dim=0)
+    x = torch.cat([d, s, maps.normal], dim=0)
+    return x if space is None else space.to_prior(x)
 
 
-def model_to_maps(x: torch.Tensor, roughness: torch.Tensor | float = DEFAULT_ROUGHNESS) -> Maps:
+def model_to_maps(x: torch.Tensor, roughness: torch.Tensor | float = DEFAULT_ROUGHNESS,
+                  space: ModelSpace | None = None) -> Maps:
     """Inverse of maps_to_model, differentiable; works on `[7, H, W]` or `[B, 7, H, W]`.
 
-    Values outside [-1, 1] are clamped and normals renormalized, so any model
-    output renders to a physically valid material.
+    Values outside [-1, 1] (after undoing `space`) are clamped and normals
+    renormalized, so any model output renders to a physically valid material.
     """
+    if space is not None:
+        x = space.to_standard(x)
     d = srgb_to_linear(((x[..., 0:3, :, :] + 1) * 0.5).clamp(0, 1))
     s = ((x[..., 3:4, :, :] + 1) * 0.5).clamp(0, 1)
     n = F.normalize(x[..., 4:7, :, :], dim=-3, eps=1e-6)

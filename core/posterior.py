@@ -40,7 +40,7 @@ from typing import Callable
 import torch
 
 from .errors import Cancelled, SettingsError
-from .maps import model_to_maps, uv_grid
+from .maps import ModelSpace, model_to_maps, uv_grid
 from .render import Lights, Patch, PatchRenderer, PixelSet
 from .sampling import ddim_step, initial_noise, karras_sigmas
 from .settings import DEFAULT_ROUGHNESS, DEFAULT_ZETA
@@ -174,9 +174,10 @@ def guidance_scale(sigma: float, sigma_next: float, guidance: str) -> float:
     return math.sqrt((1 + sigma**2) * (1 + sigma_next**2))
 
 
-def material_from_model(x0: torch.Tensor, roughness: float) -> torch.Tensor:
-    """[B, 7, h, w] model space -> [B, 8, h, w] renderer material (c, s, t, r)."""
-    m = model_to_maps(x0, roughness)
+def material_from_model(x0: torch.Tensor, roughness: float, space: ModelSpace | None = None) -> torch.Tensor:
+    """[B, 7, h, w] model space (the prior's own `space`, if it declares one) -> [B, 8, h, w] renderer material
+    (c, s, t, r)."""
+    m = model_to_maps(x0, roughness, space)
     return torch.cat([m.diffuse, m.specular, m.normal, m.roughness], dim=-3)
 
 
@@ -188,6 +189,7 @@ class PatchDPS:
         if px.target is None:
             raise ValueError("the PixelSet needs targets (frames)")
         self.denoiser = denoiser
+        self.space = ModelSpace.of(denoiser)  # None unless the prior declares its own channel scaling
         self.px = px
         self.lights = lights
         self.n = resolution
@@ -219,7 +221,7 @@ class PatchDPS:
 
     def patch_losses(self, x0p: torch.Tensor, ids: list[int]) -> torch.Tensor:
         """[B] L_pho of each patch's clean estimate (sum of squared errors over its masked pixels)."""
-        mat = material_from_model(x0p.to(self.px.normal.dtype), self.s.roughness)
+        mat = material_from_model(x0p.to(self.px.normal.dtype), self.s.roughness, self.space)
         out = []
         for b, k in enumerate(ids):
             idx = self.renderer.pixels(k)
@@ -294,13 +296,16 @@ class PatchDPS:
 
     def run(self, callback: Callable[[StepInfo, torch.Tensor], None] | None = None,
             cancel: threading.Event | None = None, x0_every: int = 0) -> torch.Tensor:
-        """Sample the posterior; returns the final map [7, N, N] in model space."""
+        """Sample the posterior; returns the final map [7, N, N] in model space (LAYOUT: a prior's own
+        channel scaling is undone here and in the callback's x0)."""
         x = self.initial()
         steps = len(self.sigmas) - 1
         for i in range(steps):
             want = x0_every > 0 and (i % x0_every == 0 or i == steps - 1)
             x, info = self.step(x, i, want_x0=want, cancel=cancel)
             if callback is not None:
+                if self.space is not None and info.x0 is not None:
+                    info.x0 = self.space.to_standard(info.x0)
                 callback(info, x)
-        return x
+        return x if self.space is None else self.space.to_standard(x)
 

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from ..core.errors import DoraError
-from ..core.maps import MAP_FILES, Maps, find_map_file, maps_to_model, read_map, resample, uv_grid
+from ..core.maps import MAP_FILES, Maps, ModelSpace, find_map_file, maps_to_model, read_map, resample, uv_grid
 from ..core.prior.config import PriorConfig
 
 REQUIRED = ("diffuse", "specular", "normal")
@@ -102,6 +102,9 @@ class ScanDataset:
                  progress: bool = False):
         self.root = Path(root)
         self.config = config
+        # kept in LAYOUT units (the uint8 packing and the mirror's sign flip assume them); crops are mapped to
+        # the prior's own channel scaling, if its config declares one, as they leave
+        self.space = ModelSpace.of(config)
         self.n, self.p = config.map_resolution, config.patch_size
         self.folders = subject_folders(self.root)
         it = self.folders
@@ -144,12 +147,13 @@ class ScanDataset:
                 "valid_positions": len(self.positions)}
 
     def subject(self, i: int) -> torch.Tensor:
-        """[7, N, N] float32 model-space maps of subject i."""
+        """[7, N, N] float32 model-space maps of subject i (LAYOUT units, without a channel scaling)."""
         return self._unpack(self._data[i])
 
     # ------------------------------------------------------------------ crops
     def crop(self, i: int, row0: int, col0: int, mirror: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
-        """(x [7, p, p] float32, uv [2, p, p]) of subject i at (row0, col0); mirrored as described above."""
+        """(x [7, p, p] float32, uv [2, p, p]) of subject i at (row0, col0); mirrored as described above; in the
+        prior's model space (LAYOUT, then the config's channel scaling if any)."""
         p, n = self.p, self.n
         if not (0 <= row0 <= n - p and 0 <= col0 <= n - p):
             raise ValueError(f"crop at ({row0}, {col0}) leaves the {n}x{n} map")
@@ -157,7 +161,14 @@ class ScanDataset:
         x = self._unpack(self._data[i][:, row0:row0 + p, src:src + p])
         if mirror:
             x = mirror_crop(x)
+        if self.space is not None:
+            x = self.space.to_prior(x)
         return x, uv_grid(n, row0, col0, p)
+
+    def use_config(self, config: PriorConfig) -> None:
+        """Switch to a config that differs only in its channel scaling (train-prior's `--channel-scale auto`
+        measures the data first)."""
+        self.config, self.space = config, ModelSpace.of(config)
 
     def sample(self, batch: int, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """A random batch (x [B, 7, p, p], uv [B, 2, p, p]) of valid crops."""
@@ -166,6 +177,27 @@ class ScanDataset:
         flip = torch.rand(batch, generator=generator) < self.config.mirror
         xs, uvs = zip(*(self.crop(int(s), int(r), int(c), bool(f)) for s, (r, c), f in zip(subj, pos, flip)))
         return torch.stack(xs), torch.stack(uvs)
+
+
+def propose_channel_space(data: ScanDataset, crops: int = 512, max_scale: float = 8.0,
+                          seed: int = 0) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """(channel_scale, channel_center) for PriorConfig, measured on the data: every channel's patch detail
+    (std of a crop about its own mean, averaged over random crops) is brought up to the diffuse channels'
+    mean detail, by a scale from 1 (never shrink) to `max_scale`; the center is the channel's mean over
+    the crops, so the scaled values stay near [-1, 1]. Diffuse keeps scale 1 and center 0: its detail is
+    the reference, and the sampler's previews show it unchanged.
+    """
+    g = torch.Generator().manual_seed(seed)
+    subj = torch.randint(len(data), (crops,), generator=g)
+    pos = data.positions[torch.randint(len(data.positions), (crops,), generator=g)]
+    xs = torch.stack([data._unpack(data._data[int(s)][:, int(r):int(r) + data.p, int(c):int(c) + data.p])
+                      for s, (r, c) in zip(subj, pos)]).double()            # [K, 7, p, p], LAYOUT units
+    detail = (xs - xs.mean(dim=(2, 3), keepdim=True)).pow(2).mean(dim=(2, 3)).sqrt().mean(0)   # [7]
+    ref = float(detail[0:3].mean())
+    scale = (ref / detail.clamp_min(1e-8)).clamp(1.0, max_scale)
+    center = xs.mean(dim=(0, 2, 3))
+    scale[0:3], center[0:3] = 1.0, 0.0
+    return tuple(round(float(v), 4) for v in scale), tuple(round(float(v), 4) for v in center)
 
 
 # ----------------------------------------------------------------------------- reference positions

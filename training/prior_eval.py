@@ -10,6 +10,9 @@ real patches of held-out subjects at the same positions:
   next to the same distance between real patches of two halves of the
   subjects (the noise floor) and between real patches of this region and of
   the other regions (what "wrong region" costs);
+- calibration: how often a sampled patch's level or contrast falls outside
+  the range of the real patches there, per channel, next to the rate a
+  calibrated sampler gives (`calibration`);
 - the UV-conditioning effect: lip minus forehead redness (chromaticity
   r / (r + g + b) of the linear diffuse albedo) and specular albedo, for
   samples and for real patches. A `cond=none` prior cannot show it: its
@@ -30,7 +33,7 @@ import numpy as np
 import torch
 
 from ..core.fileio import srgb_to_linear, write_image_8bit
-from ..core.maps import LAYOUT, uv_grid
+from ..core.maps import LAYOUT, ModelSpace, uv_grid
 from ..core.sampling import initial_noise, karras_sigmas, sample_ddim
 from ..core.prior.edm import Prior
 from .dataset import REGIONS, ScanDataset, patch_origin, reference_uvs
@@ -52,7 +55,7 @@ def region_uv_patches(config, regions=REGIONS, template=None) -> dict[str, tuple
 @torch.no_grad()
 def sample_regions(prior: Prior, n: int, seed: int = 0, steps: int = 32, regions=REGIONS,
                    bf16: bool = True, batch: int = 40, template=None) -> dict[str, torch.Tensor]:
-    """region -> [n, 7, p, p] float32 samples (deterministic DDIM from seeded noise).
+    """region -> [n, 7, p, p] float32 samples (deterministic DDIM from seeded noise), in LAYOUT units.
 
     Paired design: sample i of every region starts from the same noise, so
     differences between regions come from the condition alone (for a
@@ -71,7 +74,10 @@ def sample_regions(prior: Prior, n: int, seed: int = 0, steps: int = 32, regions
         with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16):
             out.append(sample_ddim(prior, x[i:i + batch], sigmas, extra_args={"uv": uv[i:i + batch]}).float())
     prior.train(was_training)
-    xs = torch.cat(out).cpu().clamp(-1, 1)
+    xs = torch.cat(out).cpu()
+    if (space := ModelSpace.of(prior)) is not None:  # statistics and pictures in LAYOUT units
+        xs = space.to_standard(xs)
+    xs = xs.clamp(-1, 1)
     return {r: xs[k * n:(k + 1) * n] for k, r in enumerate(regions)}
 
 
@@ -91,6 +97,8 @@ def real_regions(data: ScanDataset, regions=REGIONS, subjects=None, jitter: int 
                 dr, dc = (torch.randint(-jitter, jitter + 1, (2,), generator=g).tolist() if jitter else (0, 0))
                 xs.append(data.crop(s, min(max(row0 + dr, 0), lim), min(max(col0 + dc, 0), lim))[0])
         out[r] = torch.stack(xs)
+        if data.space is not None:  # LAYOUT units, as sample_regions gives
+            out[r] = data.space.to_standard(out[r])
     return out
 
 
@@ -196,6 +204,28 @@ def _diff(a: torch.Tensor, b: torch.Tensor) -> tuple[float, float]:
     return float(d.mean()), se
 
 
+def calibration(samples: torch.Tensor, real: torch.Tensor) -> dict:
+    """How often a sampled patch falls outside the truth's range, per channel.
+
+    For each patch, its level (mean over the patch) and its contrast (std over
+    the patch), per channel; the truth's range is [min, max] of that statistic
+    over the real patches of the same region. `outside_mean[c]` and
+    `outside_std[c]` are the fractions of samples outside it. A calibrated
+    sampler draws patches exchangeable with the real ones, and then a draw
+    falls outside the min..max of n real patches with probability 2 / (n + 1)
+    (`expected`); much more means the prior's samples leave the data's range
+    (too pale, too glossy, too rough a normal), much less that they huddle
+    inside it (too little variety).
+    """
+    out = {"n_samples": len(samples), "n_real": len(real), "expected": 2.0 / (len(real) + 1)}
+    for name, stat in (("mean", lambda x: x.mean(dim=(2, 3))), ("std", lambda x: x.std(dim=(2, 3)))):
+        s, t = stat(samples.double()), stat(real.double())                     # [n, 7], [m, 7]
+        lo, hi = t.min(0).values, t.max(0).values
+        out[f"outside_{name}"] = ((s < lo) | (s > hi)).double().mean(0).tolist()
+        out[f"real_{name}_range"] = [lo.tolist(), hi.tolist()]
+    return out
+
+
 def evaluate(prior: Prior, data: ScanDataset, n: int = 16, seed: int = 0, steps: int = 32,
              bf16: bool = True, per_subject: int = 4, template=None) -> dict:
     """All the numbers `dora eval-prior` prints, as a dict (plus the samples and real patches)."""
@@ -219,6 +249,7 @@ def evaluate(prior: Prior, data: ScanDataset, n: int = 16, seed: int = 0, steps:
             "mean_abs_err": float((s.mean(dim=(0, 2, 3)) - t.mean(dim=(0, 2, 3))).abs().mean()),
             "mean_abs_err_nearest_other_region": min(
                 float((s.mean(dim=(0, 2, 3)) - real[o].mean(dim=(0, 2, 3))).abs().mean()) for o in REGIONS if o != r),
+            "calibration": calibration(s, t),
         }
     effect = {}
     for name, fn in (("redness", redness), ("specular", specular)):
@@ -250,6 +281,14 @@ def format_report(res: dict, prior: Prior, data_desc: str) -> str:
     for r, v in res["regions"].items():
         lines.append(f"  {r:9s} {v['mean_abs_err']:9.4f} {v['mean_abs_err_nearest_other_region']:24.4f} "
                      f"{v['psd_sample_vs_real']:9.3f} {v['psd_real_vs_real']:19.3f} {v['psd_other_regions_vs_real']:14.3f}")
+    cal = next(iter(res["regions"].values()))["calibration"]
+    lines += ["", f"calibration: fraction of samples whose patch mean (level) / patch std (contrast) falls outside "
+              f"the range of the {cal['n_real']} real patches of the region (calibrated: about "
+              f"{cal['expected']:.3f}; more: samples leave the data's range, less: too little variety)"]
+    for r, v in res["regions"].items():
+        c = v["calibration"]
+        lines.append(f"  {r:9s} " + "  ".join(f"{short[k]:>4s} {c['outside_mean'][k]:.2f}/{c['outside_std'][k]:.2f}"
+                                               for k in range(7)))
     lines += ["", "UV-conditioning effect (lip minus forehead, paired: same noise for samples, same subject for "
               "real patches; +- standard error):"]
     for name, label in (("redness", "redness r/(r+g+b)"), ("specular", "specular albedo")):

@@ -18,7 +18,7 @@ from ..core.errors import SettingsError
 from ..core.fileio import linear_to_srgb, write_image_8bit, write_json
 from ..core.maps import Maps, write_maps
 from ..core.mesh import Template, load_template
-from ..core.skin import SubjectParams, generate, generate_subject, height_to_normal, sample_params
+from ..core.skin import VARIANTS, SubjectParams, generate, generate_subject, height_to_normal, sample_params
 
 # recorded in params.json and dataset.json: which generator made the maps
 GENERATOR = generate.__module__.rpartition(".")[0]
@@ -31,7 +31,7 @@ __all__ = ["write_dataset", "make_dataset", "contact_sheet", "closeups", "write_
 
 
 def write_dataset(out_dir: str | Path, n: int, resolution: int = 1024, seed: int = 0, force: bool = False,
-                  template: Template | None = None, progress: bool = True) -> list[Path]:
+                  template: Template | None = None, progress: bool = True, variant: str = "demo") -> list[Path]:
     """Write `n` subjects as scan folders `out_dir/subject_000/` .. and `out_dir/dataset.json`; returns the folders.
 
     Each folder holds the contract's 16-bit PNG maps (diffuse_albedo, specular_albedo,
@@ -48,6 +48,9 @@ def write_dataset(out_dir: str | Path, n: int, resolution: int = 1024, seed: int
     if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or not 16 <= resolution <= 8192:
         raise SettingsError(f"--resolution {resolution!r}: must be an integer from 16 to 8192. "
                             "Fix: pass e.g. --resolution 1024 (the default).")
+    if variant not in VARIANTS:
+        raise SettingsError(f"--variant {variant!r}: choose one of {', '.join(VARIANTS)} (demo: the shipped "
+                            "prior's distribution; broad: wider specular, relief, tones, hair, blemishes, makeup).")
     if out.exists() and not out.is_dir():
         raise SettingsError(f"{out}: exists and is not a folder. Fix: choose another output folder.")
     if out.is_dir() and any(out.iterdir()):
@@ -69,12 +72,14 @@ def write_dataset(out_dir: str | Path, n: int, resolution: int = 1024, seed: int
         tmp = out / f".{folder.name}.tmp"
         if tmp.exists():
             shutil.rmtree(tmp)
-        subj = generate(seed + k, resolution, template)
+        subj = generate(seed + k, resolution, template, variant=variant)
         write_maps(tmp, subj.maps, exr=False)
-        write_json(tmp / "params.json", {"generator": GENERATOR, "resolution": resolution, **subj.params.to_json()})
+        extra = {"variant": variant} if variant != "demo" else {}  # demo files as before the variants existed
+        write_json(tmp / "params.json", {"generator": GENERATOR, "resolution": resolution, **extra,
+                                         **subj.params.to_json()})
         tmp.rename(folder)
         folders.append(folder)
-    write_json(out / "dataset.json", {"generator": GENERATOR, "kind": "procedural", "subjects": n,
+    write_json(out / "dataset.json", {"generator": GENERATOR, "kind": "procedural", "variant": variant, "subjects": n,
                                       "resolution": resolution, "first_seed": seed,
                                       "template": str(template.folder.name)})
     return folders
@@ -184,7 +189,8 @@ def _cmd_make_dataset(args: argparse.Namespace) -> int:
     if args.contact_sheet is not None and Path(args.contact_sheet).suffix.lower() not in (".png", ".jpg", ".jpeg"):
         raise SettingsError(f"--contact-sheet {args.contact_sheet}: the sheet is an image. "
                             "Fix: give a file name ending in .png or .jpg.")
-    folders = write_dataset(args.out, args.procedural, resolution=args.resolution, seed=args.seed, force=args.force)
+    folders = write_dataset(args.out, args.procedural, resolution=args.resolution, seed=args.seed, force=args.force,
+                            variant=args.variant)
     print(f"wrote {len(folders)} subjects at {args.resolution}x{args.resolution} to {args.out}")
     if args.contact_sheet is not None:
         from ..core.maps import read_maps
@@ -196,7 +202,8 @@ def _cmd_make_dataset(args: argparse.Namespace) -> int:
 
 
 def add_commands(sub) -> None:
-    """`dora make-dataset --procedural N OUT [--resolution R] [--seed S] [--force] [--contact-sheet PNG]`."""
+    """`dora make-dataset --procedural N OUT [--resolution R] [--seed S] [--force] [--contact-sheet PNG]
+    [--variant demo|broad]`."""
     p = sub.add_parser("make-dataset", help="write a scan dataset folder (procedural subjects) for train-prior",
                        description="Write N procedural Light-Stage-like subjects as scan folders "
                                    "(diffuse_albedo.png, specular_albedo.png, normal.png, roughness.png, params.json).")
@@ -206,4 +213,7 @@ def add_commands(sub) -> None:
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the first subject (default 0)")
     p.add_argument("--force", action="store_true", help="overwrite subjects in a non-empty OUT")
     p.add_argument("--contact-sheet", type=Path, metavar="PNG", help="also write a contact sheet of the first 16")
+    p.add_argument("--variant", choices=VARIANTS, default="demo",
+                   help="demo: the shipped prior's distribution (default); broad: wider specular level and "
+                        "contrast, normal detail amplitude and scale, all tones, hair, blemishes, makeup")
     p.set_defaults(func=_cmd_make_dataset)

@@ -48,7 +48,7 @@ from ..core.errors import DoraError, SettingsError
 from ..core.prior.checkpoint import load_train_state, save_prior, save_train_state, train_state_path
 from ..core.prior.config import PRESETS, get_config
 from ..core.prior.edm import Prior
-from .dataset import ScanDataset
+from .dataset import ScanDataset, propose_channel_space
 
 
 @dataclass
@@ -73,6 +73,10 @@ class TrainOptions:
     max_minutes: float | None = None  # stop (and save) after this much training wall time
     threads: int | None = None
     progress: bool = True
+    # the prior's own per-channel scaling (PriorConfig.channel_scale/center, core.maps.ModelSpace): None or
+    # "off": none (LAYOUT as is, the demo prior's); "auto": measured on the data (dataset.propose_channel_space);
+    # or 7 comma-separated scales (centers then are the data's channel means, diffuse 0)
+    channel_scale: str | None = None
 
 
 def ema_decay(step: int, power: float, max_value: float) -> float:
@@ -150,6 +154,20 @@ def _data_description(data: ScanDataset) -> dict:
     return desc
 
 
+def _channel_space(spec: str, data: ScanDataset) -> dict:
+    """PriorConfig fields for `--channel-scale auto` or `--channel-scale s1,...,s7`."""
+    scale, center = propose_channel_space(data)
+    if spec != "auto":
+        try:
+            scale = tuple(float(v) for v in spec.split(","))
+        except ValueError:
+            scale = ()
+        if len(scale) != data.config.channels or not all(math.isfinite(v) and v > 0 for v in scale):
+            raise SettingsError(f"--channel-scale {spec}: give 'auto', 'off' or {data.config.channels} "
+                                "comma-separated scales > 0 (LAYOUT order: dR,dG,dB,spec,nx,ny,nz).")
+    return {"channel_scale": scale, "channel_center": center}
+
+
 def train(opts: TrainOptions) -> dict:
     """Train (or resume); returns a summary dict (with the modules: "prior" = EMA, "model" = raw weights).
 
@@ -187,6 +205,12 @@ def train(opts: TrainOptions) -> dict:
     local_batch = batch // world
 
     data = ScanDataset(opts.data, config, progress=is_main and opts.progress)
+    if state is None and opts.channel_scale not in (None, "off"):
+        config = config.replace(**_channel_space(opts.channel_scale, data))
+        data.use_config(config)
+        if is_main:
+            print(f"train-prior: channel scale {list(config.channel_scale)}, center {list(config.channel_center)}",
+                  file=sys.stderr)
     config.data_description = _data_description(data)
 
     torch.manual_seed(opts.seed)  # identical initial weights on every rank (DDP also broadcasts them)
@@ -359,6 +383,10 @@ def _add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=None, help="CPU threads per process (default: torch's)")
     p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True, help="bf16 autocast")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no tqdm bar")
+    p.add_argument("--channel-scale", default=None, metavar="auto|off|S1,..,S7",
+                   help="the prior's own per-channel model-space scale, recorded in the checkpoint "
+                        "(default off: the LAYOUT as is; auto: bring specular and normal detail up to the "
+                        "diffuse detail, measured on the data); ignored when resuming")
 
 
 def _run(args) -> int:

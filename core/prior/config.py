@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -61,6 +62,10 @@ class PriorConfig:
     min_coverage: float = 0.75  # reject crops whose face (UV mask) coverage is lower (eye, mouth slits, borders)
     mirror: float = 0.5  # probability of the u -> 1 - u mirror augmentation (the ICT layout is symmetric)
     data_storage: str = "float16"  # "float16" | "uint8": how the dataset keeps maps in memory
+    # ---- the prior's own channel scaling on top of LAYOUT (core.maps.ModelSpace): x = (x_layout - center) * scale.
+    # None (the default, and every checkpoint written before it existed): plain LAYOUT.
+    channel_scale: tuple[float, ...] | None = None
+    channel_center: tuple[float, ...] | None = None
     # ---- description of the data the weights were trained on (filled in by train-prior)
     data_description: dict[str, Any] = field(default_factory=dict)
 
@@ -69,6 +74,10 @@ class PriorConfig:
         self.depths = tuple(int(d) for d in self.depths)
         self.attn = tuple(bool(a) for a in self.attn)
         self.betas = tuple(float(b) for b in self.betas)
+        if self.channel_scale is not None:
+            self.channel_scale = tuple(float(v) for v in self.channel_scale)
+        if self.channel_center is not None:
+            self.channel_center = tuple(float(v) for v in self.channel_center)
         self.validate()
 
     # ------------------------------------------------------------------ checks
@@ -87,6 +96,16 @@ class PriorConfig:
             raise SettingsError("PriorConfig.pe_octaves must be >= 0.")
         if self.data_storage not in ("float16", "uint8"):
             raise SettingsError("PriorConfig.data_storage must be 'float16' or 'uint8'.")
+        if self.channel_center is not None and self.channel_scale is None:
+            raise SettingsError("PriorConfig.channel_center needs channel_scale too (or neither).")
+        for name in ("channel_scale", "channel_center"):
+            v = getattr(self, name)
+            if v is not None and len(v) != self.channels:
+                raise SettingsError(f"PriorConfig.{name} has {len(v)} values; it needs one per channel "
+                                    f"({self.channels}, LAYOUT order).")
+        if self.channel_scale is not None and not all(math.isfinite(v) and v > 0 for v in self.channel_scale):
+            raise SettingsError(f"PriorConfig.channel_scale {list(self.channel_scale)}: every scale must be a "
+                                "finite number > 0.")
 
     @property
     def downsampling(self) -> int:
@@ -99,6 +118,9 @@ class PriorConfig:
         for k, v in d.items():
             if isinstance(v, tuple):
                 d[k] = list(v)
+        for k in ("channel_scale", "channel_center"):  # off: written as before they existed (older versions read it)
+            if d[k] is None:
+                del d[k]
         return d
 
     def to_json(self) -> str:

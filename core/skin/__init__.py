@@ -34,10 +34,10 @@ Conventions
 
 Layout: one module per feature, each a function of the subject's `Canvas`
 (canvas.py: resolution, landmark layout, parameters, keyed noise): params
-(sampled parameters), colour (chromophores -> albedo), regions (soft masks from
+(sampled parameters; the demo and broad variants), colour (chromophores -> albedo), regions (soft masks from
 the landmarks), lips, hair (brows, stubble, lashes), spots (freckles, moles,
 capillaries), relief (pores, furrows, wrinkles, anatomy), surface (height ->
-normal); generator.compose() puts them together. primitives.py holds the
+normal), makeup (broad variant); generator.compose() puts them together. primitives.py holds the
 building blocks (noise, dots, strokes, curves).
 
 This package ships in the extension (core/synth.py makes the demo subject's
@@ -47,9 +47,9 @@ command live in training/procedural.py, outside the zip.
 
 from .colour import chromophores_to_albedo
 from .generator import Subject, generate, generate_subject
-from .params import SubjectParams, sample_params
+from .params import VARIANTS, Look, SubjectParams, sample_params
 from .primitives import fbm, lattice_noise, splat, strokes, voronoi_edges
 from .surface import height_to_normal
 
-__all__ = ["SubjectParams", "Subject", "sample_params", "generate", "generate_subject", "height_to_normal",
+__all__ = ["VARIANTS", "Look", "SubjectParams", "Subject", "sample_params", "generate", "generate_subject", "height_to_normal",
            "chromophores_to_albedo", "lattice_noise", "fbm", "voronoi_edges", "splat", "strokes"]

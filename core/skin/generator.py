@@ -12,13 +12,14 @@ from ..maps import DEFAULT_ROUGHNESS, Maps
 from ..mesh import Template, load_template
 from .canvas import Canvas, Layout
 from .colour import chromophores_to_albedo, luminance
-from .hair import beard_mask, brow_hairs, lash_lines, stubble
+from . import makeup
+from .hair import beard_mask, brow_hairs, hairline, lash_lines, stubble
 from .lips import lip_distance, lip_lines, mouth_line
 from .params import SubjectParams, sample_params
 from .primitives import ASPECT, TDT, blob, gauss_blur, smoothstep
 from .regions import regions
 from .relief import anatomy, furrows, pores, wrinkles
-from .spots import spots
+from .spots import blemishes, spots
 from .surface import height_to_normal
 
 @dataclass
@@ -32,32 +33,47 @@ class Subject:
     params: SubjectParams
 
 
-def generate_subject(seed: int, resolution: int = 1024, template: Template | None = None) -> Maps:
+def generate_subject(seed: int, resolution: int = 1024, template: Template | None = None,
+                     variant: str = "demo") -> Maps:
     """The reflectance maps of procedural subject `seed` at `resolution` (deterministic)."""
-    return generate(seed, resolution, template).maps
+    return generate(seed, resolution, template, variant=variant).maps
 
 
 
 def generate(seed: int, resolution: int = 1024, template: Template | None = None,
-             params: SubjectParams | None = None) -> Subject:
-    """Generate subject `seed` with its intermediate fields (see module docstring).
+             params: SubjectParams | None = None, variant: str = "demo") -> Subject:
+    """Generate subject `seed` with its intermediate fields (see the package docstring).
 
     `params` overrides the sampled parameters (e.g. to vary one of them); its
-    `.seed` keys the random streams.
+    `.seed` keys the random streams. `variant` "broad" draws from the broader
+    distribution (params.py); "demo" is the shipped prior's and the demo subject's.
     """
     n = int(resolution)
     if n < 16:
         raise SettingsError(f"resolution {resolution}: procedural maps need at least 16 texels. "
                             "Fix: pass 256 or more.")
     template = template or load_template()
-    p = params or sample_params(seed)
+    p = params or sample_params(seed, variant)
     L = Layout(np.asarray(template.landmark_uvs, np.float64))
     return compose(Canvas(n, L, p))
+
+
+def _broad_specular(cv: Canvas, spec: torch.Tensor, look, reg, lips, a_scalp) -> torch.Tensor:
+    """The broad variant's specular: the map's ratio to its median over the face raised to `spec_contrast`,
+    scaled to `spec_level`; foundation mattes it, gloss lifts the lips, scalp hair dulls it."""
+    face = cv.up((1 - reg["scalp"]) * (1 - reg["neck"]) * (1 - reg["ears"])) > 0.5
+    med = float(spec[face].median()) if bool(face.any()) else float(spec.median())
+    spec = look.spec_level * (spec / med) ** look.spec_contrast
+    spec = spec * (1 - 0.6 * look.foundation) * (1 + look.lip_gloss * lips)
+    if a_scalp is not None:
+        spec = spec * (1 - 0.5 * a_scalp)
+    return spec.clamp(0.02, 1.0)
 
 
 def compose(cv: Canvas) -> Subject:
     """All features composed into the maps: colour, hair over skin, height -> normal, specular."""
     n, p, L = cv.n, cv.p, cv.L
+    look = p.look  # the broad variant's extra axes; None for the demo distribution (every `if look` skipped)
     reg = regions(cv)
     lip_sdf_g = lip_distance(cv)
     lips_g = 1 - smoothstep(-0.002, 0.002, lip_sdf_g)
@@ -95,6 +111,9 @@ def compose(cv: Canvas) -> Subject:
     mel *= 1 + gain
     hb += 0.6 * p.blood * cap
     del gain, cap
+    if look is not None:
+        blem_hb, blem_h = blemishes(cv, reg, lips_g, look.blemishes)
+        hb += p.blood * blem_hb
 
     # lips: more blood, their own melanin, paler border and darker corners; lines show slightly
     line_h, line_c = lip_lines(cv)
@@ -110,6 +129,13 @@ def compose(cv: Canvas) -> Subject:
     del lip_hb, lip_mel, lip_var, corners
     diffuse = chromophores_to_albedo(mel, hb, yel, deoxy)
     del yel, deoxy
+    if look is not None and look.foundation > 0:
+        face = cv.up((1 - reg["scalp"]) * (1 - reg["neck"]) * (1 - lips_g) * (1 - reg["ears"]))
+        diffuse = makeup.foundation(diffuse, look.foundation, face)
+    if look is not None and look.blush > 0:
+        diffuse = makeup.blush(diffuse, look.blush, cv.up(reg["flush"]))
+    if look is not None and look.lipstick_amount > 0:
+        diffuse = makeup.lipstick(diffuse, look.lipstick, look.lipstick_amount, lips)
 
     # ---- surface relief (its cavities show in the albedo too)
     pore_h, pore_cov = pores(cv, reg, lips_g)
@@ -143,6 +169,9 @@ def compose(cv: Canvas) -> Subject:
     for a, col in ((a_stub, hair), (0.9 * a_brow, hair), (0.6 * a_grey, white), (0.8 * lash, hair)):
         diffuse = diffuse * (1 - a) + col * a
     del lash
+    if look is not None and look.hairline > 0:
+        a_scalp = 1 - torch.exp(-1.8 * hairline(cv, look.hairline))
+        diffuse = diffuse * (1 - 0.95 * a_scalp) + hair * (0.95 * a_scalp)
 
     # ---- height and normal
     h = furrows(cv, reg)
@@ -153,6 +182,10 @@ def compose(cv: Canvas) -> Subject:
     h += 2e-4 * torch.exp(-(lip_sdf / 0.0025) ** 2) + 4e-4 * lips_core - 3e-4 * mouth
     h += cv.up(anatomy(cv), "bicubic")
     h += 5.0e-4 * cv.noise("undulation", 12, 3, gain=0.5)
+    if look is not None:  # the normal detail's amplitude and scale
+        h = h * look.relief + blem_h + look.detail_amp * cv.noise("broad-detail", look.detail_freq, 2, gain=0.5)
+        if look.hairline > 0:
+            h = h + 1.0e-4 * a_scalp
     normal = height_to_normal(h)
 
     # ---- specular: T-zone high, lips and brows low, pores and creases dark
@@ -164,6 +197,8 @@ def compose(cv: Canvas) -> Subject:
     spec *= 1 - 0.45 * lips * (1 - 0.3 * line_c)
     cav = (h - gauss_blur(h, 0.002 * n)) / 2e-4               # furrows hold less oil
     spec = (spec * (1 + 0.15 * cav.clamp(-2, 1))).clamp(0.02, 1.0)
+    if look is not None:
+        spec = _broad_specular(cv, spec, look, reg, lips, a_scalp if look.hairline > 0 else None)
 
     maps = Maps(diffuse.clamp(0, 1).contiguous(), spec[None].contiguous(), normal.contiguous(),
                 torch.full((1, n, n), DEFAULT_ROUGHNESS, dtype=TDT))

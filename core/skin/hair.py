@@ -104,3 +104,23 @@ def lash_lines(cv: Canvas) -> torch.Tensor:
             amp.append(a)
     return strokes(cv.n, np.stack(lines), np.asarray(amp), 0.0013).clamp(0, 1)
 
+
+def hairline(cv: Canvas, amount: float) -> torch.Tensor:
+    """Coverage at N of scalp hair over the top of the forehead (broad variant): short strokes growing up
+    from a noisy line that comes down the forehead with `amount` (0..1), denser above it."""
+    n, r = cv.n, cv.rng("hairline")
+    line_v = 0.95 - 0.07 * amount
+    pts = jittered_points(r, 0.0035, lo=(0.08, line_v - 0.03), hi=(0.92, 1.0), aspect=ASPECT)
+    wobble = 0.012 * np.sin(pts[:, 0] * 23 + r.uniform(0, 6.3)) + 0.006 * np.sin(pts[:, 0] * 61 + r.uniform(0, 6.3))
+    edge = line_v + wobble + 0.06 * (pts[:, 0] - cv.L.center_u) ** 2 * 4  # recedes at the temples
+    keep = r.random(len(pts)) < np.clip((pts[:, 1] - edge) / 0.015 + 0.5, 0, 1)
+    pts = pts[keep]
+    k = len(pts)
+    if k == 0:
+        return torch.zeros(n, n, dtype=TDT)
+    ang = np.pi / 2 + r.normal(0, 0.35, k) + (pts[:, 0] - 0.5) * 1.2
+    d = np.stack([np.cos(ang), np.sin(ang) / ASPECT], 1)
+    length = r.uniform(0.006, 0.02, k)
+    t = np.linspace(0, 1, 4)[None, :, None]
+    return strokes(n, pts[:, None] + t * (length[:, None, None] * d[:, None]), r.uniform(0.5, 1.0, k), 0.0004,
+                   taper=0.4).clamp(0, 1.5)

@@ -51,3 +51,22 @@ def spots(cv: Canvas, reg, lips_g) -> tuple[torch.Tensor, torch.Tensor, torch.Te
     cap = splat(n, pts[keep, 0], pts[keep, 1], r.uniform(0.3, 1.0, int(keep.sum())), (0.0008, 0.0008 / ASPECT))
     return gain, mh, mc.clamp(0, 1), cap
 
+
+def blemishes(cv: Canvas, reg, lips_g, count: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(blood gain, height) at N of `count` red papules and healing spots on cheeks, chin, forehead and
+    jaw (broad variant): a raised, reddened dot each, some with a darker centre."""
+    n, r = cv.n, cv.rng("blemishes")
+    blood = torch.zeros(n, n, dtype=TDT)
+    h = torch.zeros(n, n, dtype=TDT)
+    if count <= 0:
+        return blood, h
+    where = ((reg["cheeks"] + reg["chin"] + 0.6 * reg["forehead"] + 0.4 * reg["perioral"]).clamp(0, 1)
+             * (1 - lips_g) * (1 - reg["scalp"]))
+    cand = r.uniform([0.15, 0.2], [0.85, 0.9], (8 * count + 8, 2))
+    ok = r.random(len(cand)) < sample_field(where, cand)
+    for (u, v) in cand[ok][:count]:
+        sig = r.uniform(0.0012, 0.0035)
+        dot = splat(n, [u], [v], 1.0, (sig, sig / ASPECT), min_sigma_px=0.8)
+        blood += r.uniform(0.5, 2.5) * dot
+        h += r.uniform(0.0, 1.0) * 4e-4 * sig / 0.002 * dot
+    return blood, h
