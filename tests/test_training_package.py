@@ -82,3 +82,41 @@ def test_zip_ships_the_generator_but_not_training_and_the_commands_say_so(tmp_pa
         err = r.stderr.strip()
         assert "\n" not in err and "Traceback" not in err, err
         assert err.startswith(f"dora: error: {command}: the training package") and "Fix:" in err, err
+
+
+def test_broad_variant_widens_the_distribution_and_leaves_demo_subjects_alone(tmp_path):
+    from dora_face.core.errors import SettingsError
+    from dora_face.training.procedural import write_dataset
+
+    template = load_template()
+    demo = [skin.sample_params(s) for s in range(40)]
+    broad = [skin.sample_params(s, "broad") for s in range(40)]
+    assert all(p.look is None for p in demo) and all(p.look is not None for p in broad)
+    assert "look" not in demo[0].to_json() and "spec_level" in broad[0].to_json()["look"]
+    # wider ranges than the demo's on the axes issue 9.3 names
+    levels = [p.look.spec_level for p in broad]
+    assert min(levels) < 0.25 and max(levels) > 0.6
+    assert min(p.look.relief for p in broad) < 0.8 and max(p.look.relief for p in broad) > 2.0
+    assert max(p.brow_density for p in broad) > max(p.brow_density for p in demo)
+    assert sum(p.look.hairline > 0 for p in broad) > 5 and sum(p.look.foundation > 0 for p in broad) > 3
+    assert sum(p.look.blemishes > 0 for p in broad) > 5
+    tones = sorted(p.skin_tone for p in broad)
+    assert tones[0] < 0.1 and tones[-1] > 0.9
+    # the maps follow the look: a high-level subject is glossier than a low-level one, a high-relief one rougher
+    lo = min(range(40), key=lambda s: broad[s].look.spec_level * (1 - 0.6 * broad[s].look.foundation))
+    hi = max(range(40), key=lambda s: broad[s].look.spec_level * (1 - 0.6 * broad[s].look.foundation))
+    m_lo, m_hi = (skin.generate(s, 48, template, variant="broad").maps for s in (lo, hi))
+    assert float(m_hi.specular.median()) > 2 * float(m_lo.specular.median())
+    for m in (m_lo, m_hi):
+        assert m.diffuse.isfinite().all() and 0 <= float(m.diffuse.min()) and float(m.diffuse.max()) <= 1
+        assert torch.allclose(m.normal.norm(dim=0), torch.ones(48, 48), atol=1e-5)
+    # the demo variant is the default and is what it was (the bit-identity test above covers its maps)
+    assert torch.equal(skin.generate(7, 32, template).maps.diffuse,
+                       skin.generate(7, 32, template, variant="demo").maps.diffuse)
+    out = write_dataset(tmp_path / "b", 1, resolution=32, variant="broad", progress=False)
+    import json
+
+    assert json.loads((out[0] / "params.json").read_text())["variant"] == "broad"
+    assert json.loads((tmp_path / "b" / "dataset.json").read_text())["variant"] == "broad"
+    with pytest.raises(SettingsError, match="--variant"):
+        write_dataset(tmp_path / "c", 1, resolution=32, variant="wide", progress=False)
