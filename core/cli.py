@@ -19,6 +19,7 @@ COMMAND_MODULES = [
     "bench",
     "reconstruct",
     "evaluate",
+    "prior.import_prior",
 ]
 # The training wing (dora_face.training, outside core: absent from the extension zip): make-dataset,
 # train-prior, eval-prior. Imported by name so that core never imports it.

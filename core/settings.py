@@ -58,9 +58,19 @@ BLENDS = ("feather", "mean")
 DEVICES = ("cpu", "cuda")
 
 
-def default_tiling(resolution: int, device: str) -> tuple[int, int]:
+def default_tiling(resolution: int, device: str, prior_config=None) -> tuple[int, int]:
     """(p, p_pad). CPU: 256 + 2 * 32 = 320^2 windows (at 1K a 4 x 4 grid; at 4K 16 x 16, so memory is set by
-    the window and the batch, not by the map), N/4 for smaller maps. CUDA: the paper's 448 + 2 * 64 = 576."""
+    the window and the batch, not by the map), N/4 for smaller maps. CUDA: the paper's 448 + 2 * 64 = 576.
+    A prior whose config names a native `window` (WildCap's: one 768^2 crop of its 1K map) samples in its own
+    mode: one window over the whole map up to its map resolution, above it windows of the scaled native size."""
+    window = getattr(prior_config, "window", None)
+    if window:
+        native = int(prior_config.map_resolution)
+        if resolution <= native:
+            return resolution, 0
+        size = window * resolution // native
+        pad = size // 8
+        return size - 2 * pad, pad
     if device == "cuda":
         return (448, 64) if resolution >= 2048 else (max(32, resolution // 4), max(4, resolution // 32))
     p = min(256, max(32, resolution // 4))
@@ -73,9 +83,13 @@ def _check_pad(patch: int, pad: int) -> None:
         raise SettingsError(f"--pad ({pad}) must be smaller than --patch ({patch}).")
 
 
-def resolve_tiling(resolution: int, device: str, patch: int | None = None, pad: int | None = None) -> tuple[int, int]:
-    """(p, p_pad) for a known map resolution: the asked-for values, else `default_tiling`'s; checked."""
-    p_def, pad_def = default_tiling(resolution, device)
+def resolve_tiling(resolution: int, device: str, patch: int | None = None, pad: int | None = None,
+                   prior_config=None) -> tuple[int, int]:
+    """(p, p_pad) for a known map resolution: the asked-for values, else `default_tiling`'s (which may follow
+    the prior's config); checked."""
+    p_def, pad_def = default_tiling(resolution, device, prior_config)
+    if patch and not pad_def and patch < resolution:  # patches asked of a one-window prior: overlap them
+        pad_def = max(4, patch // 8)
     p = patch or p_def
     pad = pad if pad is not None else min(pad_def, max(p - 1, 0))
     if p < 1:

@@ -38,13 +38,13 @@ def test_model_space_round_trips_and_is_absent_by_default():
     space = ModelSpace(SCALE, CENTER)
     x = maps_to_model(m, space)
     assert torch.allclose(x, (maps_to_model(m) - torch.tensor(CENTER)[:, None, None]) * torch.tensor(SCALE)[:, None, None])
-    back = model_to_maps(x, 0.4, space)
+    back = model_to_maps(x, 0.4, space=space)
     plain = model_to_maps(maps_to_model(m), 0.4)
     for a, b in zip((back.diffuse, back.specular, back.normal), (plain.diffuse, plain.specular, plain.normal)):
         assert torch.allclose(a, b, atol=1e-6)
     # batched, as the sampler's patches are
     xb = x[None].expand(2, -1, -1, -1)
-    assert torch.allclose(material_from_model(xb, 0.4, space), material_from_model(maps_to_model(m)[None].expand(2, -1, -1, -1), 0.4), atol=1e-6)
+    assert torch.allclose(material_from_model(xb, 0.4, space=space), material_from_model(maps_to_model(m)[None].expand(2, -1, -1, -1), 0.4), atol=1e-6)
     # a prior that does not declare it has none, and its conversions are the old ones exactly
     cfg = get_config("tiny")
     assert ModelSpace.of(cfg) is None and ModelSpace.of(Prior(cfg)) is None

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..core.errors import DoraError
 from ..core.fileio import srgb_to_linear, write_image_8bit
 from ..core.maps import LAYOUT, ModelSpace, uv_grid
 from ..core.sampling import initial_noise, karras_sigmas, sample_ddim
@@ -342,6 +343,10 @@ def _cmd_eval(args) -> int:
     torch.manual_seed(args.seed)
     prior = load_prior(args.ckpt, device=args.device)
     cfg = prior.config
+    if getattr(cfg, "model_type", "") == "kdiffusion-image_v1":
+        raise DoraError(f"{args.ckpt}: an imported prior (WildCap's); eval-prior compares a prior with the "
+                        "procedural training data it was trained on, which this one was not. Fix: use it with "
+                        "`dora reconstruct --prior`.")
     with tempfile.TemporaryDirectory(prefix="dora-eval-") as tmp:
         data_dir = args.data
         if data_dir is None:
