@@ -36,7 +36,7 @@ def _maps(n=16, seed=0):
 def test_model_space_round_trips_and_is_absent_by_default():
     m = _maps()
     space = ModelSpace(SCALE, CENTER)
-    x = maps_to_model(m, space)
+    x = maps_to_model(m, space=space)
     assert torch.allclose(x, (maps_to_model(m) - torch.tensor(CENTER)[:, None, None]) * torch.tensor(SCALE)[:, None, None])
     back = model_to_maps(x, 0.4, space=space)
     plain = model_to_maps(maps_to_model(m), 0.4)
