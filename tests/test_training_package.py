@@ -120,3 +120,16 @@ def test_broad_variant_widens_the_distribution_and_leaves_demo_subjects_alone(tm
     assert json.loads((tmp_path / "b" / "dataset.json").read_text())["variant"] == "broad"
     with pytest.raises(SettingsError, match="--variant"):
         write_dataset(tmp_path / "c", 1, resolution=32, variant="wide", progress=False)
+
+
+def test_make_dataset_cli_takes_the_variant(tmp_path, capsys):
+    import json
+
+    from dora_face.core import cli
+
+    out = tmp_path / "b"
+    assert cli.main(["make-dataset", "--procedural", "1", str(out), "--resolution", "16", "--variant", "broad"]) == 0
+    assert json.loads((out / "dataset.json").read_text())["variant"] == "broad"
+    with pytest.raises(SystemExit):  # argparse: not a choice
+        cli.main(["make-dataset", "--procedural", "1", str(tmp_path / "c"), "--variant", "wide"])
+    assert "invalid choice: 'wide'" in capsys.readouterr().err
