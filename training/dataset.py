@@ -185,7 +185,8 @@ def propose_channel_space(data: ScanDataset, crops: int = 512, max_scale: float 
     (std of a crop about its own mean, averaged over random crops) is brought up to the diffuse channels'
     mean detail, by a scale from 1 (never shrink) to `max_scale`; the center is the channel's mean over
     the crops, so the scaled values stay near [-1, 1]. Diffuse keeps scale 1 and center 0: its detail is
-    the reference, and the sampler's previews show it unchanged.
+    the reference, and the sampler's previews show it unchanged. normal_z takes the mean of normal_x's and
+    normal_y's scales.
     """
     g = torch.Generator().manual_seed(seed)
     subj = torch.randint(len(data), (crops,), generator=g)
@@ -197,6 +198,9 @@ def propose_channel_space(data: ScanDataset, crops: int = 512, max_scale: float 
     scale = (ref / detail.clamp_min(1e-8)).clamp(1.0, max_scale)
     center = xs.mean(dim=(0, 2, 3))
     scale[0:3], center[0:3] = 1.0, 0.0
+    # normal_z's detail is second order in the tilt (1 - cos): equalising it would only hit the cap; it takes
+    # the tangent channels' scale, so the normal is scaled alike in x, y and z
+    scale[6] = 0.5 * (scale[4] + scale[5])
     return tuple(round(float(v), 4) for v in scale), tuple(round(float(v), 4) for v in center)
 
 
