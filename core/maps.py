@@ -16,7 +16,7 @@ Array conventions
   may also declare its own per-channel affine on top (`ModelSpace`, from its
   config's `channel_scale` / `channel_center`): the conversions apply it when given.
 
-Files follow the table in CAPTURE_FORMAT.md ("Reflectance maps").
+Files follow the table in docs/capture_format.md ("Reflectance maps").
 """
 
 from __future__ import annotations
@@ -237,7 +237,7 @@ def read_map(folder: str | Path, name: str, resolution: int | None = None, requi
         if not required:
             return None
         raise DoraError(f"{folder}: no {stem}.png/.exr/.tif found. Fix: add the {name} map "
-                        f"(file names as in CAPTURE_FORMAT.md, 'Reflectance maps').")
+                        f"(file names as in docs/capture_format.md, 'Reflectance maps').")
     a = read_image(path)
     if a.shape[0] != a.shape[1]:
         raise DoraError(f"{path}: the map is {a.shape[1]}x{a.shape[0]}; maps must be square (the UV tile). "

@@ -14,8 +14,10 @@ import bpy
 
 from ..core.errors import DoraError, SettingsError
 from ..core.settings import DEFAULT_ROUGHNESS
-from ..dora_addon import deps, jobs, preferences, scene
-from ._common import abspath, report_later
+from ..dora_addon import deps, jobs, messages, preferences
+from ..dora_addon.builders import materials
+from ..dora_addon.output_dir import default_output_dir
+from ._common import abspath, core_error, report_later
 
 
 def build_config(settings, prefs):
@@ -41,7 +43,7 @@ def build_config(settings, prefs):
         raise SettingsError(f"{capture}: the capture folder does not exist. Fix: choose the folder that holds "
                             "transforms.json.")
     if not (capture / "transforms.json").is_file():
-        raise SettingsError(f"{capture}: no transforms.json. Fix: choose a capture folder (CAPTURE_FORMAT.md).")
+        raise SettingsError(f"{capture}: no transforms.json. Fix: choose a capture folder (docs/capture_format.md).")
     prior = abspath(settings.prior) or abspath(prefs.prior)  # None: the core loads the shipped demo prior
     if settings.method == "dps":
         if prior is None and preferences.shipped_prior() is None:
@@ -50,9 +52,11 @@ def build_config(settings, prefs):
                                 "preferences, or use the method Optimize.")
         if prior is not None and not prior.is_file():
             raise SettingsError(f"{prior}: prior checkpoint not found. Fix: choose an existing .safetensors file.")
+    if prefs.device == "cuda" and deps.cuda_state()[0] == "unknown":
+        deps.probe_cuda()  # in the background; until it answers, the core checks the device on the worker
     if prefs.device == "cuda" and deps.cuda_state()[0] == "no":
         raise SettingsError(f"Device CUDA is chosen, but {deps.cuda_state()[1]}. Fix: choose CPU in the preferences.")
-    return settings.to_config(capture=capture, out=scene.default_output_dir(settings), prior=prior,
+    return settings.to_config(capture=capture, out=default_output_dir(settings), prior=prior,
                               device=prefs.device, threads=prefs.threads, ict_dir=abspath(prefs.ict_dir))
 
 
@@ -76,7 +80,7 @@ def apply_result(target_name: str, roughness_default: float = DEFAULT_ROUGHNESS)
             raise DoraError(f"The face object '{target_name}' was deleted during the reconstruction; the maps are in "
                             f"{result.out_dir}. Fix: Build Material from that folder.")
         rough = float((getattr(result, "lighting", None) or {}).get("roughness", roughness_default))
-        scene.build_material(obj, result.out_dir, roughness=rough)
+        materials.build_material(obj, result.out_dir, roughness=rough)
         wm = getattr(bpy.context.window_manager, "dora_job", None)
         if wm is not None:
             wm.output_dir = str(result.out_dir)
@@ -99,7 +103,7 @@ def start_job(context, work=None, wait: bool | None = None) -> jobs.Job:
             report_later(level, f"Reconstruct Appearance {job.state}: {job.message}")
 
     job = jobs.Job("Reconstruct", work or reconstruct_work(cfg), on_done=apply_result(s.target.name),
-                   on_finish=on_finish)
+                   on_finish=on_finish, translate=messages.for_blender)
     job.config = cfg
     return jobs.start(job, interactive=interactive)
 
@@ -134,7 +138,7 @@ class DORA_OT_reconstruct_appearance(bpy.types.Operator):
         try:
             job = start_job(context)
         except DoraError as e:
-            self.report({"ERROR"}, str(e))
+            self.report({"ERROR"}, core_error(e))
             return {"CANCELLED"}
         if not bpy.app.background:
             self.report({"INFO"}, f"Reconstruction started; maps go to {job.config.out}")

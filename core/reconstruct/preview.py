@@ -25,9 +25,12 @@ def _diffuse_preview(x0: torch.Tensor, layout: dict | None = None, size: int = 2
 
 
 
-def render_views(maps: Maps, capture: Capture, indices: list[int], lighting: Lighting) -> list[np.ndarray]:
-    """Re-render frames `indices` of a capture from maps (no cache writes; used for previews and evaluation)."""
-    gbs = rasterize_views(capture.mesh, [capture.frames[i].camera for i in indices], default_cache_dir(capture.folder))
+def render_views(maps: Maps, capture: Capture, indices: list[int], lighting: Lighting,
+                 cache_dir: Path | None = None) -> list[np.ndarray]:
+    """Re-render frames `indices` of a capture from maps (used for previews and evaluation; cache_dir: the
+    G-buffer folder, default the user cache's)."""
+    gbs = rasterize_views(capture.mesh, [capture.frames[i].camera for i in indices],
+                          cache_dir or default_cache_dir())
     px = PixelSet.from_gbuffers(gbs)
     mat = torch.cat([maps.diffuse, maps.specular, maps.normal, maps.roughness], 0)
     with torch.no_grad():
@@ -36,7 +39,7 @@ def render_views(maps: Maps, capture: Capture, indices: list[int], lighting: Lig
 
 
 def write_preview(path: Path, maps: Maps, capture: Capture, train_idx: list[int], held_idx: list[int],
-                  lighting: Lighting, tile: int = 320) -> None:
+                  lighting: Lighting, tile: int = 320, cache_dir: Path | None = None) -> None:
     """One picture: diffuse, specular, normal; then a frame next to its re-render (held-out if any)."""
     from PIL import Image
 
@@ -60,6 +63,6 @@ def write_preview(path: Path, maps: Maps, capture: Capture, train_idx: list[int]
             fit(hwc((maps.normal + 1) / 2))]
     view = held_idx[0] if held_idx else train_idx[len(train_idx) // 2]
     frame = capture.load_image(view)
-    rendered = render_views(maps, capture, [view], lighting)[0]
+    rendered = render_views(maps, capture, [view], lighting, cache_dir)[0]
     row2 = [fit(frame), fit(rendered), fit(np.abs(frame - rendered) * 4)]
     write_image_8bit(path, np.concatenate([np.concatenate(row1, 1), np.concatenate(row2, 1)], 0))
