@@ -1,7 +1,7 @@
 """An out-of-distribution skin texture model for the fidelity benchmark.
 
-Why a second model: the demo prior is trained on core/prior/procedural.py's
-skin, so a benchmark whose truth comes from that generator only measures how
+Why a second model: the demo prior is trained on the procedural
+skin of core/skin/, so a benchmark whose truth comes from that generator only measures how
 well the prior recalls its own training data. This module shares no code and
 no parameters with it, and it is built on other principles:
 

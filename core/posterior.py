@@ -41,7 +41,7 @@ import torch
 import torch.nn.functional as F
 
 from .errors import SettingsError, check_cancel
-from .maps import model_to_maps, uv_grid
+from .maps import ModelSpace, get_layout, maps_to_model, model_to_maps, uv_grid
 from .render import Lights, MapRenderer, Patch, PatchRenderer, PixelSet
 from .sampling import ddim_step
 from .settings import DEFAULT_ROUGHNESS, DEFAULT_ZETA
@@ -158,10 +158,14 @@ class PatchContext:
     batch: int = 4  # patches per denoiser call
     bf16: bool = True  # bf16 autocast for the denoiser (CPU AMX / CUDA)
     device: torch.device = torch.device("cpu")
+    # The prior's channel layout (core/maps.py LAYOUTS; None: LAYOUT) and its own channel scaling (ModelSpace;
+    # None: none). The sampler works in the prior's model space; sample_dps returns the layout's units.
+    layout: dict | str | None = None
+    space: ModelSpace | None = None
 
     def patch_losses(self, x0p: torch.Tensor, ids: list[int]) -> torch.Tensor:
         """[B] L_pho of each patch's clean estimate (sum of squared errors over its masked pixels)."""
-        mat = material_from_model(x0p.to(self.px.normal.dtype), self.roughness)
+        mat = material_from_model(x0p.to(self.px.normal.dtype), self.roughness, self.layout, self.space)
         out = []
         for b, k in enumerate(ids):
             idx = self.renderer.pixels(k)
@@ -176,7 +180,10 @@ class PatchContext:
 def build_context(px: PixelSet, lights: Lights, resolution: int, p: int, p_pad: int, *,
                   roughness: float = DEFAULT_ROUGHNESS,
                   blend: str = "feather", no_overlap: bool = False, feather_margin: int | None = None,
-                  batch: int = 4, bf16: bool = True, device="cpu", patches: list[Patch] | None = None) -> PatchContext:
+                  batch: int = 4, bf16: bool = True, device="cpu", patches: list[Patch] | None = None,
+                  layout: dict | str | None = None, space: ModelSpace | None = None) -> PatchContext:
+    """The patch setup (PatchContext). layout / space: the prior's (`prior_space(prior)`), so that the guidance
+    renders the prior's model space correctly."""
     if px.target is None:
         raise ValueError("the PixelSet needs targets (frames)")
     if blend not in ("feather", "mean"):
@@ -199,7 +206,19 @@ def build_context(px: PixelSet, lights: Lights, resolution: int, p: int, p_pad: 
         feather_weights(q, resolution, pad, feather_margin).to(device) for q in patches]
     uv_patches = split_patches(uv_grid(resolution).to(device), patches)
     return PatchContext(px, lights, resolution, roughness, patches, renderer, weights, uv_patches, coverage,
-                        batch, bf16, device)
+                        batch, bf16, device, layout, space)
+
+
+def prior_space(prior) -> tuple[dict | str | None, ModelSpace | None]:
+    """(layout, space) a prior samples in: its channel layout (None: LAYOUT) and its own channel scaling (None)."""
+    return getattr(prior, "layout", None), ModelSpace.of(prior)
+
+
+def to_prior_space(x: torch.Tensor, roughness: float, layout=None, space: ModelSpace | None = None) -> torch.Tensor:
+    """A map [7, N, N] in LAYOUT units (the prior-free fits' output, e.g. a warm start) -> the prior's model space."""
+    if get_layout(layout) is get_layout(None) and space is None:
+        return x
+    return maps_to_model(model_to_maps(x, roughness), layout, space)
 
 
 # ============================================================================ DPS
@@ -232,9 +251,11 @@ def guidance_scale(sigma: float, sigma_next: float, guidance: str) -> float:
     return math.sqrt((1 + sigma**2) * (1 + sigma_next**2))
 
 
-def material_from_model(x0: torch.Tensor, roughness: float) -> torch.Tensor:
-    """[B, 7, h, w] model space -> [B, 8, h, w] renderer material (c, s, t, r)."""
-    m = model_to_maps(x0, roughness)
+def material_from_model(x0: torch.Tensor, roughness: float, layout: dict | str | None = None,
+                        space: ModelSpace | None = None) -> torch.Tensor:
+    """[B, 7, h, w] model space (the prior's layout, and its own channel scaling `space` if it declares one)
+    -> [B, 8, h, w] renderer material (c, s, t, r)."""
+    m = model_to_maps(x0, roughness, layout, space)
     return torch.cat([m.diffuse, m.specular, m.normal, m.roughness], dim=-3)
 
 
@@ -301,10 +322,12 @@ def sample_dps(denoiser: Callable, x: torch.Tensor, sigmas: torch.Tensor, extra_
                callback: Callable[[dict[str, Any]], None] | None = None, *, ctx: PatchContext,
                guide: Guide | None = None, x0_every: int = 0, cancel: threading.Event | None = None) -> torch.Tensor:
     """Patch-level DPS in core/sampling.py's shape: `x` [C, N, N] is the start already at sigmas[0] (noise, or a
-    warm start plus noise); returns the map at sigmas[-1] (0: the clean estimate). The callback gets
-    sample_ddim's dict plus "loss", "steps" and "timings"; "denoised" is the blended x0_hat every `x0_every`
-    steps and at the last (else None)."""
+    warm start plus noise), in the prior's model space (ctx.space); returns the map at sigmas[-1] (0: the clean
+    estimate) in the layout's units (ctx.space undone, as is the callback's "denoised"; "x" stays the sampler's
+    state). The callback gets sample_ddim's dict plus "loss", "steps" and "timings"; "denoised" is the blended
+    x0_hat every `x0_every` steps and at the last (else None)."""
     guide = guide or Guide()
+    std = (lambda t: t) if ctx.space is None else ctx.space.to_standard
     steps = len(sigmas) - 1
     for i in range(steps):
         sigma, sigma_next = float(sigmas[i]), float(sigmas[i + 1])
@@ -312,9 +335,10 @@ def sample_dps(denoiser: Callable, x: torch.Tensor, sigmas: torch.Tensor, extra_
         r = dps_step(denoiser, x, sigma, sigma_next, ctx, guide, want, cancel, extra_args)
         x = r["x"]
         if callback is not None:
+            d = r["denoised"]
             callback({"i": i, "steps": steps, "x": x, "sigma": sigma, "sigma_next": sigma_next,
-                      "denoised": r["denoised"], "loss": r["loss"], "timings": r["timings"]})
-    return x
+                      "denoised": None if d is None else std(d), "loss": r["loss"], "timings": r["timings"]})
+    return std(x)
 
 
 def warm_sigmas(steps: int, sigma_start: float, sigma_min: float, rho: float) -> torch.Tensor:
@@ -328,12 +352,13 @@ def warm_sigmas(steps: int, sigma_start: float, sigma_min: float, rho: float) ->
 
 
 def residual_stats(x: torch.Tensor, px: PixelSet, lights: Lights, roughness: float,
-                   renderer: MapRenderer | None = None) -> dict[str, float]:
-    """Mean square residual over the masked pixels' values (3 per pixel) of a model-space map [7, N, N]."""
+                   renderer: MapRenderer | None = None, layout: dict | str | None = None) -> dict[str, float]:
+    """Mean square residual over the masked pixels' values (3 per pixel) of a model-space map [7, N, N] (in
+    `layout`'s units, default LAYOUT)."""
     sub = px if renderer is not None else px.subset(torch.nonzero(px.mask).reshape(-1))
     mr = renderer or MapRenderer(sub, x.shape[-1])
     with torch.no_grad():
-        pred = mr.render(material_from_model(x, roughness), lights)
+        pred = mr.render(material_from_model(x, roughness, layout), lights)
         r2 = ((pred - mr.px.target) ** 2)
     return {"residual_ms": float(r2.mean()), "n_values": int(r2.numel())}
 
@@ -361,10 +386,11 @@ class Refine:
 def refine_maps(x_dps: torch.Tensor, px: PixelSet, lights: Lights, roughness: float, settings: Refine,
                 noise_var: float, confidence: torch.Tensor | None = None, cancel: threading.Event | None = None,
                 callback: Callable[[dict[str, Any]], None] | None = None,
-                renderer: MapRenderer | None = None) -> torch.Tensor:
+                renderer: MapRenderer | None = None, layout: dict | str | None = None) -> torch.Tensor:
     """Run `settings.iters` Adam iterations (cosine learning rate) of the proximal problem above; returns the
-    iterate with the lowest chi^2 (usually the last), [7, N, N]. The callback gets {"i", "steps", "x", "chi2"} (chi2 before the update). `renderer`:
-    a MapRenderer over px's masked pixels (built here if None)."""
+    iterate with the lowest chi^2 (usually the last), [7, N, N]. The callback gets {"i", "steps", "x", "chi2"}
+    (chi2 before the update). `renderer`: a MapRenderer over px's masked pixels (built here if None). `layout`:
+    the units of x_dps (the prior's channel layout; None: LAYOUT)."""
     n = x_dps.shape[-1]
     mr = renderer or MapRenderer(px.subset(torch.nonzero(px.mask).reshape(-1)), n)
     sub = mr.px
@@ -382,10 +408,11 @@ def refine_maps(x_dps: torch.Tensor, px: PixelSet, lights: Lights, roughness: fl
     best, best_chi2 = anchor, float("inf")
     for it in range(settings.iters):
         check_cancel(cancel)
-        pred = mr.render(material_from_model(x, roughness), lights)
+        pred = mr.render(material_from_model(x, roughness, layout), lights)
         data = ((pred - sub.target) ** 2).sum() / noise_var
-        if float(data) < best_chi2:  # the iterate that explains the frames best (early stopping)
-            best, best_chi2 = x.detach().clone(), float(data)
+        chi2_now = float(data.detach())
+        if chi2_now < best_chi2:  # the iterate that explains the frames best (early stopping)
+            best, best_chi2 = x.detach().clone(), chi2_now
         prox = ((x - anchor) ** 2 * inv_tau2).sum()
         loss = data + prox
         if w_smooth is not None:
@@ -399,7 +426,8 @@ def refine_maps(x_dps: torch.Tensor, px: PixelSet, lights: Lights, roughness: fl
         if callback is not None:
             callback({"i": it, "steps": settings.iters, "x": x.detach(), "chi2": float(data.detach()) / n_val})
     with torch.no_grad():
-        last = float(((mr.render(material_from_model(x, roughness), lights) - sub.target) ** 2).sum()) / noise_var
+        pred = mr.render(material_from_model(x, roughness, layout), lights)
+        last = float(((pred - sub.target) ** 2).sum()) / noise_var
     return x.detach() if last <= best_chi2 else best
 
 

@@ -1,5 +1,15 @@
 """Add-on preferences: ICT template folder, default prior, device, CPU threads; dependency status and install.
 
+The ICT template is asked for only where the prior needs it (Reconstruct with
+the prior): empty, the folder is $DORA_ICT_DIR, else the extension's user
+folder `extension_path_user(<package>, path="ict")`, which survives updates and
+where Prepare ICT Template writes (from the official ICT-FaceKit download).
+
+The prior row says which prior is active and its licence note, read from the
+file's safetensors header (core.prior.header, no torch); a downloaded WildCap
+prior folder can be converted there (`dora import-prior` in a worker thread,
+polled by a modal operator's timer, so torch never runs on the UI thread).
+
 The status rows (`status_rows`) are computed without importing torch: the
 versions come from package metadata, CUDA from a probe subprocess on a thread.
 The add-on registers and draws all of this with torch missing; only the
@@ -8,6 +18,8 @@ reconstruction needs it.
 
 from __future__ import annotations
 
+import os
+import threading
 from pathlib import Path
 
 import bpy
@@ -21,8 +33,12 @@ class DORA_AddonPreferences(bpy.types.AddonPreferences):
     bl_idname = ROOT_PACKAGE
 
     ict_dir: StringProperty(name="ICT Template Folder", subtype="DIR_PATH",
-                            description="Folder with face.obj, identities.npz and landmarks.json; "
-                                        "empty: $DORA_ICT_DIR, else ../shared/ict next to the extension")
+                            description="Folder with face.obj, identities.npz and landmarks.json (only the prior "
+                                        "needs it); empty: $DORA_ICT_DIR, else the extension's user folder, where "
+                                        "Prepare ICT Template writes")
+    facekit_dir: StringProperty(name="ICT-FaceKit Download", subtype="DIR_PATH",
+                                description="The unpacked ICT-FaceKit download (github.com/ICT-VGL/ICT-FaceKit, "
+                                            "Code > Download ZIP) that Prepare ICT Template reads")
     prior: StringProperty(name="Default Prior", subtype="FILE_PATH",
                           description="Prior checkpoint (.safetensors) used when the scene sets none; "
                                       "empty: the demo prior shipped with the extension")
@@ -32,25 +48,36 @@ class DORA_AddonPreferences(bpy.types.AddonPreferences):
     ])
     threads: IntProperty(name="CPU Threads", default=0, min=0, max=256,
                          description="torch CPU threads; 0: torch's default")
-    torch_cpu_only: BoolProperty(name="CPU-only torch", default=False,
-                                 description="Install torch from the CPU wheel index (about 200 MB instead of several "
-                                             "GB of CUDA libraries)")
+    torch_build: EnumProperty(name="torch Build", default="auto", items=[
+        ("auto", "Automatic", "The CUDA build when nvidia-smi finds an NVIDIA GPU, else the CPU build"),
+        ("cpu", "CPU", "The CPU build from the PyTorch index (about 200 MB instead of several GB)"),
+        ("cuda", "CUDA", "The CUDA build (several GB; needs an NVIDIA GPU and driver)"),
+    ])
+    wheels_dir: StringProperty(name="Folder of Wheels", subtype="DIR_PATH",
+                               description="Offline install: a folder with the .whl files of torch and the other "
+                                           "packages for this Blender's Python and platform")
     show_log: BoolProperty(name="Show Log", default=False)
 
     def draw(self, context):
         layout = self.layout
         col = layout.column()
-        col.prop(self, "ict_dir")
-        ok, text = ict_status(self.ict_dir)
-        col.label(text=text, icon="CHECKMARK" if ok else "ERROR")
+        draw_ict(self, col)
         col.prop(self, "prior")
+        ok, summary, licence = prior_info(self.prior)
+        col.label(text=f"Active prior: {summary}", icon="CHECKMARK" if ok else "ERROR")
+        for line in _wrap(licence, 110):
+            col.label(text=line)
+        job = _IMPORT["job"]
+        if job is not None and not job.finished:
+            col.progress(factor=job.progress, text=f"converting: {job.message}")
+        else:
+            if job is not None:
+                col.label(text=job.message, icon="CHECKMARK" if job.error is None else "ERROR")
+            col.operator("dora.import_prior", icon="IMPORT")
         row = col.row()
         row.prop(self, "device")
         row.prop(self, "threads")
-        state, detail = deps.cuda_state()
-        if state == "unknown":
-            deps.probe_cuda()
-        col.label(text=f"CUDA: {cuda_text(state, detail)}", icon="INFO")
+        col.label(text=f"CUDA: {cuda_line()}", icon="INFO")
 
         box = layout.box()
         box.label(text="Dependencies", icon="PACKAGE")
@@ -59,14 +86,21 @@ class DORA_AddonPreferences(bpy.types.AddonPreferences):
             grid.label(text=name, icon="CHECKMARK" if ok else ("ERROR" if required else "QUESTION"))
             grid.label(text=version)
             grid.label(text="required" if required else "optional")
+        box.label(text="safetensors, pypng and tqdm come with the extension; torch and the rest from here.")
         row = box.row()
-        row.prop(self, "torch_cpu_only")
+        row.prop(self, "torch_build")
         row.operator("dora.install_dependencies", icon="IMPORT")
         if not bpy.app.online_access:
-            box.label(text="Online access is off (Preferences > System > Network): installing is disabled",
+            box.label(text="Online access is off (Preferences > System > Network): use Install from Folder",
                       icon="INTERNET_OFFLINE")
+        row = box.row()
+        row.prop(self, "wheels_dir")
+        row.operator("dora.install_from_folder", icon="FILE_FOLDER")
+        box.operator("dora.copy_download_command", icon="COPYDOWN")
         job = deps.current_install()
         if job is not None:
+            if not job.finished:
+                box.operator("dora.cancel_install", icon="CANCEL")
             if job.finished:
                 box.label(text=f"pip: {job.state}: {job.message}",
                           icon="CHECKMARK" if job.state == "done" else "ERROR")
@@ -86,10 +120,53 @@ class DORA_AddonPreferences(bpy.types.AddonPreferences):
 
 class _Defaults:
     ict_dir = ""
+    facekit_dir = ""
     prior = ""
     device = "cpu"
     threads = 0
-    torch_cpu_only = False
+    torch_build = "auto"
+    wheels_dir = ""
+
+
+def draw_ict(prefs, col) -> None:
+    """The ICT template section: folder, status, and Prepare ICT Template from an ICT-FaceKit download."""
+    box = col.box()
+    box.label(text="ICT Face Template (only the prior needs it)", icon="MESH_MONKEY")
+    box.prop(prefs, "ict_dir")
+    ok, text = ict_status(prefs.ict_dir)
+    box.label(text=text, icon="CHECKMARK" if ok else "INFO")
+    row = box.row()
+    row.prop(prefs, "facekit_dir")
+    row.operator("dora.prepare_ict", icon="IMPORT")
+
+
+def extension_ict_dir(create: bool = False) -> Path | None:
+    """The extension's own ICT folder (kept across updates); None when Blender has no user folder."""
+    if ROOT_PACKAGE.startswith("bl_ext."):
+        p = bpy.utils.extension_path_user(ROOT_PACKAGE, path="ict", create=create)
+    else:  # imported from a checkout (development, tests)
+        p = bpy.utils.user_resource("EXTENSIONS", path=os.path.join(".user", "_dev", ROOT_PACKAGE, "ict"))
+        if p and create:
+            os.makedirs(p, exist_ok=True)
+    return Path(p) if p else None
+
+
+def resolve_ict_dir(override: str = "") -> Path | None:
+    """The folder the core gets: the preference, else None when $DORA_ICT_DIR is set (the core reads it), else the
+    extension's folder when it holds the template, else the core's user folder when that does, else the extension's
+    folder (so that the core's message names the one place Prepare ICT Template fills)."""
+    from ..core.mesh import user_ict_dir
+
+    if override:
+        return Path(bpy.path.abspath(override)).resolve()
+    if os.environ.get("DORA_ICT_DIR"):
+        return None
+    ext = extension_ict_dir()
+    if ext is None:
+        return None
+    if not (ext / "face.obj").is_file() and (user_ict_dir() / "face.obj").is_file():
+        return user_ict_dir()
+    return ext
 
 
 def get_prefs(context=None):
@@ -103,15 +180,41 @@ def ict_status(override: str = "") -> tuple[bool, str]:
     from ..core.errors import TemplateError
     from ..core.mesh import ict_dir
 
+    folder = resolve_ict_dir(override)
     try:
-        d = ict_dir(bpy.path.abspath(override) if override else None)
+        d = ict_dir(folder)
         return True, f"ICT template: {d}"
     except TemplateError:
-        return False, "ICT template not found: set the folder (see the README, 'The ICT face template')"
+        return False, (f"No ICT template in {folder or os.environ.get('DORA_ICT_DIR')}: Import, Optimize and the "
+                       "demo work without it; for the prior, Prepare ICT Template from ICT-FaceKit")
+
+
+def cuda_line() -> str:
+    """What draw() shows for CUDA; starts the one background probe on first use (no torch on this thread)."""
+    if deps.cuda_state()[0] == "unknown":
+        deps.probe_cuda()
+        if not bpy.app.timers.is_registered(cuda_redraw_tick):
+            bpy.app.timers.register(cuda_redraw_tick, first_interval=0.5)
+    return cuda_text(*deps.cuda_state())
+
+
+def cuda_redraw_tick() -> float | None:
+    """Timer: redraw the preferences once the probe has its answer (the probe thread must not touch the UI)."""
+    if deps.cuda_state()[0] in ("unknown", "probing"):
+        return 0.5
+    wm = bpy.context.window_manager
+    for win in (wm.windows if wm is not None else []):
+        for area in win.screen.areas:
+            if area.type == "PREFERENCES":
+                area.tag_redraw()
+    return None
+
+
+TIMERS = (cuda_redraw_tick,)
 
 
 def cuda_text(state: str, detail: str) -> str:
-    return {"unknown": "not checked yet", "probing": "checking ...", "yes": f"available ({detail})",
+    return {"unknown": "checking ...", "probing": "checking ...", "yes": f"available ({detail})",
             "no": f"not available ({detail})"}.get(state, state)
 
 
@@ -125,4 +228,106 @@ def shipped_prior() -> Path | None:
     return DEMO_PRIOR if DEMO_PRIOR.is_file() else None
 
 
-CLASSES = (DORA_AddonPreferences,)
+def prior_info(path: str = "") -> tuple[bool, str, str]:
+    """(usable, one-line summary, licence note) of the prior a path names ('' : the shipped demo prior)."""
+    from ..core.prior.header import describe_prior
+
+    p = Path(bpy.path.abspath(path)) if path else DEMO_PRIOR
+    if not p.is_file():
+        return False, f"{p} not found" + ("" if path else " (the demo prior is missing)"), ""
+    d = describe_prior(p)
+    if not path and d["ok"]:
+        d["summary"] = "shipped demo prior (procedural skin), " + d["summary"]
+    return d["ok"], d["summary"], d["licence"]
+
+
+def _wrap(text: str, width: int) -> list[str]:
+    lines, cur = [], ""
+    for word in text.split():
+        if cur and len(cur) + 1 + len(word) > width:
+            lines.append(cur)
+            cur = word
+        else:
+            cur = f"{cur} {word}".strip()
+    return lines + ([cur] if cur else [])
+
+
+class ImportJob:
+    """`dora import-prior SRC --out OUT` in a daemon thread; progress, message and error for the UI."""
+
+    def __init__(self, src: Path, out: Path):
+        self.src, self.out = src, out
+        self.progress, self.message, self.error = 0.0, "starting", None
+        self.finished = False
+        self.thread = threading.Thread(target=self._run, name="dora-import-prior", daemon=True)
+
+    def start(self) -> "ImportJob":
+        self.thread.start()
+        return self
+
+    def _run(self) -> None:
+        try:
+            from ..core.prior.import_prior import import_prior
+
+            def progress(stage: str, frac: float) -> None:
+                self.progress, self.message = frac, stage
+
+            import_prior(self.src, self.out, progress=progress)
+            self.message = f"converted to {self.out}"
+        except Exception as e:  # DoraError: the user's one-line message; anything else: shown, not raised
+            self.error = str(e)
+            self.message = f"conversion failed: {e}"
+        finally:
+            self.finished = True
+
+
+_IMPORT: dict = {"job": None}
+
+
+class DORA_OT_import_prior(bpy.types.Operator):
+    """Convert a downloaded WildCap prior folder (config.json + ckpt.pth) into FOLDER.safetensors next to it, in
+    the background, and make it the default prior"""
+
+    bl_idname = "dora.import_prior"
+    bl_label = "Convert WildCap Prior Folder..."
+    bl_options = {"REGISTER", "INTERNAL"}
+
+    directory: StringProperty(name="Prior Folder", subtype="DIR_PATH")
+
+    @classmethod
+    def poll(cls, context):
+        job = _IMPORT["job"]
+        return deps.torch_available() and (job is None or job.finished)
+
+    def invoke(self, context, event):
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        src = Path(bpy.path.abspath(self.directory)).resolve()
+        if not (src / "config.json").is_file() or not (src / "ckpt.pth").is_file():
+            self.report({"ERROR"}, f"{src}: needs config.json and ckpt.pth (the folder from WildCap's ENV.md link)")
+            return {"CANCELLED"}
+        _IMPORT["job"] = ImportJob(src, src.parent / f"{src.name}.safetensors").start()
+        self._timer = context.window_manager.event_timer_add(0.5, window=context.window)
+        context.window_manager.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        job = _IMPORT["job"]
+        if event.type != "TIMER" or job is None:
+            return {"PASS_THROUGH"}
+        for area in context.screen.areas if context.screen else ():
+            area.tag_redraw()
+        if not job.finished:
+            return {"PASS_THROUGH"}
+        context.window_manager.event_timer_remove(self._timer)
+        if job.error is not None:
+            self.report({"ERROR"}, job.error)
+            return {"CANCELLED"}
+        get_prefs(context).prior = str(job.out)
+        self.report({"INFO"}, job.message)
+        return {"FINISHED"}
+
+
+CLASSES = (DORA_AddonPreferences, DORA_OT_import_prior)

@@ -5,8 +5,9 @@ from __future__ import annotations
 import bpy
 
 from ..core.errors import DoraError
-from ..dora_addon import deps, jobs, preferences, scene
-from ._common import abspath
+from ..dora_addon import deps, jobs, preferences
+from ..dora_addon.builders import importer
+from ._common import abspath, core_error
 
 
 class DORA_OT_import_capture(bpy.types.Operator):
@@ -38,19 +39,25 @@ class DORA_OT_import_capture(bpy.types.Operator):
                                    "DoRA Face Capture > Install Dependencies.")
             return {"CANCELLED"}
         try:
-            capture = load_capture(folder, ict_dir=abspath(prefs.ict_dir))
-            result = scene.import_capture(context, capture)
+            # Importing needs no ICT template: only the prior does. With the prior chosen and the template there,
+            # a mesh that is not ICT is refused now rather than at Reconstruct; else any mesh comes in.
+            strict = s.method == "dps" and preferences.ict_status(prefs.ict_dir)[0]
+            capture = load_capture(folder, require_ict=strict, ict_dir=preferences.resolve_ict_dir(prefs.ict_dir))
+            result = importer.import_capture(context, capture)
         except DoraError as e:
-            self.report({"ERROR"}, str(e))
+            self.report({"ERROR"}, core_error(e))
             return {"CANCELLED"}
         s.target = result.face
+        context.view_layer.update()  # the removed factory objects leave the view layer's list
         for ob in context.view_layer.objects:
-            ob.select_set(False)
+            if ob is not None:
+                ob.select_set(False)
         if result.face.name in context.view_layer.objects:
             result.face.select_set(True)
             context.view_layer.objects.active = result.face
+        removed = f"; removed the factory {', '.join(result.removed_defaults)}" if result.removed_defaults else ""
         self.report({"INFO"}, f"Imported {result.face.name} ({len(result.face.data.vertices)} vertices) and "
-                              f"{len(result.cameras)} cameras from {folder}")
+                              f"{len(result.cameras)} cameras from {folder}{removed}")
         return {"FINISHED"}
 
 

@@ -63,7 +63,7 @@ def estimate_lighting(px: PixelSet, given: Lighting, steps: int = 400, resolutio
         return loss, float(loss.detach())
 
     history = adam_fit(groups, steps, loss_fn, eta_min=1e-4, cancel=cancel)
-    flash_v = np.repeat(math.exp(float(log_flash)), 3) if est_flash else np.asarray(given.flash_intensity, float)
+    flash_v = np.repeat(math.exp(float(log_flash.detach())), 3) if est_flash else np.asarray(given.flash_intensity, float)
     out = Lighting(flash_intensity=flash_v, sh=sh.detach().cpu().double().numpy(), softplus_beta=given.softplus_beta,
                    transfer=given.transfer, roughness=given.roughness)
     return out, {"estimated": [k for k, v in (("flash_intensity", est_flash), ("sh", given.sh is None)) if v],

@@ -1,18 +1,21 @@
 """`reconstruct()`: capture folder -> reflectance maps (the engine behind core.api.reconstruct).
 
-Stages: load and validate the capture, pick V training views (and K held-out
-ones), rasterize them once (cached next to the capture), estimate the lighting
+Stages: check the settings and --out, load and validate the capture (every
+training frame and mask is decoded before anything is written), pick V training
+views (and K held-out ones), rasterize them once (cached in the user cache
+folder, core/cache.py), estimate the lighting
 when lighting.json lacks it (lighting.py), then either patch-level DPS with the
 prior (`method="dps"`, the product) or direct Adam optimization of the maps
 without a prior (`method="optimize"`, baseline.py), and write the contract's
-output files through a staging folder (publish.py).
+output files through a staging folder that publish.py (core/outdir.py) publishes
+all or nothing: the output folder holds the previous result or the complete new
+one, never a mix, whatever stops the run.
 """
 
 from __future__ import annotations
 
 import platform
 import resource
-import shutil
 import threading
 import time
 from dataclasses import asdict, dataclass, field
@@ -21,19 +24,19 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..capture import load_capture
-from ..errors import DoraError, SettingsError, check_cancel
+from ..capture import LIGHTING_FIELDS, Capture, capture_fingerprint, load_capture
+from ..errors import CaptureError, DoraError, SettingsError, check_cancel
 from ..fileio import write_json, write_png
-from ..maps import LAYOUT, model_to_maps, write_maps
+from ..maps import LAYOUT, LAYOUTS, model_to_maps, write_maps
 from ..mesh import ICT_TEMPLATE_ID
 from ..raster import default_cache_dir, rasterize_views
 from ..render import Lights, MapRenderer, PixelSet, observed_texels
 from ..results import Progress, ProgressFn, ReconstructResult
-from ..settings import DEFAULT_DPS_STEPS, DEFAULT_OPTIMIZE_STEPS, ReconstructConfig, resolve_tiling
+from ..settings import DEFAULT_DPS_STEPS, DEFAULT_OPTIMIZE_STEPS, OUTPUT_FILES, ReconstructConfig, resolve_tiling
 from .baseline import LR, SMOOTHNESS, optimize_maps, quick_fit
 from .lighting import estimate_lighting
 from .preview import _diffuse_preview, write_preview
-from .publish import _prepare_output, _publish
+from . import publish
 
 
 @dataclass
@@ -86,6 +89,7 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
     """Run a reconstruction (see the module docstring). Raises DoraError subclasses for user mistakes and
     Cancelled when `cancel` is set; in both cases nothing is left in the output folder but what was there."""
     _check_settings(cfg)
+    publish.check_target(cfg.out, cfg.capture, cfg.force, OUTPUT_FILES)
     clock = _Clock()
     emit = progress or (lambda p: None)
 
@@ -104,17 +108,23 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
         prior = _load_checked_prior(cfg.prior, device)
         resolution = resolution or int(prior.config.map_resolution)
     resolution = resolution or 1024
+    if prior is not None:  # the tiling against the map and the U-Net, before any work
+        resolve_tiling(resolution, device.type, cfg.patch, cfg.pad, prior.config, multiple=_size_multiple(prior),
+                       no_overlap=cfg.no_overlap)
     train_idx, held_idx = capture.select_views(cfg.views, cfg.holdout)
-    staging = _prepare_output(cfg.out, cfg.force)
+    cache = default_cache_dir(root=cfg.cache_dir)
+    # every frame and mask is decoded here, before anything is written: a damaged file fails now
+    images = [capture.load_image(i) for i in train_idx]
+    masks = [capture.load_mask(i) for i in train_idx]
+    _check_masks(capture, train_idx, masks)
+    for i in held_idx:
+        capture.load_image(i)
+    clock.mark("load", t)
+    staging = None
     try:
-        images = [capture.load_image(i) for i in train_idx]
-        masks = [capture.load_mask(i) for i in train_idx]
-        clock.mark("load", t)
-
         report_stage("raster", f"rasterizing {len(train_idx)} views (once; cached)")
         t = time.perf_counter()
-        gbs = rasterize_views(capture.mesh, [capture.frames[i].camera for i in train_idx],
-                              default_cache_dir(capture.folder))
+        gbs = rasterize_views(capture.mesh, [capture.frames[i].camera for i in train_idx], cache)
         px = PixelSet.from_gbuffers(gbs, images, masks, device=device)
         noise = _frame_noise(capture, train_idx, images, masks)
         del gbs, images
@@ -124,12 +134,17 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
         clock.mark("raster", t)
 
         t = time.perf_counter()
-        lighting_info: dict = {"source": "lighting.json"}
+        lighting_info: dict = {"source": "lighting.json", "estimated": []}
         lighting = capture.lighting
         if not lighting.complete:
             report_stage("lighting", "estimating the lighting from the frames")
             lighting, lighting_info = estimate_lighting(px, lighting, seed=cfg.seed, cancel=cancel)
             lighting_info["source"] = "estimated"
+        given = list(capture.lighting.given)
+        # where each lighting.json field came from, so that an estimate never passes for a measurement
+        lighting_info = {"given": given, "estimated": lighting_info["estimated"],
+                         "defaults": [f for f in LIGHTING_FIELDS if f not in given
+                                      and f not in lighting_info["estimated"]]} | lighting_info
         lights = Lights.from_lighting(lighting, device=device)
         clock.mark("lighting", t)
 
@@ -149,16 +164,19 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
 
         report_stage("write", f"writing maps to {cfg.out}")
         t = time.perf_counter()
-        maps = model_to_maps(x.cpu(), lighting.roughness)
-        write_maps(staging, maps)
-        write_png(staging / "confidence.png", run.confidence.cpu().numpy(), bits=16)
-        write_json(staging / "lighting.json", lighting.to_json())
-        preview_path = staging / "preview.png"
-        write_preview(preview_path, maps, capture, train_idx, held_idx, lighting, confidence=run.confidence)
+        staging = publish.prepare(cfg.out)
+        maps = model_to_maps(x.cpu(), lighting.roughness, getattr(prior, "layout", None))
+        write_maps(staging.path, maps)
+        write_png(staging.path / "confidence.png", run.confidence.cpu().numpy(), bits=16)
+        write_json(staging.path / "lighting.json", lighting.to_json())
+        preview_path = staging.path / "preview.png"
+        write_preview(preview_path, maps, capture, train_idx, held_idx, lighting, confidence=run.confidence,
+                      cache_dir=cache)
         clock.mark("write", t)
         report = {
             "dora_face_version": _version(),
             "capture": str(Path(cfg.capture).resolve()),
+            "capture_fingerprint": capture_fingerprint(cfg.capture),
             "method": cfg.method,
             "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()} | settings_used,
             "resolution": resolution,
@@ -180,13 +198,27 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
             # down to the noise. chi2_dps: before the data-consistency phase.
             "fit": run.fit,
         }
-        write_json(staging / "report.json", report)
-        files = _publish(staging, Path(cfg.out))
+        write_json(staging.path / "report.json", report)
+        files = publish.publish(staging, OUTPUT_FILES)
     except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
+        if staging is not None:
+            staging.discard()  # and OUT itself when this run created it
         raise
     emit(Progress(stage="done", message=f"done in {clock.elapsed:.0f} s", elapsed=clock.elapsed))
     return ReconstructResult(out_dir=Path(cfg.out), files=files, report=report, lighting=lighting.to_json())
+
+
+def _size_multiple(prior) -> int:
+    """Window sides must be multiples of this: our U-Net's config says it, an imported prior's network does."""
+    return int(getattr(prior.config, "downsampling", None) or getattr(getattr(prior, "net", None), "downsampling",
+                                                                      None) or 1)
+
+
+def _check_masks(capture: Capture, idx: list[int], masks: list) -> None:
+    for i, m in zip(idx, masks):
+        if m is not None and not m.any():
+            raise CaptureError(capture.frames[i].mask_path, "the mask is all black: no skin pixel to fit.",
+                               "paint the skin white (> 127), or delete the mask to use every pixel the mesh covers.")
 
 
 def _version() -> str:
@@ -210,7 +242,7 @@ def _load_checked_prior(path: Path | None, device: torch.device):
 
     prior = load_prior(path, device=device)
     c = prior.config
-    if getattr(c, "layout", LAYOUT["id"]) != LAYOUT["id"]:
+    if getattr(c, "layout", LAYOUT["id"]) not in LAYOUTS:
         raise SettingsError(f"the prior {path or '(demo)'} was trained for the channel layout {c.layout!r}; this "
                             f"version reconstructs {LAYOUT['id']!r}. Retrain it with `dora train-prior`.")
     if getattr(c, "template_id", ICT_TEMPLATE_ID) != ICT_TEMPLATE_ID:
@@ -228,11 +260,20 @@ def _run_dps(cfg, prior, px, lights, resolution, roughness, noise, *, emit, cloc
     from .. import posterior as P
     from ..sampling import RHO, SIGMA_MAX, SIGMA_MIN, initial_noise, karras_sigmas
 
-    p, pad = resolve_tiling(resolution, device.type, cfg.patch, cfg.pad)
+    p, pad = resolve_tiling(resolution, device.type, cfg.patch, cfg.pad, prior.config,
+                            multiple=_size_multiple(prior), no_overlap=cfg.no_overlap)
     steps = cfg.steps or DEFAULT_DPS_STEPS
     batch = 4 if device.type == "cpu" else 8
+    bf16 = _bf16_helps(device)
+    if bf16 and hasattr(prior, "set_weight_dtype"):  # an imported prior: a large network, bf16 weights
+        prior.set_weight_dtype(torch.bfloat16)
+    # an imported prior's own noise range (its config.json)
+    sigma_min = float(getattr(prior.config, "sigma_min", None) or SIGMA_MIN)
+    sigma_max = float(getattr(prior.config, "sigma_max", None) or SIGMA_MAX)
+    layout, space = P.prior_space(prior)  # the sampler works in the prior's model space
     ctx = P.build_context(px, lights, resolution, p, pad, roughness=roughness, blend=cfg.blend,
-                          no_overlap=cfg.no_overlap, batch=batch, bf16=_bf16_helps(device), device=device)
+                          no_overlap=cfg.no_overlap, batch=batch, bf16=bf16, device=device,
+                          layout=layout, space=space)
     guide = P.Guide(zeta=cfg.zeta, mode=cfg.guidance, taper_sigma=cfg.zeta_taper)
     noise_var = noise["sigma"] ** 2
     confidence = P.confidence_map(px, resolution).to(device)
@@ -250,7 +291,7 @@ def _run_dps(cfg, prior, px, lights, resolution, roughness, noise, *, emit, cloc
         el = time.perf_counter() - t_start
         emit(Progress(stage="sample", step=done, total=total, loss=d["loss"], elapsed=clock.elapsed,
                       eta=el / done * (total - done), message=f"step {done}/{total}, L_pho {d['loss']:.4g}",
-                      preview=None if d["denoised"] is None else _diffuse_preview(d["denoised"])))
+                      preview=None if d["denoised"] is None else _diffuse_preview(d["denoised"], layout)))
 
     def on_refine(d: dict) -> None:
         emit(Progress(stage="refine", step=d["i"] + 1, total=d["steps"], loss=d["chi2"], elapsed=clock.elapsed,
@@ -261,11 +302,12 @@ def _run_dps(cfg, prior, px, lights, resolution, roughness, noise, *, emit, cloc
         # and the steps above that sigma (where the frames cannot be seen through the noise anyway).
         t = time.perf_counter()
         x_init = quick_fit(px, lights, resolution, roughness, cfg.seed, cancel).to(device)
+        x_init = P.to_prior_space(x_init, roughness, layout, space)  # LAYOUT units -> the prior's model space
         clock.mark("warm_start", t)
-        sigmas = karras_sigmas(steps, SIGMA_MIN, cfg.warm_start, RHO)
+        sigmas = karras_sigmas(steps, sigma_min, min(cfg.warm_start, sigma_max), RHO)
     else:
         x_init = None
-        sigmas = karras_sigmas(steps, SIGMA_MIN, SIGMA_MAX, RHO)
+        sigmas = karras_sigmas(steps, sigma_min, sigma_max, RHO)
     xs = []
     for k in range(samples):
         x = initial_noise((7, resolution, resolution), float(sigmas[0]), cfg.seed + k, device)
@@ -278,7 +320,7 @@ def _run_dps(cfg, prior, px, lights, resolution, roughness, noise, *, emit, cloc
     del ctx  # the per-patch pixel tables: free them before the full-map renderer is built (peak memory)
     mr = MapRenderer(px.subset(torch.nonzero(px.mask).reshape(-1)), resolution)
     fit = {"noise_sigma": noise["sigma"], "noise_source": noise["source"]}
-    after_dps = P.residual_stats(x, px, lights, roughness, mr)
+    after_dps = P.residual_stats(x, px, lights, roughness, mr, layout)
     fit["chi2_dps"] = after_dps["residual_ms"] / noise_var
     if samples > 1:
         fit["sample_spread"] = float(torch.stack(xs).std(0).mean())
@@ -286,16 +328,16 @@ def _run_dps(cfg, prior, px, lights, resolution, roughness, noise, *, emit, cloc
     if refine.iters:
         t = time.perf_counter()
         x = P.refine_maps(x, px, lights, roughness, refine, noise_var, confidence, cancel,
-                          callback=on_refine, renderer=mr)
+                          callback=on_refine, renderer=mr, layout=layout)
         clock.mark("refine", t)
     if cfg.fill_below > 0:
         x = P.smooth_unobserved(x, confidence, c0=cfg.fill_below)
-    final = P.residual_stats(x, px, lights, roughness, mr)
+    final = P.residual_stats(x, px, lights, roughness, mr, layout)
     fit |= {"residual_ms": final["residual_ms"], "n_values": final["n_values"],
             "chi2": final["residual_ms"] / noise_var}
     used = {"p": p, "p_pad": 0 if cfg.no_overlap else pad, "steps": steps, "n_patches": n_patches,
             "pixel_coverage": coverage, "patch_size": patch_size,
-            "sigma_max": float(sigmas[0]), "sigma_min": SIGMA_MIN, "rho": RHO, "bf16": bf16, "batch": batch,
+            "sigma_max": float(sigmas[0]), "sigma_min": sigma_min, "rho": RHO, "bf16": bf16, "batch": batch,
             "zeta_taper": cfg.zeta_taper, "warm_start": cfg.warm_start, "posterior_samples": samples,
             "refine": refine.iters, "refine_lr": refine.lr, "refine_tau": list(refine.tau),
             "fill_below": cfg.fill_below}

@@ -14,18 +14,23 @@ from ..raster import default_cache_dir, rasterize_views
 from ..render import Lights, MapRenderer, PixelSet
 
 
-def _diffuse_preview(x0: torch.Tensor, size: int = 256) -> np.ndarray:
-    """uint8 [h, w, 3] sRGB preview of the diffuse channels of a model-space map."""
+def _diffuse_preview(x0: torch.Tensor, layout: dict | None = None, size: int = 256) -> np.ndarray:
+    """uint8 [h, w, 3] sRGB preview of the diffuse channels of a model-space map (in `layout`, default ours)."""
     d = ((x0[0:3].float().cpu() + 1) * 0.5).clamp(0, 1)
+    if layout is not None and layout["scaling"]["diffuse"].startswith("linear"):
+        d = linear_to_srgb(d)
     if d.shape[-1] > size:
         d = torch.nn.functional.interpolate(d[None], size=(size, size), mode="area")[0]
     return (d.permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
 
 
 
-def render_views(maps: Maps, capture: Capture, indices: list[int], lighting: Lighting) -> list[np.ndarray]:
-    """Re-render frames `indices` of a capture from maps (no cache writes; used for previews and evaluation)."""
-    gbs = rasterize_views(capture.mesh, [capture.frames[i].camera for i in indices], default_cache_dir(capture.folder))
+def render_views(maps: Maps, capture: Capture, indices: list[int], lighting: Lighting,
+                 cache_dir: Path | None = None) -> list[np.ndarray]:
+    """Re-render frames `indices` of a capture from maps (used for previews and evaluation; cache_dir: the
+    G-buffer folder, default the user cache's)."""
+    gbs = rasterize_views(capture.mesh, [capture.frames[i].camera for i in indices],
+                          cache_dir or default_cache_dir())
     px = PixelSet.from_gbuffers(gbs)
     mat = torch.cat([maps.diffuse, maps.specular, maps.normal, maps.roughness], 0)
     with torch.no_grad():
@@ -34,9 +39,10 @@ def render_views(maps: Maps, capture: Capture, indices: list[int], lighting: Lig
 
 
 def write_preview(path: Path, maps: Maps, capture: Capture, train_idx: list[int], held_idx: list[int],
-                  lighting: Lighting, tile: int = 320, confidence: torch.Tensor | None = None) -> None:
+                  lighting: Lighting, tile: int = 320, confidence: torch.Tensor | None = None,
+                  cache_dir: Path | None = None) -> None:
     """One picture: diffuse, specular, normal (and the confidence map); then a frame next to its re-render
-    (held-out if any) and the error x 4."""
+    (held-out if any) and the error x 4 (cache_dir: the G-buffer folder)."""
     from PIL import Image
 
     def fit(a: np.ndarray) -> np.ndarray:
@@ -61,7 +67,7 @@ def write_preview(path: Path, maps: Maps, capture: Capture, train_idx: list[int]
         row1.append(fit(np.repeat(confidence.detach().cpu().numpy()[..., None], 3, 2)))
     view = held_idx[0] if held_idx else train_idx[len(train_idx) // 2]
     frame = capture.load_image(view)
-    rendered = render_views(maps, capture, [view], lighting)[0]
+    rendered = render_views(maps, capture, [view], lighting, cache_dir)[0]
     row2 = [fit(frame), fit(rendered), fit(np.abs(frame - rendered) * 4)]
     row2 += [np.zeros_like(row2[0])] * (len(row1) - len(row2))
     write_image_8bit(path, np.concatenate([np.concatenate(row1, 1), np.concatenate(row2, 1)], 0))

@@ -1,7 +1,7 @@
 """Training the prior: `dora train-prior DATA_DIR --out CKPT` (one process or many, one code path).
 
     dora train-prior data/procedural --out runs/demo.safetensors --config demo
-    torchrun --nproc_per_node=2 -m dora_face.core.prior.train data/procedural --out runs/demo.safetensors
+    torchrun --nproc_per_node=2 -m dora_face.training.train data/procedural --out runs/demo.safetensors
 
 Recipe (k-diffusion's, scaled down): AdamW, linear learning-rate warm-up then
 constant, gradient-norm clipping, EMA of the weights with k-diffusion's
@@ -44,11 +44,11 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from ..errors import DoraError, SettingsError
-from .checkpoint import load_train_state, save_prior, save_train_state, train_state_path
-from .config import PRESETS, get_config
-from .dataset import ScanDataset
-from .edm import Prior
+from ..core.errors import DoraError, SettingsError
+from ..core.prior.checkpoint import load_train_state, save_prior, save_train_state, train_state_path
+from ..core.prior.config import PRESETS, get_config
+from ..core.prior.edm import Prior
+from .dataset import ScanDataset, propose_channel_space
 
 
 @dataclass
@@ -73,6 +73,10 @@ class TrainOptions:
     max_minutes: float | None = None  # stop (and save) after this much training wall time
     threads: int | None = None
     progress: bool = True
+    # the prior's own per-channel scaling (PriorConfig.channel_scale/center, core.maps.ModelSpace): None or
+    # "off": none (LAYOUT as is, the demo prior's); "auto": measured on the data (dataset.propose_channel_space);
+    # or 7 comma-separated scales (centers then are the data's channel means, diffuse 0)
+    channel_scale: str | None = None
 
 
 def ema_decay(step: int, power: float, max_value: float) -> float:
@@ -150,6 +154,20 @@ def _data_description(data: ScanDataset) -> dict:
     return desc
 
 
+def _channel_space(spec: str, data: ScanDataset) -> dict:
+    """PriorConfig fields for `--channel-scale auto` or `--channel-scale s1,...,s7`."""
+    scale, center = propose_channel_space(data)
+    if spec != "auto":
+        try:
+            scale = tuple(float(v) for v in spec.split(","))
+        except ValueError:
+            scale = ()
+        if len(scale) != data.config.channels or not all(math.isfinite(v) and v > 0 for v in scale):
+            raise SettingsError(f"--channel-scale {spec}: give 'auto', 'off' or {data.config.channels} "
+                                "comma-separated scales > 0 (LAYOUT order: dR,dG,dB,spec,nx,ny,nz).")
+    return {"channel_scale": scale, "channel_center": center}
+
+
 def train(opts: TrainOptions) -> dict:
     """Train (or resume); returns a summary dict (with the modules: "prior" = EMA, "model" = raw weights).
 
@@ -187,6 +205,12 @@ def train(opts: TrainOptions) -> dict:
     local_batch = batch // world
 
     data = ScanDataset(opts.data, config, progress=is_main and opts.progress)
+    if state is None and opts.channel_scale not in (None, "off"):
+        config = config.replace(**_channel_space(opts.channel_scale, data))
+        data.use_config(config)
+        if is_main:
+            print(f"train-prior: channel scale {list(config.channel_scale)}, center {list(config.channel_center)}",
+                  file=sys.stderr)
     config.data_description = _data_description(data)
 
     torch.manual_seed(opts.seed)  # identical initial weights on every rank (DDP also broadcasts them)
@@ -253,7 +277,7 @@ def train(opts: TrainOptions) -> dict:
             bar.write(f"step {step}: saved {out}" + (" (final)" if final else ""))
 
     def grid() -> None:
-        from .evaluate import real_regions, sample_regions, write_grid
+        from .prior_eval import real_regions, sample_regions, write_grid
 
         samples = sample_regions(ema, 4, seed=opts.seed, steps=opts.sample_steps, bf16=opts.bf16)
         real = real_regions(data, subjects=range(min(4, len(data))))
@@ -359,6 +383,10 @@ def _add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=None, help="CPU threads per process (default: torch's)")
     p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True, help="bf16 autocast")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no tqdm bar")
+    p.add_argument("--channel-scale", default=None, metavar="auto|off|S1,..,S7",
+                   help="the prior's own per-channel model-space scale, recorded in the checkpoint "
+                        "(default off: the LAYOUT as is; auto: bring specular and normal detail up to the "
+                        "diffuse detail, measured on the data); ignored when resuming")
 
 
 def _run(args) -> int:
@@ -378,7 +406,7 @@ def add_commands(sub) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m dora_face.core.prior.train", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m dora_face.training.train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     _add_args(p)
     args = p.parse_args(argv)
