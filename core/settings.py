@@ -33,13 +33,13 @@ DEMO_PRIOR = Path(__file__).resolve().parent / "prior" / "weights" / "demo_prior
 # 37.1 / 30.8 dB (docs/reconstruction.md), so 3.
 DEFAULT_ZETA = 3.0
 
-# The roughness the maps carry when nothing estimates it (CAPTURE_FORMAT.md: lighting.json's default).
+# The roughness the maps carry when nothing estimates it (docs/capture_format.md: lighting.json's default).
 DEFAULT_ROUGHNESS = 0.4
 
 DEFAULT_DPS_STEPS = 50
 DEFAULT_OPTIMIZE_STEPS = 300
 
-# The output file table (CAPTURE_FORMAT.md, 'Reflectance maps'): map name -> (file stem, channels).
+# The output file table (docs/capture_format.md, 'Reflectance maps'): map name -> (file stem, channels).
 MAP_FILES = {
     "diffuse": ("diffuse_albedo", 3),
     "specular": ("specular_albedo", 1),
@@ -84,22 +84,48 @@ def _check_pad(patch: int, pad: int) -> None:
 
 
 def resolve_tiling(resolution: int, device: str, patch: int | None = None, pad: int | None = None,
-                   prior_config=None) -> tuple[int, int]:
+                   prior_config=None, multiple: int = 1, no_overlap: bool = False) -> tuple[int, int]:
     """(p, p_pad) for a known map resolution: the asked-for values, else `default_tiling`'s (which may follow
-    the prior's config); checked."""
+    the prior's config); checked against the map and the network (window sides multiples of `multiple`, its
+    downsampling), naming the sizes that work."""
+    if patch is not None and patch < 1:
+        raise SettingsError(f"--patch must be at least 1 (got {patch}); leave it out for the default tiling.")
     p_def, pad_def = default_tiling(resolution, device, prior_config)
     if patch and not pad_def and patch < resolution:  # patches asked of a one-window prior: overlap them
         pad_def = max(4, patch // 8)
     p = patch or p_def
     pad = pad if pad is not None else min(pad_def, max(p - 1, 0))
-    if p < 1:
-        raise SettingsError(f"--patch must be at least 1 (got {p}).")
     if pad < 0:
         raise SettingsError(f"--pad must be >= 0 (got {pad}).")
-    _check_pad(p, pad)
-    # HOOK (hardening): the checks that need the map size and the network go here, e.g. the window p + 2 p_pad
-    # against `resolution`, and p / p_pad as multiples of the U-Net's downsampling factor.
+    _check_window(resolution, p, 0 if no_overlap else pad, multiple)
     return p, pad
+
+
+def _check_window(resolution: int, p: int, pad: int, multiple: int) -> None:
+    """p at most the map; the window p + 2 p_pad inside the map (unless p is the whole map: one tile) and a
+    multiple of the U-Net's downsampling. Refusals name the --patch values that work with this --pad."""
+    def ok(q: int) -> bool:
+        if q == resolution:
+            return True  # one tile: the window is the map
+        return pad < q and q + 2 * pad <= resolution and (q + 2 * pad) % multiple == 0
+
+    works = [q for q in (2**k for k in range(1, resolution.bit_length())) if q <= resolution and ok(q)]
+    hint = (f"Fix: with --pad {pad} on a {resolution}^2 map and this prior (multiples of {multiple}), use --patch "
+            + ", ".join(map(str, works)) + "." if works else f"Fix: use a smaller --pad (and --patch a multiple of "
+            f"{multiple}).")
+    if p > resolution:
+        raise SettingsError(f"--patch {p} is larger than the {resolution}^2 map (it would silently be one tile). "
+                            + hint)
+    if p == resolution:
+        return
+    if pad >= p:
+        raise SettingsError(f"--pad ({pad}) must be smaller than --patch ({p}). " + hint)
+    if p + 2 * pad > resolution:
+        raise SettingsError(f"--patch {p} with --pad {pad} makes {p + 2 * pad}^2 windows, larger than the "
+                            f"{resolution}^2 map. " + hint)
+    if (p + 2 * pad) % multiple:
+        raise SettingsError(f"--patch {p} with --pad {pad} makes {p + 2 * pad}^2 windows, but the prior's U-Net "
+                            f"needs multiples of {multiple}. " + hint)
 
 
 # ============================================================================ the config
@@ -117,7 +143,7 @@ def _opt(default, help: str = "", *, flag: str | None = None, choices=None, posi
 
 @dataclass
 class ReconstructConfig:
-    capture: Path = _opt(None, "capture folder (CAPTURE_FORMAT.md)", positional=True)
+    capture: Path = _opt(None, "capture folder (docs/capture_format.md)", positional=True)
     out: Path = _opt(None, "output folder", required=True)
     prior: Path | None = _opt(None, "prior checkpoint (default: the shipped demo prior)")
     resolution: int | None = _opt(None, "map resolution N (default: the prior's)")
@@ -138,8 +164,10 @@ class ReconstructConfig:
     device: str = _opt("cpu", "torch device", choices=DEVICES)
     threads: int | None = _opt(None, "CPU threads for torch (default: torch's)")
     force: bool = _opt(False, "replace the result files in a non-empty --out")
-    ict_dir: Path | None = _opt(None, "ICT template folder (default: $DORA_ICT_DIR or ../shared/ict)")
+    ict_dir: Path | None = _opt(None, "ICT template folder (default: $DORA_ICT_DIR, else where dora ict-prepare writes)")
     preview_every: int = _opt(5, "steps between live previews (0: none)", cli=False)
+    cache_dir: Path | None = _opt(None, "folder for the rasterization cache (default: $DORA_CACHE_DIR, else "
+                                        "$XDG_CACHE_HOME/dora-face; kept under 4 GiB, least recently used first)")
 
     def validate(self) -> None:
         """Every check that needs neither torch nor the capture; raises SettingsError naming the option.
@@ -160,6 +188,11 @@ class ReconstructConfig:
             raise SettingsError(f"--zeta must be a finite number >= 0 (got {self.zeta}).")
         if self.resolution is not None and (self.resolution < 16 or self.resolution & (self.resolution - 1)):
             raise SettingsError(f"--resolution must be a power of two >= 16 (got {self.resolution}).")
+        if self.patch is not None and self.patch < 1:
+            raise SettingsError(f"--patch must be at least 1 (got {self.patch}); leave it out for the default "
+                                "tiling.")
+        if self.pad is not None and self.pad < 0:
+            raise SettingsError(f"--pad must be >= 0 (got {self.pad}).")
         if self.patch is not None and self.pad is not None:
             _check_pad(self.patch, self.pad)  # fail before any loading when both are given
         if self.device not in DEVICES:

@@ -1,11 +1,11 @@
 """Synthetic captures with known truth (`dora synth`).
 
 A subject is the ICT template with a random identity and procedural
-ground-truth reflectance maps (core/prior/procedural.py), filmed by a handheld phone sweep (yaw about
+ground-truth reflectance maps (core/skin/), filmed by a handheld phone sweep (yaw about
 +-70 deg, pitch +-25 deg, 35-45 cm from the face, slight roll, always facing
 the face) with the co-located flash plus a dim, asymmetric SH ambient, then
 sensor noise and 8-bit quantization. Rendering uses the project's renderer,
-i.e. exactly the image formation model of CAPTURE_FORMAT.md. Everything is
+i.e. exactly the image formation model of docs/capture_format.md. Everything is
 deterministic for a seed.
 
 Written as a capture folder (transforms.json, image/, mask/, mesh.obj,
@@ -20,6 +20,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -149,26 +150,39 @@ def render_capture_images(mesh, cameras: list[Camera], maps: Maps, lighting: Lig
 
 
 def make_synthetic_capture(out: str | Path, cfg: SynthConfig | None = None, template: Template | None = None,
-                           force: bool = False, texture=None, extra: dict | None = None) -> Path:
+                           force: bool = False, progress: Callable[[int, int, str], None] | None = None,
+                           texture=None, extra: dict | None = None) -> Path:
     """Write a synthetic capture folder; returns its path.
 
+    progress(step, total, message) at each stage (the Blender demo button shows it; raising from it stops
+    the work there, before transforms.json, which is written last).
     texture(template, resolution, seed) -> Maps gives the true maps (default: ground_truth_maps, the prior's
     procedural skin); `extra` is merged into transforms.json's "dora_synthetic" block."""
+    def stage(i: int, msg: str) -> None:
+        if progress is not None:
+            progress(i, 4, msg)
+
     cfg = cfg or SynthConfig()
     if cfg.noise_model not in ("shot", "gaussian"):
         raise SettingsError(f"synth: noise_model must be 'shot' or 'gaussian' (got {cfg.noise_model!r}).")
     out = Path(out)
     if cfg.views < 1 or cfg.width < 16 or cfg.height < 16 or cfg.map_resolution < 16:
         raise SettingsError("synth: views >= 1, width/height >= 16 and map resolution >= 16 are required.")
+    if out.exists() and not out.is_dir():
+        raise SettingsError(f"{out} is a file, not a folder. Fix: give the name of the capture folder to write "
+                            "(it is created), not an existing file.")
     if out.exists() and any(out.iterdir()) and not force:
         raise SettingsError(f"{out} is not empty; pass --force to overwrite it, or choose another folder.")
     template = template or load_template()
     rng = np.random.default_rng(cfg.seed)
     mesh = template.random_identity(rng, cfg.identity_scale)
+    stage(0, f"skin maps ({cfg.map_resolution}^2)")
     maps = (texture or ground_truth_maps)(template, cfg.map_resolution, cfg.seed)
     lighting = random_lighting(rng)
     cams = phone_sweep(cfg.views, face_centre(template, mesh), rng, cfg.width, cfg.height, cfg.focal)
+    stage(1, f"rendering {cfg.views} frames {cfg.width}x{cfg.height}")
     images, gbs = render_capture_images(mesh, cams, maps, lighting, rng, cfg.noise, noise_model=cfg.noise_model)
+    stage(2, "masks")
 
     skin = skin_uv_mask(template, 512)
     masks = []
@@ -180,6 +194,7 @@ def make_synthetic_capture(out: str | Path, cfg: SynthConfig | None = None, temp
         m[gb.pix] = skin[iv, iu] & gb.front & grazing
         masks.append(m.reshape(gb.height, gb.width))
 
+    stage(3, "writing")
     stored = lighting if cfg.write_lighting else Lighting(softplus_beta=lighting.softplus_beta,
                                                          transfer=lighting.transfer, roughness=lighting.roughness)
     write_maps(out / "gt", maps)
@@ -189,14 +204,15 @@ def make_synthetic_capture(out: str | Path, cfg: SynthConfig | None = None, temp
                                             "noise": cfg.noise, "noise_model": cfg.noise_model,
                                             "quantization_bits": 8} | (extra or {})})
     contact_sheet(images, out / "contact_sheet.png")
+    stage(4, f"wrote {out}")
     return out
 
 
 def ground_truth_maps(template: Template, resolution: int, seed: int) -> Maps:
     """The subject's true maps: the procedural Light-Stage-like skin of the prior's training data
-    (core/prior/procedural.py), at seeds the demo prior never saw (training uses seeds from 0 upward;
+    (core/skin/), at seeds the demo prior never saw (training uses seeds from 0 upward;
     synthetic subjects use 10^6 + seed)."""
-    from .prior.procedural import generate_subject
+    from .skin import generate_subject
 
     return generate_subject(1_000_000 + int(seed), resolution, template)
 
@@ -234,7 +250,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
 def add_commands(sub) -> None:
     p = sub.add_parser("synth", help="write a synthetic capture with ground-truth maps",
-                       description="Write a synthetic capture folder (CAPTURE_FORMAT.md) with gt/ maps.")
+                       description="Write a synthetic capture folder (docs/capture_format.md) with gt/ maps.")
     p.add_argument("out", type=Path, help="output capture folder")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--views", type=int, default=30)

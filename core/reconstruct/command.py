@@ -4,6 +4,7 @@ core/settings.py's ReconstructConfig fields."""
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from ..results import Progress, ReconstructResult
 from ..settings import ReconstructConfig
@@ -49,7 +50,20 @@ def run_in_console(cfg: ReconstructConfig) -> ReconstructResult:
 def summary(res: ReconstructResult) -> str:
     rep = res.report
     return (f"wrote {len(res.files)} files to {res.out_dir} in {rep['timings_s']['total']:.0f} s "
-            f"(peak RSS {rep['peak_rss_gb']:.2f} GB); preview: {res.files.get('preview.png')}")
+            f"(peak RSS {rep['peak_rss_gb']:.2f} GB); preview: {res.files.get('preview.png')}\n"
+            + lighting_summary(rep["lighting"], res.out_dir))
+
+
+def lighting_summary(info: dict, out: Path) -> str:
+    """One line: which lighting fields the capture gave, which were estimated (and where that went), so an
+    estimate never passes for a measurement."""
+    parts = [f"given by lighting.json: {', '.join(info['given']) or 'nothing'}"]
+    if info["estimated"]:
+        parts.append(f"estimated from the frames: {', '.join(info['estimated'])} (written to "
+                     f"{Path(out) / 'lighting.json'} only)")
+    if info["defaults"]:
+        parts.append(f"defaults: {', '.join(info['defaults'])}")
+    return "lighting: " + "; ".join(parts)
 
 
 def _cmd_reconstruct(args: argparse.Namespace) -> int:
@@ -59,6 +73,6 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
 
 def add_commands(sub) -> None:
     p = sub.add_parser("reconstruct", help="reconstruct reflectance maps from a capture folder",
-                       description="Reconstruct diffuse albedo, specular albedo and normal maps (CAPTURE_FORMAT.md).")
+                       description="Reconstruct diffuse albedo, specular albedo and normal maps (docs/capture_format.md).")
     add_config_arguments(p)
     p.set_defaults(func=_cmd_reconstruct)

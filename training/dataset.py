@@ -1,7 +1,7 @@
 """The patch reflectance dataset (paper Sec. 4.1): random p x p crops of scans with their UV patch.
 
 A dataset folder holds one folder per subject, each with the contract's maps
-(CAPTURE_FORMAT.md, "Reflectance maps": `diffuse_albedo`, `specular_albedo`,
+(docs/capture_format.md, "Reflectance maps": `diffuse_albedo`, `specular_albedo`,
 `normal` as PNG/EXR/TIFF, 8/16-bit or float; read by `core.maps.read_map`) in
 the ICT UV layout, at any resolution. Every subject is resampled to the
 prior's map resolution N and kept in memory in model space (`[7, N, N]`,
@@ -25,9 +25,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..errors import DoraError
-from ..maps import MAP_FILES, Maps, find_map_file, maps_to_model, read_map, resample, uv_grid
-from .config import PriorConfig
+from ..core.errors import DoraError
+from ..core.maps import MAP_FILES, Maps, ModelSpace, find_map_file, maps_to_model, read_map, resample, uv_grid
+from ..core.prior.config import PriorConfig
 
 REQUIRED = ("diffuse", "specular", "normal")
 
@@ -54,7 +54,7 @@ def load_subject(folder: str | Path, resolution: int) -> torch.Tensor:
     missing = [MAP_FILES[n][0] for n in REQUIRED if find_map_file(folder, MAP_FILES[n][0]) is None]
     if missing:
         raise DoraError(f"{folder}: missing map(s) {', '.join(missing)} (.png/.exr/.tif). Fix: every subject "
-                        "needs diffuse_albedo, specular_albedo and normal (CAPTURE_FORMAT.md, 'Reflectance maps').")
+                        "needs diffuse_albedo, specular_albedo and normal (docs/capture_format.md, 'Reflectance maps').")
     raw = {n: read_map(folder, n) for n in REQUIRED}
     sizes = {MAP_FILES[n][0]: tuple(t.shape[1:]) for n, t in raw.items()}
     if len(set(sizes.values())) > 1:
@@ -72,8 +72,8 @@ def load_subject(folder: str | Path, resolution: int) -> torch.Tensor:
 
 def face_mask(resolution: int, template=None) -> torch.Tensor:
     """bool [N, N]: texels inside the template's UV layout (core.raster.uv_coverage)."""
-    from ..mesh import load_template
-    from ..raster import uv_coverage
+    from ..core.mesh import load_template
+    from ..core.raster import uv_coverage
 
     template = template or load_template()
     return torch.from_numpy(uv_coverage(template.mesh, resolution))
@@ -102,6 +102,9 @@ class ScanDataset:
                  progress: bool = False):
         self.root = Path(root)
         self.config = config
+        # kept in LAYOUT units (the uint8 packing and the mirror's sign flip assume them); crops are mapped to
+        # the prior's own channel scaling, if its config declares one, as they leave
+        self.space = ModelSpace.of(config)
         self.n, self.p = config.map_resolution, config.patch_size
         self.folders = subject_folders(self.root)
         it = self.folders
@@ -144,12 +147,13 @@ class ScanDataset:
                 "valid_positions": len(self.positions)}
 
     def subject(self, i: int) -> torch.Tensor:
-        """[7, N, N] float32 model-space maps of subject i."""
+        """[7, N, N] float32 model-space maps of subject i (LAYOUT units, without a channel scaling)."""
         return self._unpack(self._data[i])
 
     # ------------------------------------------------------------------ crops
     def crop(self, i: int, row0: int, col0: int, mirror: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
-        """(x [7, p, p] float32, uv [2, p, p]) of subject i at (row0, col0); mirrored as described above."""
+        """(x [7, p, p] float32, uv [2, p, p]) of subject i at (row0, col0); mirrored as described above; in the
+        prior's model space (LAYOUT, then the config's channel scaling if any)."""
         p, n = self.p, self.n
         if not (0 <= row0 <= n - p and 0 <= col0 <= n - p):
             raise ValueError(f"crop at ({row0}, {col0}) leaves the {n}x{n} map")
@@ -157,7 +161,14 @@ class ScanDataset:
         x = self._unpack(self._data[i][:, row0:row0 + p, src:src + p])
         if mirror:
             x = mirror_crop(x)
+        if self.space is not None:
+            x = self.space.to_prior(x)
         return x, uv_grid(n, row0, col0, p)
+
+    def use_config(self, config: PriorConfig) -> None:
+        """Switch to a config that differs only in its channel scaling (train-prior's `--channel-scale auto`
+        measures the data first)."""
+        self.config, self.space = config, ModelSpace.of(config)
 
     def sample(self, batch: int, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """A random batch (x [B, 7, p, p], uv [B, 2, p, p]) of valid crops."""
@@ -166,6 +177,31 @@ class ScanDataset:
         flip = torch.rand(batch, generator=generator) < self.config.mirror
         xs, uvs = zip(*(self.crop(int(s), int(r), int(c), bool(f)) for s, (r, c), f in zip(subj, pos, flip)))
         return torch.stack(xs), torch.stack(uvs)
+
+
+def propose_channel_space(data: ScanDataset, crops: int = 512, max_scale: float = 8.0,
+                          seed: int = 0) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """(channel_scale, channel_center) for PriorConfig, measured on the data: every channel's patch detail
+    (std of a crop about its own mean, averaged over random crops) is brought up to the diffuse channels'
+    mean detail, by a scale from 1 (never shrink) to `max_scale`; the center is the channel's mean over
+    the crops, so the scaled values stay near [-1, 1]. Diffuse keeps scale 1 and center 0: its detail is
+    the reference, and the sampler's previews show it unchanged. normal_z takes the mean of normal_x's and
+    normal_y's scales.
+    """
+    g = torch.Generator().manual_seed(seed)
+    subj = torch.randint(len(data), (crops,), generator=g)
+    pos = data.positions[torch.randint(len(data.positions), (crops,), generator=g)]
+    xs = torch.stack([data._unpack(data._data[int(s)][:, int(r):int(r) + data.p, int(c):int(c) + data.p])
+                      for s, (r, c) in zip(subj, pos)]).double()            # [K, 7, p, p], LAYOUT units
+    detail = (xs - xs.mean(dim=(2, 3), keepdim=True)).pow(2).mean(dim=(2, 3)).sqrt().mean(0)   # [7]
+    ref = float(detail[0:3].mean())
+    scale = (ref / detail.clamp_min(1e-8)).clamp(1.0, max_scale)
+    center = xs.mean(dim=(0, 2, 3))
+    scale[0:3], center[0:3] = 1.0, 0.0
+    # normal_z's detail is second order in the tilt (1 - cos): equalising it would only hit the cap; it takes
+    # the tangent channels' scale, so the normal is scaled alike in x, y and z
+    scale[6] = 0.5 * (scale[4] + scale[5])
+    return tuple(round(float(v), 4) for v in scale), tuple(round(float(v), 4) for v in center)
 
 
 # ----------------------------------------------------------------------------- reference positions
@@ -180,7 +216,7 @@ def reference_uvs(template=None) -> dict[str, tuple[float, float]]:
     middle (between 57 and 66); forehead: above the brows by the brow-eye
     distance; cheek: below the eye (36-41), halfway to the mouth corner (48).
     """
-    from ..mesh import load_template
+    from ..core.mesh import load_template
 
     lm = np.asarray((template or load_template()).landmark_uvs, dtype=np.float64)
     brows = lm[17:27].mean(0)
