@@ -21,21 +21,21 @@ def render_all(capture: str, maps: str, out: str, samples: int, hdri: str, stren
     import bpy
 
     from ..core.capture import load_capture
-    from ..dora_addon import scene
+    from ..dora_addon.builders import importer, lights, materials, renders, worlds
 
     sc = bpy.context.scene
     for ob in list(bpy.data.objects):
         bpy.data.objects.remove(ob)
     cap = load_capture(capture, require_ict=False)
-    res = scene.import_capture(bpy.context, cap)
-    scene.build_material(res.face, maps, roughness=cap.lighting.roughness)
-    scene.setup_world(sc, scene.studio_hdri(hdri), strength=strength, rotation=rotation, up=res.up)
+    res = importer.import_capture(bpy.context, cap)
+    materials.build_material(res.face, maps, roughness=cap.lighting.roughness)
+    worlds.setup_world(sc, worlds.studio_hdri(hdri), strength=strength, rotation=rotation, up=res.up)
     for fr, cam in zip(cap.frames, res.cameras):
-        scene.setup_flash(sc, cam, cap.lighting.flash_intensity)
+        lights.setup_flash(sc, cam, cap.lighting.flash_intensity)
         # the direct clamp removes fireflies of the HDRI on the specular lobe; the flash alone stays below it
-        with scene.render_settings(sc, cycles__filter_width=0.01, cycles__sample_clamp_direct=1.5):
-            scene.render_still(sc, cam, Path(out) / f"{fr.image_path.stem}.exr", samples=samples, exr=True,
-                               max_bounces=0)
+        with renders.render_settings(sc, cycles__filter_width=0.01, cycles__sample_clamp_direct=1.5):
+            renders.render_still(sc, cam, Path(out) / f"{fr.image_path.stem}.exr", samples=samples, exr=True,
+                               max_bounces=0, denoise=False)
     return len(cap.frames)
 
 

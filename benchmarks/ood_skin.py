@@ -3,7 +3,7 @@
 Why a second model: the demo prior is trained on core/prior/procedural.py's
 skin, so a benchmark whose truth comes from that generator only measures how
 well the prior recalls its own training data. This module shares no code and
-no parameters with it, and it is built on other principles:
+no parameters with it (now split into core/skin/), and it is built on other principles:
 
 - Colour is colorimetric, not physiological: each subject has a base CIELAB
   colour (L* from about 80 for very light skin to about 22 for very dark, hue

@@ -72,7 +72,7 @@ def test_specular_spans_0_15_to_0_9_and_normal_detail_hits_its_target(template, 
 
 
 def test_statistics_differ_from_the_priors_procedural_skin(template, face_mask):
-    from dora_face.core.prior.procedural import generate_subject
+    from dora_face.core.skin import generate_subject
 
     proc = [generate_subject(1_000_000 + s, 128, template) for s in range(3)]
     ood = [ood_maps(30 + s, 128, template) for s in range(3)]
