@@ -11,7 +11,7 @@ Which builder runs (--tool auto tries them in this order):
    pattern forms we use), walks the tree in the same order and writes the
    same ZIP_DEFLATED level-9 entries, so it makes the same zip.
 
-What goes in: the manifest's `paths_exclude_pattern` leaves out tests/, docs/,
+What goes in: the manifest's `paths_exclude_pattern` leaves out tests/, docs/images/ (the docs travel),
 scripts/ and benchmarks/ (the fidelity benchmark and its skin model are
 development tools; `dora bench fidelity` says so when they are absent).
 

@@ -40,10 +40,11 @@ def test_blender_tool_and_fallback_builder_make_the_same_zip(tmp_path):
 def test_zip_holds_the_extension_and_the_core_but_no_dev_files(built_zip):
     names = set(zipfile.ZipFile(built_zip).namelist())
     for required in ("blender_manifest.toml", "__init__.py", "batch.py", "core/api.py", "core/mesh.py",
-                     "dora_addon/builders/materials.py", "operators/reconstruct_appearance.py", "panels/main.py"):
+                     "dora_addon/builders/materials.py", "operators/reconstruct_appearance.py", "panels/main.py",
+                     "README.md", "docs/capture_format.md", "docs/blender.md"):
         assert required in names, required
     for n in names:
-        assert not n.startswith(("tests/", "docs/", ".venv/", ".git/", ".ci/", "scripts/", "dist/")), n
+        assert not n.startswith(("tests/", "docs/images/", ".venv/", ".git/", ".ci/", "scripts/", "dist/")), n
         assert "__pycache__" not in n and not n.endswith(".pyc"), n
     assert "pyproject.toml" not in names
     weights = {p.relative_to(bs.REPO).as_posix() for p in (bs.REPO / "core/prior/weights").glob("*.safetensors")}
