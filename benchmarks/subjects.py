@@ -1,4 +1,4 @@
-"""The benchmark's subjects: capture folders (CAPTURE_FORMAT.md) whose skin comes from benchmarks/ood_skin.py.
+"""The benchmark's subjects: capture folders (docs/capture_format.md) whose skin comes from benchmarks/ood_skin.py.
 
 Geometry, cameras, lighting, masks and writing are core/synth.py's (a random
 ICT identity, a handheld phone sweep, the co-located flash plus a dim SH

@@ -71,7 +71,11 @@ def test_zip_ships_the_generator_but_not_training_and_the_commands_say_so(tmp_pa
                 ("procedural.py", "dataset.py", "train.py", "evaluate.py", "plots.py", "benchmark.py", "toydata.py")]
     root = tmp_path / "installed"
     zipfile.ZipFile(z).extractall(root / "dora_face")
-    code = ("import sys; sys.path.insert(0, sys.argv[1]); from dora_face.core import cli, skin; "
+    # An editable install of this checkout adds a finder that would serve dora_face.training from the source
+    # tree; the installed extension has none, so the child drops it.
+    code = ("import sys; sys.path.insert(0, sys.argv[1]); "
+            "sys.meta_path[:] = [f for f in sys.meta_path if not type(f).__module__.startswith('__editable__')]; "
+            "from dora_face.core import cli, skin; "
             "assert skin.generate_subject(1, 16).diffuse.shape == (3, 16, 16); "
             "sys.exit(cli.main(sys.argv[2:]))")
     for argv, command in ((["train-prior", "data", "--out", "x.safetensors"], "train-prior"),
