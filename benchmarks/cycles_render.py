@@ -35,7 +35,7 @@ def render_all(capture: str, maps: str, out: str, samples: int, hdri: str, stren
         # the direct clamp removes fireflies of the HDRI on the specular lobe; the flash alone stays below it
         with renders.render_settings(sc, cycles__filter_width=0.01, cycles__sample_clamp_direct=1.5):
             renders.render_still(sc, cam, Path(out) / f"{fr.image_path.stem}.exr", samples=samples, exr=True,
-                               max_bounces=0)
+                               max_bounces=0, denoise=False)
     return len(cap.frames)
 
 

@@ -150,14 +150,14 @@ def render_capture_images(mesh, cameras: list[Camera], maps: Maps, lighting: Lig
 
 
 def make_synthetic_capture(out: str | Path, cfg: SynthConfig | None = None, template: Template | None = None,
-                           force: bool = False, texture=None, extra: dict | None = None,
-                           progress: Callable[[int, int, str], None] | None = None) -> Path:
+                           force: bool = False, progress: Callable[[int, int, str], None] | None = None,
+                           texture=None, extra: dict | None = None) -> Path:
     """Write a synthetic capture folder; returns its path.
 
-    texture(template, resolution, seed) -> Maps gives the true maps (default: ground_truth_maps, the prior's
-    procedural skin); `extra` is merged into transforms.json's "dora_synthetic" block.
     progress(step, total, message) at each stage (the Blender demo button shows it; raising from it stops
-    the work there, before transforms.json, which is written last)."""
+    the work there, before transforms.json, which is written last).
+    texture(template, resolution, seed) -> Maps gives the true maps (default: ground_truth_maps, the prior's
+    procedural skin); `extra` is merged into transforms.json's "dora_synthetic" block."""
     def stage(i: int, msg: str) -> None:
         if progress is not None:
             progress(i, 4, msg)
@@ -176,7 +176,7 @@ def make_synthetic_capture(out: str | Path, cfg: SynthConfig | None = None, temp
     template = template or load_template()
     rng = np.random.default_rng(cfg.seed)
     mesh = template.random_identity(rng, cfg.identity_scale)
-    stage(0, f"skin maps ({cfg.map_resolution}^2)" if texture else f"procedural skin maps ({cfg.map_resolution}^2)")
+    stage(0, f"skin maps ({cfg.map_resolution}^2)")
     maps = (texture or ground_truth_maps)(template, cfg.map_resolution, cfg.seed)
     lighting = random_lighting(rng)
     cams = phone_sweep(cfg.views, face_centre(template, mesh), rng, cfg.width, cfg.height, cfg.focal)
