@@ -74,7 +74,7 @@ def test_zip_ships_the_generator_but_not_training_and_the_commands_say_so(tmp_pa
     # An editable install of this checkout adds a finder that would serve dora_face.training from the source
     # tree; the installed extension has none, so the child drops it.
     code = ("import sys; sys.path.insert(0, sys.argv[1]); "
-            "sys.meta_path[:] = [f for f in sys.meta_path if not type(f).__module__.startswith('__editable__')]; "
+            "sys.meta_path[:] = [f for f in sys.meta_path if not str(getattr(f, '__module__', '')).startswith('__editable__')]; "
             "from dora_face.core import cli, skin; "
             "assert skin.generate_subject(1, 16).diffuse.shape == (3, 16, 16); "
             "sys.exit(cli.main(sys.argv[2:]))")
