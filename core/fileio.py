@@ -147,12 +147,12 @@ def _read_png(path: Path) -> np.ndarray:
     # Pillow reduces 16-bit RGB PNGs to 8 bits, so PNGs go through pypng.
     import png
 
-    reader = png.Reader(filename=str(path))
-    width, height, rows, info = reader.asDirect()
-    planes = info["planes"]
-    depth = info["bitdepth"]
-    dtype = np.uint16 if depth > 8 else np.uint8
-    a = np.vstack([np.asarray(r, dtype=dtype) for r in rows]).reshape(height, width, planes)
+    with open(path, "rb") as f:  # pypng leaves a file it opened by name unclosed (a ResourceWarning per frame)
+        width, height, rows, info = png.Reader(file=f).asDirect()
+        planes = info["planes"]
+        depth = info["bitdepth"]
+        dtype = np.uint16 if depth > 8 else np.uint8
+        a = np.vstack([np.asarray(r, dtype=dtype) for r in rows]).reshape(height, width, planes)
     return a.astype(np.float32) / float(2**depth - 1)
 
 
