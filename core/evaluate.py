@@ -315,17 +315,11 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                                                 height=args.height, map_resolution=n), force=True)
     else:
         print(f"[demo] reusing the synthetic capture in {cap}")
-    from .api import reconstruct
-    from .reconstruct.command import ConsoleProgress, summary
+    from .reconstruct.command import run_in_console
 
     cfg = config_from_args(args, DEMO_FIELDS, capture=cap, out=rec, force=True, preview_every=0)
     print(f"[demo] reconstructing with {args.method} into {rec}")
-    show = ConsoleProgress(cfg.method)
-    try:
-        res = reconstruct(cfg, show)
-    finally:
-        show.close()
-    print(summary(res))
+    run_in_console(cfg)
     print("[demo] evaluating on the held-out frames and against the truth")
     m = evaluate(cap, rec)
     write_json(rec / "metrics.json", m)
