@@ -10,7 +10,7 @@ import bpy
 
 from ..core.errors import DoraError
 from ..dora_addon import deps, jobs, preferences
-from ._common import report_later
+from ._common import report_later, core_error
 
 
 def synth_work(out: Path, ict: Path | None, views: int, width: int, height: int, map_resolution: int, seed: int,
@@ -113,7 +113,7 @@ class DORA_OT_demo_capture(bpy.types.Operator):
             job = jobs.start(jobs.Job("Demo capture", work, on_done=on_done, on_finish=on_finish),
                              interactive=interactive)
         except DoraError as e:
-            self.report({"ERROR"}, str(e))
+            self.report({"ERROR"}, core_error(e))
             return {"CANCELLED"}
         if interactive or not self.wait:
             self.report({"INFO"}, f"Writing the demo capture to {out}")

@@ -30,6 +30,7 @@ from pathlib import Path
 import bpy
 
 from ..core.errors import DoraError
+from ._common import core_error
 from ._glb import patch_glb_specular
 PRINCIPLED = "DoRA Principled"
 SPEC_MAPPING = "DoRA specular mapping"
@@ -140,7 +141,7 @@ class DORA_OT_export_engines(bpy.types.Operator):
         try:
             ext = export_for_engines(context, context.scene.dora.target, self.filepath)
         except DoraError as e:
-            self.report({"ERROR"}, str(e))
+            self.report({"ERROR"}, core_error(e))
             return {"CANCELLED"}
         self.report({"INFO"}, f"Wrote {self.filepath} (specularColorFactor {ext['specularColorFactor'][0]:g})")
         return {"FINISHED"}

@@ -9,7 +9,7 @@ import bpy
 
 from ..core.errors import DoraError
 from ..dora_addon import jobs, preferences
-from ._common import report_later
+from ._common import report_later, core_error
 
 
 def prepare_work(src: Path, out: Path):
@@ -74,7 +74,7 @@ class DORA_OT_prepare_ict(bpy.types.Operator):
             job = jobs.start(jobs.Job("Prepare ICT", prepare_work(Path(bpy.path.abspath(src)), out),
                                       on_done=on_done, on_finish=on_finish), interactive=interactive)
         except DoraError as e:
-            self.report({"ERROR"}, str(e))
+            self.report({"ERROR"}, core_error(e))
             return {"CANCELLED"}
         if interactive or not self.wait:
             self.report({"INFO"}, f"Preparing the ICT template in {out}")

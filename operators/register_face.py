@@ -8,7 +8,7 @@ import bpy
 from ..core.errors import DoraError
 from ..dora_addon import jobs, preferences
 from ..dora_addon.builders import importer
-from ._common import abspath, report_later
+from ._common import abspath, report_later, core_error
 
 
 def register_work(capture_dir, ict_dir, ipd_mm: float | None, keep_scale: bool):
@@ -82,7 +82,7 @@ class DORA_OT_register_face(bpy.types.Operator):
                                       on_done=import_result(folder, ict), on_finish=on_finish),
                              interactive=interactive)
         except DoraError as e:
-            self.report({"ERROR"}, str(e))
+            self.report({"ERROR"}, core_error(e))
             return {"CANCELLED"}
         if interactive or not self.wait:
             return {"FINISHED"}
