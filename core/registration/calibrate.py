@@ -39,8 +39,8 @@ from .landmarks import N_LANDMARKS
 
 MIN_FRAMES = 3
 CV_TO_GL = np.diag([1.0, -1.0, -1.0])  # OpenCV camera axes (y down, looks along +Z) <-> ours
-SFM_HELP = ("SfM needs pycolmap (pip install pycolmap; large, not in the capture extra); without it the "
-            "cameras come from the face landmarks (--method landmarks).")
+SFM_HELP = ("--method sfm: pycolmap is not installed. Fix: pip install pycolmap (large, not in the capture "
+            "extra), or use --method landmarks (the cameras from the face).")
 
 
 @dataclass
@@ -241,10 +241,12 @@ def bundle_adjust(template, table, obs: np.ndarray, mask: np.ndarray, width: int
                 break
             lam *= 4
         hist.append(c)
-        if progress is not None:
-            progress(it + 1, iterations)
         if not improved or (len(hist) > 2 and abs(hist[-2] - hist[-1]) < 1e-3 * hist[-1]):
             break
+        if progress is not None:
+            progress(it + 1, iterations)
+    if progress is not None:
+        progress(iterations, iterations)
 
     with torch.no_grad():
         vis, ang = visibility(Rk, tk)

@@ -1,4 +1,5 @@
-"""`dora cameras import|frames` and `dora register`: the command-line front of core/registration."""
+"""`dora cameras import|frames|calibrate`, `dora register` and `dora capture`: the command-line front of
+core/registration."""
 
 from __future__ import annotations
 
@@ -31,9 +32,82 @@ def _cmd_frames(args: argparse.Namespace) -> int:
           f"({ch.blurred} blurred, {ch.duplicates} duplicates skipped"
           f"{f', {len(ch.dropped_segments)} segments without a usable frame' if ch.dropped_segments else ''}) "
           f"in {time.perf_counter() - t0:.1f} s")
-    print("next: calibrate the frames (COLMAP or Metashape), then `dora cameras import MODEL " f"{args.out} --images "
-          f"{args.out / 'image'}`")
+    print(f"next: `dora cameras calibrate {args.out}` (from the face), or calibrate the frames with COLMAP or "
+          f"Metashape, then `dora cameras import MODEL {args.out} --images {args.out / 'image'}`")
     return 0
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from .calibrate import CalibrateConfig, calibrate
+
+    with _StageBars() as bars:
+        rep = calibrate(CalibrateConfig(capture=args.capture, landmarks=args.landmarks, focal=args.focal,
+                                        method=args.method, ict_dir=args.ict_dir),
+                        log=bars.write, progress=lambda st, i, n: bars.update(st, i, n))
+    t = rep["timings"]
+    print(f"wrote {args.capture / 'transforms.json'}: {rep['frames_posed']}/{rep['frames']} frames posed from the "
+          f"face landmarks ({rep['sfm']}), focal {rep['focal_px']:.1f} px{' (given)' if rep['focal_fixed'] else ''}, "
+          f"reprojection error median {rep['residual_px']['median']:.2f} px (p90 {rep['residual_px']['p90']:.2f})")
+    print(f"timings: landmarks {t['landmarks_s']:.1f} s, bundle adjustment {t['bundle_adjustment_s']:.1f} s, "
+          f"total {t['total_s']:.1f} s")
+    print(f"next: `dora register {args.capture} --keep-scale` (the cameras are in the template's centimetres)")
+    return 0
+
+
+def _cmd_capture(args: argparse.Namespace) -> int:
+    from .pipeline import CaptureConfig, capture_from_video
+
+    cfg = CaptureConfig(video=args.video, out=args.out, count=args.count, force=args.force, flash=args.flash,
+                        focal=args.focal, ipd_mm=args.ipd, ict_dir=args.ict_dir)
+    with _StageBars() as bars:
+        rep = capture_from_video(cfg, progress=lambda p: bars.update(p.stage, p.step, p.total), log=bars.write)
+    t = rep["timings"]
+    print(f"wrote {args.out}: {rep['frames_kept']} frames of {rep['video_frames']}, {rep['frames_posed']} posed "
+          f"(focal {rep['focal_px']:.1f} px, reprojection error median {rep['calibration_residual_px']:.2f} px; "
+          f"{rep['sfm']}), {rep['frames_registered']} used for the mesh; flash {rep['flash']}")
+    print(f"timings: frames {t['frames_s']:.1f} s, cameras {t['cameras_s']:.1f} s, register {t['register_s']:.1f} s, "
+          f"total {t['total_s']:.1f} s")
+    print(f"next: dora reconstruct {args.out} --out MAPS")
+    return 0
+
+
+class _StageBars:
+    """One tqdm bar per stage (a stage without a count shows as a line)."""
+
+    def __init__(self):
+        self.stage, self.bar = None, None
+
+    def update(self, stage: str, i: int, n: int) -> None:
+        from tqdm import tqdm
+
+        if stage != self.stage:
+            self.close()
+            self.stage = stage
+            if not n:
+                tqdm.write(f"{stage} ...")
+        if n and self.bar is None:
+            self.bar = tqdm(total=n, desc=stage, dynamic_ncols=True, leave=False)
+        if self.bar is not None:
+            if self.bar.total != n and n:
+                self.bar.reset(total=n)
+            self.bar.n = i
+            self.bar.refresh()
+
+    def write(self, msg: str) -> None:
+        from tqdm import tqdm
+
+        tqdm.write(msg)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *a):
+        self.close()
 
 
 def _cmd_register(args: argparse.Namespace) -> int:
@@ -97,3 +171,34 @@ def add_commands(sub) -> None:
     v.add_argument("--blur-ratio", type=float, default=0.5,
                    help="frames sharper than this fraction of the video's median sharpness count as sharp")
     v.set_defaults(func=_cmd_frames)
+    k = csub.add_parser("calibrate", help="cameras from the face itself (MediaPipe landmarks, bundle adjustment)",
+                        description="Pose the frames in CAPTURE/image/ from their face landmarks: one shared pinhole "
+                                    "focal length (principal point at the image centre), a pose per frame and the "
+                                    "face's identity by robust bundle adjustment; writes CAPTURE/transforms.json "
+                                    "(the template's centimetres), landmarks.json and calibration.json. Frames "
+                                    "without a face or turned past 45 deg are left out and named.")
+    k.add_argument("capture", type=Path, help="capture folder with the frames in image/")
+    k.add_argument("--landmarks", type=Path, default=None, help="landmarks.json from another run or detector")
+    k.add_argument("--focal", type=float, default=None, metavar="PX",
+                   help="the focal length in pixels, when known (EXIF, a calibration): kept fixed")
+    k.add_argument("--method", choices=("auto", "landmarks", "sfm"), default="auto",
+                   help="auto: landmarks (the SfM path with pycolmap is not built yet)")
+    k.add_argument("--ict-dir", type=Path, default=None, help="ICT template folder (default: $DORA_ICT_DIR)")
+    k.set_defaults(func=_cmd_calibrate)
+
+    c = sub.add_parser("capture", help="a phone video to a capture folder: frames, cameras, mesh, masks",
+                       description="From a phone video to a capture folder in one go: keep N sharp frames, pose "
+                                   "them from the face landmarks, register the ICT template (mesh.obj, mask/), "
+                                   "write lighting.json (the flash estimated by `dora reconstruct` unless --flash). "
+                                   "Built in a staging folder; OUT appears only when every stage passed.")
+    c.add_argument("video", type=Path)
+    c.add_argument("out", type=Path, help="capture folder to create")
+    c.add_argument("--count", type=int, default=24, help="frames to keep (default 24)")
+    c.add_argument("--flash", type=float, default=None, help="known flash intensity (lighting.json's "
+                                                            "flash_intensity); default: estimated from the frames")
+    c.add_argument("--focal", type=float, default=None, metavar="PX", help="the focal length in pixels, when known")
+    c.add_argument("--ipd", type=float, default=None, metavar="MM",
+                   help="measured inter-pupillary distance in mm: sets the metric scale")
+    c.add_argument("--force", action="store_true", help="replace a non-empty OUT (its files are deleted)")
+    c.add_argument("--ict-dir", type=Path, default=None, help="ICT template folder (default: $DORA_ICT_DIR)")
+    c.set_defaults(func=_cmd_capture)

@@ -120,13 +120,17 @@ def choose_frames(path: str | Path, count: int, blur_ratio: float = 0.5,
                        blurred=int(blurred.sum()), duplicates=dups)
 
 
-def extract_frames(video: str | Path, out: str | Path, count: int = 24, **kw) -> FrameChoice:
-    """Write out/image/00000.png ... (the kept frames, in order) and out/frames.json (where they came from)."""
+def extract_frames(video: str | Path, out: str | Path, count: int = 24, progress=None, **kw) -> FrameChoice:
+    """Write out/image/00000.png ... (the kept frames, in order) and out/frames.json (where they came from).
+
+    progress(i, n): after each decoded frame of the writing pass (the callback may raise to stop)."""
     video, out = Path(video), Path(out)
     choice = choose_frames(video, count, **kw)
     want = {src: k for k, src in enumerate(choice.kept)}
     names = []
     for i, img in enumerate(_frames(video)):
+        if progress is not None:
+            progress(i + 1, choice.n_frames)
         if i in want:
             name = f"image/{want[i]:05d}.png"
             write_image_8bit(out / name, img.astype(np.float32) / 255.0)
