@@ -384,7 +384,8 @@ def calibrate(cfg: CalibrateConfig, log=print, progress=None, cancel=None) -> di
 
 def camera_errors(est: list[np.ndarray], true: list[np.ndarray]) -> dict:
     """Errors of camera-to-world matrices against the truth after the similarity (Umeyama on the centres)
-    that best maps the estimate onto it: rotation (deg) and centre (world units) per camera, and the scale."""
+    that best maps the estimate onto it: rotation (deg) and centre (world units) per camera, the scale, and
+    the similarity (s, R, t) itself (x -> s R x + t), to carry a mesh of the estimated world over too."""
     from .fit import umeyama
 
     ce, ct = np.array([m[:3, 3] for m in est]), np.array([m[:3, 3] for m in true])
@@ -394,4 +395,5 @@ def camera_errors(est: list[np.ndarray], true: list[np.ndarray]) -> dict:
         s, R, t = umeyama(ce, ct, 1.0 / np.maximum(r, 1e-3 * np.linalg.norm(ct - ct.mean(0), axis=1).mean()))
     rot = [np.degrees(np.arccos(np.clip((np.trace(b[:3, :3].T @ R @ a[:3, :3]) - 1) / 2, -1, 1)))
            for a, b in zip(est, true)]
-    return {"rotation_deg": np.asarray(rot), "centre": np.linalg.norm(s * ce @ R.T + t - ct, axis=1), "scale": s}
+    return {"rotation_deg": np.asarray(rot), "centre": np.linalg.norm(s * ce @ R.T + t - ct, axis=1), "scale": s,
+            "similarity": (s, R, t)}

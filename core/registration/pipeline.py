@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..capture import Lighting, load_capture
-from ..errors import SettingsError, check_cancel
+from ..errors import DoraError, SettingsError, check_cancel
 from ..fileio import write_json
 from ..results import Progress
 
@@ -73,6 +73,11 @@ def capture_from_video(cfg: CaptureConfig, progress=None, cancel=None, log=print
     stage_dir = out.parent / f".{out.name}.dora_staging_{os.getpid()}"
     shutil.rmtree(stage_dir, ignore_errors=True)
     stage_dir.mkdir()
+    inner_log = log
+
+    def log(msg: str) -> None:  # name files as they will be, not in the staging folder
+        inner_log(msg.replace(str(stage_dir), str(out)))
+
     try:
         t = time.perf_counter()
         report("frames", 0, 0, "reading the video")
@@ -104,6 +109,10 @@ def capture_from_video(cfg: CaptureConfig, progress=None, cancel=None, log=print
         write_json(stage_dir / "capture.json", summary)
         report("lighting", 1, 1, "publishing")
         _publish(stage_dir, out)
+    except DoraError as e:
+        shutil.rmtree(stage_dir, ignore_errors=True)
+        e.args = (str(e).replace(str(stage_dir), str(out)) + f" (nothing was written to {out})",)
+        raise
     except BaseException:
         shutil.rmtree(stage_dir, ignore_errors=True)
         raise

@@ -1,0 +1,103 @@
+"""`dora capture VIDEO OUT`: a synthetic sweep encoded as a video (PyAV) goes through frames, landmark
+calibration, registration and lighting.json; the folder loads as a capture and its cameras and mesh are
+within the bounds measured for the landmark path. OUT is never half written: a non-empty OUT is refused
+without --force, and a run that fails leaves nothing behind."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from dora_face.core.cli import main as dora
+
+torch.set_num_threads(1)
+needs_capture_extra = pytest.mark.skipif(
+    importlib.util.find_spec("av") is None or importlib.util.find_spec("mediapipe") is None,
+    reason="PyAV and MediaPipe are in the capture extra (pip install -e '.[capture]')")
+
+
+def encode_video(frames: list[np.ndarray], path, fps: int = 8) -> None:
+    import av
+
+    h, w = frames[0].shape[:2]
+    with av.open(str(path), "w") as c:
+        s = c.add_stream("libx264", rate=fps)
+        s.width, s.height, s.pix_fmt = w, h, "yuv420p"
+        s.options = {"crf": "16"}
+        for f in frames:
+            img = (np.clip(f, 0, 1) * 255 + 0.5).astype(np.uint8)
+            for pkt in s.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                c.mux(pkt)
+        for pkt in s.encode():
+            c.mux(pkt)
+
+
+def test_capture_refuses_a_non_empty_out_without_force(tmp_path, capsys):
+    out = tmp_path / "cap"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    assert dora(["capture", str(tmp_path / "missing.mp4"), str(out)]) == 2
+    err = capsys.readouterr().err
+    assert f"{out} is not empty" in err and "--force" in err
+    assert (out / "notes.txt").read_text() == "mine"
+
+
+@needs_capture_extra
+def test_capture_that_fails_leaves_no_folder(tmp_path, capsys):
+    rng = np.random.default_rng(0)
+    encode_video([rng.random((120, 160, 3)) for _ in range(8)], tmp_path / "noise.mp4")
+    out = tmp_path / "cap"
+    assert dora(["capture", str(tmp_path / "noise.mp4"), str(out), "--count", "6"]) == 2
+    err = capsys.readouterr().err
+    assert "a face was found in only 0 of" in err and f"nothing was written to {out}" in err
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["noise.mp4"]
+
+
+@needs_capture_extra
+def test_capture_from_a_synthetic_video(tmp_path, capsys):
+    from dora_face.core.capture import load_capture
+    from dora_face.core.registration.calibrate import camera_errors
+    from dora_face.core.registration.fit import umeyama
+    from dora_face.core.synth import SynthConfig, make_synthetic_capture
+
+    src = tmp_path / "synth"
+    make_synthetic_capture(src, SynthConfig(seed=21, views=24, width=320, height=240, map_resolution=64))
+    truth = load_capture(src)
+    encode_video([truth.load_image(i) for i in range(len(truth))], tmp_path / "sweep.mp4")
+    out = tmp_path / "cap"
+    out.mkdir()  # an empty OUT is fine
+    assert dora(["capture", str(tmp_path / "sweep.mp4"), str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "timings: frames" in printed and "total" in printed
+    cap = load_capture(out)  # the contract's loader: transforms.json, image/, mask/, mesh.obj, lighting.json
+    assert cap.lighting.flash_intensity is None and cap.lighting.sh is None  # estimated by dora reconstruct
+    assert all(f.mask_path is not None for f in cap.frames)
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging folder left
+    rec = json.loads((out / "capture.json").read_text())
+    assert rec["frames_kept"] == 24 and rec["frames_posed"] == len(cap.frames) >= 10
+
+    # the video's frames are the synthetic frames in order: frames.json maps them back
+    src_of = dict(zip(json.loads((out / "frames.json").read_text())["frames"],
+                      json.loads((out / "frames.json").read_text())["source_frames"]))
+    true_cams = [truth.frames[src_of[f.file_path]].camera for f in cap.frames]
+    e = camera_errors([f.camera.c2w for f in cap.frames], [c.c2w for c in true_cams])
+    # the mesh against its own cameras: skin masks rendered from them overlap the true masks
+    iou = [(cap.load_mask(i) & truth.load_mask(src_of[f.file_path])).sum()
+           / (cap.load_mask(i) | truth.load_mask(src_of[f.file_path])).sum() for i, f in enumerate(cap.frames)]
+    s2, R2, t2 = umeyama(cap.mesh.vertices, truth.mesh.vertices)
+    shape = 10 * np.linalg.norm(s2 * cap.mesh.vertices @ R2.T + t2 - truth.mesh.vertices, axis=1)
+    rot, ctr = e["rotation_deg"], 10 * e["centre"]
+    f_err = cap.frames[0].camera.fl_x / truth.frames[0].camera.fl_x - 1
+    print(f"{len(cap.frames)} frames: rotation median {np.median(rot):.2f} deg (max {rot.max():.2f}), centre median "
+          f"{np.median(ctr):.1f} mm (max {ctr.max():.1f}), focal {100 * f_err:+.1f} %; mask IoU min "
+          f"{min(iou):.2f} median {np.median(iou):.2f}; mesh shape (after its own similarity) {shape.mean():.1f} mm mean (p95 "
+          f"{np.percentile(shape, 95):.1f}); timings {rec['timings']}")
+    # measured (seed 21, 320x240, 14 of 24 frames posed): rotation median 5.6 deg (max 9.4), centre median 12 mm,
+    # focal -25 % (the landmarks' bias: the world comes out about 25 % too close, consistently, so the mesh is
+    # compared by its shape and by its masks in its own cameras), IoU min 0.85, shape 4.8 mm mean
+    assert np.median(rot) < 7.0 and np.median(ctr) < 30.0 and abs(f_err) < 0.35
+    assert shape.mean() < 8.0 and min(iou) > 0.7
