@@ -23,13 +23,13 @@ _notice: list[str] = []  # the message of a job that opening a file cancelled, r
 def _modules():
     from .dora_addon import preferences, properties
     from .operators import (_common, build_material, cancel_job, demo_capture, export_engines, import_capture,
-                            install_dependencies, prepare_ict, preview_hdri, reconstruct_appearance, register_face,
-                            show_confidence)
+                            install_dependencies, new_capture, prepare_ict, preview_hdri, reconstruct_appearance,
+                            register_face, show_confidence)
     from .panels import main as panel_main
 
-    return (properties, preferences, _common, import_capture, register_face, reconstruct_appearance, cancel_job,
-            preview_hdri, install_dependencies, build_material, show_confidence, export_engines, prepare_ict,
-            demo_capture, panel_main)
+    return (properties, preferences, _common, import_capture, register_face, new_capture, reconstruct_appearance,
+            cancel_job, preview_hdri, install_dependencies, build_material, show_confidence, export_engines,
+            prepare_ict, demo_capture, panel_main)
 
 
 def classes() -> list[type]:

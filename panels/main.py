@@ -20,11 +20,17 @@ class DORA_PT_main(_DoraPanel, bpy.types.Panel):
     def draw(self, context):
         s = context.scene.dora
         col = self.layout.column()
+        col.operator("dora.new_capture", icon="FILE_MOVIE")
         col.prop(s, "capture_dir")
         col.operator("dora.import_capture", icon="IMPORT")
         col.operator("dora.register_face", icon="MOD_SHRINKWRAP")
         col.operator("dora.demo_capture", icon="OUTLINER_OB_CAMERA")
         col.prop(s, "target")
+        job = jobs.current()
+        if job is not None and job.running and job.name != "Reconstruct":  # Reconstruct shows its own, below
+            st = context.window_manager.dora_job
+            col.progress(factor=st.factor, text=f"{job.name}: {st.message or st.stage}")
+            col.operator("dora.cancel_job", icon="CANCEL")
 
 
 class DORA_PT_reconstruct(_DoraPanel, bpy.types.Panel):
