@@ -14,7 +14,7 @@ import torch
 
 from dora_face.core.capture import Camera
 from dora_face.core.mesh import load_template
-from dora_face.core.registration.calibrate import bundle_adjust, camera_errors, dlt_pose
+from dora_face.core.registration.calibrate import bundle_adjust, camera_errors, dlt_pose, sweep_outliers
 from dora_face.core.registration.correspondence import load_table
 from dora_face.core.synth import face_centre, phone_sweep
 
@@ -28,6 +28,18 @@ def test_dlt_pose_recovers_an_exact_pose():
     uv, _ = cam.project(X)
     R, t = dlt_pose(X, uv, cam.fl_x, cam.cx, cam.cy)
     assert np.allclose(R, cam.w2c[:3, :3], atol=1e-6) and np.allclose(t, cam.w2c[:3, 3], atol=1e-5)
+
+
+def test_sweep_outliers_finds_the_one_pose_off_the_path():
+    rng = np.random.default_rng(4)
+    cams = [c.c2w for c in phone_sweep(14, np.zeros(3), rng, 640, 480)]
+    assert sweep_outliers(cams, 15.0) == []
+    for k in (0, 6, 13):  # an end, the middle, the other end
+        bad = [c.copy() for c in cams]
+        a = np.radians(25)
+        bad[k][:3, :3] = bad[k][:3, :3] @ np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+        found = sweep_outliers(bad, 15.0)
+        assert [i for i, _ in found] == [k], (k, found)
 
 
 def test_bundle_adjustment_on_exact_landmarks_recovers_cameras_and_focal():
@@ -99,7 +111,8 @@ def test_calibrate_with_mediapipe_on_a_synthetic_sweep(tmp_path, capsys):
     print(f"{len(cap.frames)} frames: rotation median {np.median(rot):.2f} deg (mean {rot.mean():.2f}, max "
           f"{rot.max():.2f}), centre median {np.median(ctr):.1f} mm (mean {ctr.mean():.1f}, max {ctr.max():.1f}), "
           f"focal {100 * f_err:+.1f} %, residual {rep['residual_px']['median']:.2f} px")
-    # measured (seed 21, 8 of 13 frames): rotation median 4.8 deg, mean 7.4 (one frame 26 deg off), centre median
-    # 17 mm, focal -24 %: MediaPipe's landmarks pull the focal length short and the pitch flat (docs/capture.md)
+    # measured (seed 21, 8 of 13 frames): rotation median 4.6 deg, mean 7.3 (one frame 26 deg off: frames of an
+    # image folder have no order, so the sweep check of video frames does not apply), centre median 17 mm, focal
+    # -19 %: MediaPipe's landmarks pull the focal length short and the pitch flat (docs/capture.md)
     assert rep["residual_px"]["median"] < 4.0
     assert np.median(rot) < 7.0 and np.median(ctr) < 30.0 and abs(f_err) < 0.35

@@ -96,8 +96,9 @@ def test_capture_from_a_synthetic_video(tmp_path, capsys):
           f"{np.median(ctr):.1f} mm (max {ctr.max():.1f}), focal {100 * f_err:+.1f} %; mask IoU min "
           f"{min(iou):.2f} median {np.median(iou):.2f}; mesh shape (after its own similarity) {shape.mean():.1f} mm mean (p95 "
           f"{np.percentile(shape, 95):.1f}); timings {rec['timings']}")
-    # measured (seed 21, 320x240, 14 of 24 frames posed): rotation median 5.6 deg (max 9.4), centre median 12 mm,
-    # focal -25 % (the landmarks' bias: the world comes out about 25 % too close, consistently, so the mesh is
-    # compared by its shape and by its masks in its own cameras), IoU min 0.85, shape 4.8 mm mean
+    # measured (seed 21, 320x240, 14-16 of 24 frames posed; MediaPipe varies a little from run to run): rotation
+    # median 5.0-5.2 deg (max 8.3), centre median 11-14 mm, focal -20 % (the landmarks' bias: the world comes out
+    # about 20 % too close, consistently, so the mesh is compared by its shape and by its masks in its own
+    # cameras), IoU min 0.86, shape 4.7 mm mean
     assert np.median(rot) < 7.0 and np.median(ctr) < 30.0 and abs(f_err) < 0.35
     assert shape.mean() < 8.0 and min(iou) > 0.7

@@ -38,6 +38,10 @@ from .fit import FitSettings, RegistrationError, _rodrigues
 from .landmarks import N_LANDMARKS
 
 MIN_FRAMES = 3
+# landmarks whose table spread exceeds this (cm) are not used for the cameras (the identity fit takes 0.8): the
+# face oval and other sliding landmarks bias the perspective; on two synthetic sweeps 0.4 took the focal error
+# from -23 / -29 % to -20 / -26 % and the median rotation error from 4.5 / 7.7 to 4.4 / 6.9 deg
+MAX_SIGMA_CM = 0.4
 CV_TO_GL = np.diag([1.0, -1.0, -1.0])  # OpenCV camera axes (y down, looks along +Z) <-> ours
 SFM_HELP = ("--method sfm: pycolmap is not installed. Fix: pip install pycolmap (large, not in the capture "
             "extra), or use --method landmarks (the cameras from the face).")
@@ -55,6 +59,10 @@ class CalibrateConfig:
     # frames where the face turns further from the camera are dropped (fit.py's bound): MediaPipe's landmarks
     # slide there (on a synthetic sweep, frames at 53-67 deg came out 12-26 deg wrong, residuals 6-7 px)
     max_view_angle: float = FitSettings.max_view_angle
+    # frames of one video (frames.json there) are in sweep order: a pose that leaves the path of its neighbours by
+    # more than this (deg) is dropped (MediaPipe sometimes snaps a turned face toward frontal; its residual is
+    # ordinary, its pose 20-30 deg off)
+    max_detour_deg: float = 15.0
     method: str = "auto"  # auto: SfM (pycolmap) when importable and it registers half the frames, else landmarks
     ict_dir: Path | None = None
 
@@ -159,9 +167,13 @@ class Calibration:
 
 def bundle_adjust(template, table, obs: np.ndarray, mask: np.ndarray, width: int, height: int,
                   focal: float | None = None, identity_weight: float = FitSettings.identity_weight,
-                  iterations: int = 40, cancel=None, progress=None) -> Calibration:
-    """Poses, focal length and identity from landmarks. obs float [F, 478 or 468, 2] pixels, mask bool [F, L]."""
-    st = FitSettings(identity_weight=identity_weight)
+                  iterations: int = 40, cancel=None, progress=None, settings: FitSettings | None = None) -> Calibration:
+    """Poses, focal length and identity from landmarks. obs float [F, 478 or 468, 2] pixels, mask bool [F, L].
+
+    settings: the noise model (fit.py's FitSettings; its identity_weight is replaced by the argument)."""
+    from dataclasses import replace
+
+    st = replace(settings or FitSettings(max_sigma_cm=MAX_SIGMA_CM), identity_weight=identity_weight)
     ids, A0, B, sig_l, nrm = _landmark_model(template, table, st.max_sigma_cm)
     obs, mask = obs[:, ids], mask[:, ids]
     F, L, K = len(obs), len(ids), B.shape[2]
@@ -360,6 +372,13 @@ def calibrate(cfg: CalibrateConfig, log=print, progress=None, cancel=None) -> di
             log(f"  {folder / names[i]}: not posed ({u} landmarks used, median residual {r:.1f} px): frame left out")
             continue
         frames.append({"file_path": names[i], "transform_matrix": cal.c2w(j).tolist()})
+    if (folder / "frames.json").is_file():
+        for k, d in sweep_outliers([np.asarray(fr["transform_matrix"]) for fr in frames], cfg.max_detour_deg):
+            dropped.append(f"{frames[k]['file_path']}: pose leaves the sweep by {d:.0f} deg")
+            log(f"  {folder / frames[k]['file_path']}: its pose leaves the path of the neighbouring frames by {d:.0f} "
+                "deg (landmarks snapped to another pose): frame left out")
+        gone = {d.split(":")[0] for d in dropped}
+        frames = [fr for fr in frames if fr["file_path"] not in gone]
     if len(frames) < MIN_FRAMES:
         raise RegistrationError(f"{folder / 'image'}: only {len(frames)} of {F} frames could be posed (need "
                                 f"{MIN_FRAMES}). Fix: film the face larger, lit and sharp, in a slow sweep.")
@@ -380,6 +399,32 @@ def calibrate(cfg: CalibrateConfig, log=print, progress=None, cancel=None) -> di
         "method": "landmarks", "frames_posed": len(frames), "residual_px_median": report["residual_px"]["median"],
         "dropped": dropped}} | {"frames": frames})
     return report
+
+
+def _angle(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(a[:3, :3].T @ b[:3, :3]) - 1) / 2, -1, 1))))
+
+
+def sweep_outliers(c2w: list[np.ndarray], max_detour_deg: float) -> list[tuple[int, float]]:
+    """Frames of an ordered sweep whose rotation leaves the path of their neighbours: (index, detour deg).
+
+    Inside: the detour angle(prev, i) + angle(i, next) - angle(prev, next); at an end: the angle to the rotation
+    extrapolated from the two next frames (the same step again). The worst offender goes first, then the test
+    is repeated."""
+    def extrapolated(a, b):  # the rotation one more step of b -> a beyond a
+        return (a[:3, :3] @ b[:3, :3].T) @ a[:3, :3]
+
+    idx, out = list(range(len(c2w))), []
+    while len(idx) >= 4:
+        R = [c2w[i][:3, :3] for i in idx]
+        det = [_angle(R[0], extrapolated(R[1], R[2]))]
+        det += [_angle(R[k - 1], R[k]) + _angle(R[k], R[k + 1]) - _angle(R[k - 1], R[k + 1]) for k in range(1, len(R) - 1)]
+        det += [_angle(R[-1], extrapolated(R[-2], R[-3]))]
+        k = int(np.argmax(det))
+        if det[k] <= max_detour_deg:
+            break
+        out.append((idx.pop(k), det[k]))
+    return out
 
 
 def camera_errors(est: list[np.ndarray], true: list[np.ndarray]) -> dict:
