@@ -77,6 +77,8 @@ def test_capture_from_a_synthetic_video(tmp_path, capsys):
     assert cap.lighting.flash_intensity is None and cap.lighting.sh is None  # estimated by dora reconstruct
     assert all(f.mask_path is not None for f in cap.frames)
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging folder left
+    assert not [n for n in ("calibration.json", "registration.json", "frames.json", "capture.json")
+                if "dora_staging" in (out / n).read_text()]  # records name OUT, not the staging folder
     rec = json.loads((out / "capture.json").read_text())
     assert rec["frames_kept"] == 24 and rec["frames_posed"] == len(cap.frames) >= 10
 

@@ -382,8 +382,8 @@ def calibrate(cfg: CalibrateConfig, log=print, progress=None, cancel=None) -> di
     if len(frames) < MIN_FRAMES:
         raise RegistrationError(f"{folder / 'image'}: only {len(frames)} of {F} frames could be posed (need "
                                 f"{MIN_FRAMES}). Fix: film the face larger, lit and sharp, in a slow sweep.")
-    res = np.array([cal.residual_px[j] for j, i in enumerate(keep) if any(fr["file_path"] == names[i]
-                                                                           for fr in frames)])
+    posed = {fr["file_path"] for fr in frames}
+    res = np.array([cal.residual_px[j] for j, i in enumerate(keep) if names[i] in posed])
     report = {"method": "landmarks", "sfm": sfm, "frames": F, "frames_posed": len(frames), "dropped": dropped,
               "focal_px": cal.focal, "focal_fixed": cfg.focal is not None,
               "residual_px": {"median": float(np.median(res)), "p90": float(np.percentile(res, 90)),

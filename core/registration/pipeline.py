@@ -20,7 +20,7 @@ from pathlib import Path
 
 from ..capture import Lighting, load_capture
 from ..errors import DoraError, SettingsError, check_cancel
-from ..fileio import write_json
+from ..fileio import read_json, write_json
 from ..results import Progress
 
 STAGES = ("frames", "cameras", "register", "lighting")
@@ -107,6 +107,9 @@ def capture_from_video(cfg: CaptureConfig, progress=None, cancel=None, log=print
                    "flash": "given" if cfg.flash is not None else "estimated by dora reconstruct",
                    "timings": timings}
         write_json(stage_dir / "capture.json", summary)
+        for name in ("calibration.json", "registration.json", "frames.json"):  # paths as they will be after the rename
+            if (stage_dir / name).is_file():
+                write_json(stage_dir / name, _renamed(read_json(stage_dir / name), str(stage_dir), str(out)))
         report("lighting", 1, 1, "publishing")
         _publish(stage_dir, out)
     except DoraError as e:
@@ -117,6 +120,17 @@ def capture_from_video(cfg: CaptureConfig, progress=None, cancel=None, log=print
         shutil.rmtree(stage_dir, ignore_errors=True)
         raise
     return summary | {"out": str(out)}
+
+
+def _renamed(data, old: str, new: str):
+    """A JSON value with `old` replaced by `new` in every string."""
+    if isinstance(data, str):
+        return data.replace(old, new)
+    if isinstance(data, list):
+        return [_renamed(v, old, new) for v in data]
+    if isinstance(data, dict):
+        return {k: _renamed(v, old, new) for k, v in data.items()}
+    return data
 
 
 def _publish(stage_dir: Path, out: Path) -> None:
