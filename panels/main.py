@@ -27,9 +27,9 @@ class DORA_PT_main(_DoraPanel, bpy.types.Panel):
         col.operator("dora.demo_capture", icon="OUTLINER_OB_CAMERA")
         col.prop(s, "target")
         job = jobs.current()
-        if job is not None and job.running and job.name != "Reconstruct":  # Reconstruct shows its own, below
-            st = context.window_manager.dora_job
-            col.progress(factor=st.factor, text=f"{job.name}: {st.message or st.stage}")
+        if job is not None and job.running and job.name == "New Capture":  # next to its button (Reconstruct shows
+            st = context.window_manager.dora_job                           # every job's bar too, below)
+            col.progress(factor=st.factor, text=st.message or jobs.progress_text(st))
             col.operator("dora.cancel_job", icon="CANCEL")
 
 
