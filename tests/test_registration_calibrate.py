@@ -73,6 +73,18 @@ def test_method_sfm_without_pycolmap_says_how_to_get_it(tmp_path, capsys):
     assert "pycolmap is not installed" in err and "Fix:" in err and len(err.strip().splitlines()) == 1
 
 
+def test_calibrate_keeps_cameras_from_elsewhere_unless_forced(tmp_path, capsys):
+    from dora_face.core.cli import main as dora
+    from dora_face.core.fileio import write_image_8bit
+
+    write_image_8bit(tmp_path / "image" / "00000.png", np.zeros((48, 64, 3), np.float32))
+    (tmp_path / "transforms.json").write_text('{"frames": []}')
+    assert dora(["cameras", "calibrate", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "already holds cameras" in err and "--force" in err
+    assert (tmp_path / "transforms.json").read_text() == '{"frames": []}'
+
+
 def test_calibrate_empty_capture_names_the_folder(tmp_path, capsys):
     from dora_face.core.cli import main as dora
 
@@ -95,8 +107,9 @@ def test_calibrate_with_mediapipe_on_a_synthetic_sweep(tmp_path, capsys):
     truth = load_capture(src, with_mesh=False)
     d = tmp_path / "cap"
     shutil.copytree(src / "image", d / "image")
+    shutil.copy(src / "transforms.json", d / "transforms.json")  # the true cameras: replaced with --force
     write_image_8bit(d / "image" / "00099.png", np.zeros((480, 640, 3), np.float32))
-    assert dora(["cameras", "calibrate", str(d)]) == 0
+    assert dora(["cameras", "calibrate", str(d), "--force"]) == 0
     out = capsys.readouterr().out
     assert f"no face found in {d / 'image' / '00099.png'}" in out
     cap = load_capture(d, with_mesh=False)  # transforms.json follows the contract

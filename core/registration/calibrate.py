@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from ..errors import CaptureError, SettingsError, check_cancel
-from ..fileio import IMAGE_EXTS, read_image, write_json
+from ..fileio import IMAGE_EXTS, read_image, read_json, write_json
 from .fit import FitSettings, RegistrationError, _rodrigues
 from .landmarks import N_LANDMARKS
 
@@ -63,7 +63,8 @@ class CalibrateConfig:
     # more than this (deg) is dropped (MediaPipe sometimes snaps a turned face toward frontal; its residual is
     # ordinary, its pose 20-30 deg off)
     max_detour_deg: float = 15.0
-    method: str = "auto"  # auto: SfM (pycolmap) when importable and it registers half the frames, else landmarks
+    method: str = "auto"  # auto: the landmarks (the SfM path with pycolmap is not built yet)
+    force: bool = False  # replace a transforms.json that another tool (or the user) wrote
     ict_dir: Path | None = None
 
 
@@ -289,7 +290,6 @@ def calibrate(cfg: CalibrateConfig, log=print, progress=None, cancel=None) -> di
     """Write CAPTURE/transforms.json (and landmarks.json, calibration.json) from the frames in CAPTURE/image/.
 
     progress(stage, i, n) with stage "landmarks" or "bundle adjustment"; cancel: a threading.Event."""
-    from ..fileio import read_json
     from ..mesh import load_template
     from .correspondence import load_table
     from .landmarks import Detector, read_landmarks, write_landmarks
@@ -302,6 +302,10 @@ def calibrate(cfg: CalibrateConfig, log=print, progress=None, cancel=None) -> di
         raise SettingsError(f"--focal {cfg.focal}: the focal length is a positive number of pixels.")
     names = list_frames(folder)
     width, height = _frame_sizes(folder, names)
+    tpath = folder / "transforms.json"
+    if tpath.is_file() and not cfg.force and "dora_calibration" not in read_json(tpath):
+        raise SettingsError(f"{tpath} already holds cameras (not from `dora cameras calibrate`). Fix: pass --force "
+                            "to replace them, or calibrate a copy of the capture.")
     try:
         import pycolmap  # noqa: F401
         sfm = "pycolmap found, but its SfM path is not built yet: calibrated from the face landmarks"
@@ -372,13 +376,13 @@ def calibrate(cfg: CalibrateConfig, log=print, progress=None, cancel=None) -> di
             log(f"  {folder / names[i]}: not posed ({u} landmarks used, median residual {r:.1f} px): frame left out")
             continue
         frames.append({"file_path": names[i], "transform_matrix": cal.c2w(j).tolist()})
-    if (folder / "frames.json").is_file():
-        for k, d in sweep_outliers([np.asarray(fr["transform_matrix"]) for fr in frames], cfg.max_detour_deg):
+    if (folder / "frames.json").is_file():  # frames of one video, in sweep order
+        off = sweep_outliers([np.asarray(fr["transform_matrix"]) for fr in frames], cfg.max_detour_deg)
+        for k, d in off:
             dropped.append(f"{frames[k]['file_path']}: pose leaves the sweep by {d:.0f} deg")
             log(f"  {folder / frames[k]['file_path']}: its pose leaves the path of the neighbouring frames by {d:.0f} "
                 "deg (landmarks snapped to another pose): frame left out")
-        gone = {d.split(":")[0] for d in dropped}
-        frames = [fr for fr in frames if fr["file_path"] not in gone]
+        frames = [fr for k, fr in enumerate(frames) if k not in {k2 for k2, _ in off}]
     if len(frames) < MIN_FRAMES:
         raise RegistrationError(f"{folder / 'image'}: only {len(frames)} of {F} frames could be posed (need "
                                 f"{MIN_FRAMES}). Fix: film the face larger, lit and sharp, in a slow sweep.")
@@ -392,10 +396,10 @@ def calibrate(cfg: CalibrateConfig, log=print, progress=None, cancel=None) -> di
               "landmarks": str(src), "timings": {"landmarks_s": t_lm, "bundle_adjustment_s": t_ba,
                                                  "total_s": time.perf_counter() - t_start}}
     cam = {"w": width, "h": height, "fl_x": cal.focal, "fl_y": cal.focal, "cx": width / 2.0, "cy": height / 2.0}
-    old = read_json(folder / "transforms.json") if (folder / "transforms.json").is_file() else {}
+    old = read_json(tpath) if tpath.is_file() else {}
     extra = {k: v for k, v in old.items() if k.startswith("dora_synthetic")}  # a synthetic capture's truth block
     write_json(folder / "calibration.json", report)
-    write_json(folder / "transforms.json", cam | extra | {"dora_calibration": {
+    write_json(tpath, cam | extra | {"dora_calibration": {
         "method": "landmarks", "frames_posed": len(frames), "residual_px_median": report["residual_px"]["median"],
         "dropped": dropped}} | {"frames": frames})
     return report

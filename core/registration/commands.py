@@ -42,7 +42,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
     with _StageBars() as bars:
         rep = calibrate(CalibrateConfig(capture=args.capture, landmarks=args.landmarks, focal=args.focal,
-                                        method=args.method, ict_dir=args.ict_dir),
+                                        method=args.method, force=args.force, ict_dir=args.ict_dir),
                         log=bars.write, progress=lambda st, i, n: bars.update(st, i, n))
     t = rep["timings"]
     print(f"wrote {args.capture / 'transforms.json'}: {rep['frames_posed']}/{rep['frames']} frames posed from the "
@@ -183,6 +183,7 @@ def add_commands(sub) -> None:
                    help="the focal length in pixels, when known (EXIF, a calibration): kept fixed")
     k.add_argument("--method", choices=("auto", "landmarks", "sfm"), default="auto",
                    help="auto: landmarks (the SfM path with pycolmap is not built yet)")
+    k.add_argument("--force", action="store_true", help="replace a transforms.json written by another tool")
     k.add_argument("--ict-dir", type=Path, default=None, help="ICT template folder (default: $DORA_ICT_DIR)")
     k.set_defaults(func=_cmd_calibrate)
 
