@@ -46,6 +46,18 @@ def test_capture_refuses_a_non_empty_out_without_force(tmp_path, capsys):
     assert (out / "notes.txt").read_text() == "mine"
 
 
+def test_publishing_replaces_a_forced_out_as_a_whole(tmp_path):
+    from dora_face.core.registration.pipeline import _publish
+
+    out, stage = tmp_path / "cap", tmp_path / ".cap.dora_staging_1"
+    for d, name in ((out, "old.txt"), (stage, "transforms.json")):
+        d.mkdir()
+        (d / name).write_text(name)
+    _publish(stage, out)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cap"]
+    assert sorted(p.name for p in out.iterdir()) == ["transforms.json"]
+
+
 @needs_capture_extra
 def test_capture_that_fails_leaves_no_folder(tmp_path, capsys):
     rng = np.random.default_rng(0)
