@@ -46,6 +46,20 @@ def test_capture_refuses_a_non_empty_out_without_force(tmp_path, capsys):
     assert (out / "notes.txt").read_text() == "mine"
 
 
+def test_capture_without_the_extra_says_how_to_install_it(tmp_path, capsys, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "mediapipe", None)  # import mediapipe now fails
+    if importlib.util.find_spec("av") is not None:
+        assert dora(["capture", str(tmp_path / "v.mp4"), str(tmp_path / "cap")]) == 2
+        err = capsys.readouterr().err
+        assert "MediaPipe" in err and "dora-face[capture]" in err and not (tmp_path / "cap").exists()
+    monkeypatch.setitem(sys.modules, "av", None)
+    assert dora(["capture", str(tmp_path / "v.mp4"), str(tmp_path / "cap")]) == 2
+    err = capsys.readouterr().err
+    assert "PyAV" in err and "dora-face[capture]" in err and not (tmp_path / "cap").exists()
+
+
 def test_publishing_replaces_a_forced_out_as_a_whole(tmp_path):
     from dora_face.core.registration.pipeline import _publish
 

@@ -47,6 +47,19 @@ def check_out(out: Path, force: bool) -> None:
                             "(its files are deleted).")
 
 
+def check_dependencies() -> None:
+    """PyAV and MediaPipe (the capture extra), before any work: one line that says how to install them."""
+    import importlib
+
+    for module, what in (("av", "reading the video needs PyAV"), ("mediapipe", "the face landmarks need MediaPipe "
+                                                                                "0.10.14")):
+        try:
+            importlib.import_module(module)
+        except ImportError:
+            raise SettingsError(f"dora capture: {what}, which is not installed. Fix: pip install "
+                                "'dora-face[capture]' (in Blender: Install Dependencies).") from None
+
+
 def capture_from_video(cfg: CaptureConfig, progress=None, cancel=None, log=print) -> dict:
     """Run the stages into a staging folder and publish it as cfg.out. progress: called with core.results.Progress
     (stage, step, total, message); it may raise (Cancelled) to stop; cancel: a threading.Event."""
@@ -59,6 +72,7 @@ def capture_from_video(cfg: CaptureConfig, progress=None, cancel=None, log=print
         raise SettingsError(f"--flash {cfg.flash}: the flash intensity is a positive number (lighting.json's "
                             "flash_intensity, e.g. 2500).")
     check_out(out, cfg.force)
+    check_dependencies()
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
 
