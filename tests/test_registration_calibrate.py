@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 import torch
 
-from dora_face.core.capture import Camera
 from dora_face.core.mesh import load_template
 from dora_face.core.registration.calibrate import bundle_adjust, camera_errors, dlt_pose, sweep_outliers
 from dora_face.core.registration.correspondence import load_table
@@ -48,7 +47,7 @@ def test_bundle_adjustment_on_exact_landmarks_recovers_cameras_and_focal():
     t, table = load_template(), load_table()
     rng = np.random.default_rng(7)
     mesh = t.random_identity(rng)
-    cams = [c for c in phone_sweep(16, face_centre(t, mesh), rng, 640, 480)]
+    cams = phone_sweep(16, face_centre(t, mesh), rng, 640, 480)
     P = table.points(mesh.vertices)
     obs = np.stack([c.project(P)[0] for c in cams]) + rng.normal(0, 0.5, (len(cams), len(P), 2))
     cal = bundle_adjust(t, table, obs, np.ones(obs.shape[:2], bool), 640, 480)

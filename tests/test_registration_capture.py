@@ -122,7 +122,7 @@ def test_capture_from_a_synthetic_video(tmp_path, capsys):
     f_err = cap.frames[0].camera.fl_x / truth.frames[0].camera.fl_x - 1
     print(f"{len(cap.frames)} frames: rotation median {np.median(rot):.2f} deg (max {rot.max():.2f}), centre median "
           f"{np.median(ctr):.1f} mm (max {ctr.max():.1f}), focal {100 * f_err:+.1f} %; mask IoU min "
-          f"{min(iou):.2f} median {np.median(iou):.2f}; mesh shape (after its own similarity) {shape.mean():.1f} mm mean (p95 "
+          f"{min(iou):.2f} median {np.median(iou):.2f}; shape (own similarity) {shape.mean():.1f} mm mean (p95 "
           f"{np.percentile(shape, 95):.1f}); timings {rec['timings']}")
     # measured (seed 21, 320x240, 14-16 of 24 frames posed; MediaPipe varies a little from run to run): rotation
     # median 5.0-5.2 deg (max 8.3), centre median 11-14 mm, focal -20 % (the landmarks' bias: the world comes out

@@ -422,7 +422,8 @@ def sweep_outliers(c2w: list[np.ndarray], max_detour_deg: float) -> list[tuple[i
     while len(idx) >= 4:
         R = [c2w[i][:3, :3] for i in idx]
         det = [_angle(R[0], extrapolated(R[1], R[2]))]
-        det += [_angle(R[k - 1], R[k]) + _angle(R[k], R[k + 1]) - _angle(R[k - 1], R[k + 1]) for k in range(1, len(R) - 1)]
+        det += [_angle(R[k - 1], R[k]) + _angle(R[k], R[k + 1]) - _angle(R[k - 1], R[k + 1])
+                for k in range(1, len(R) - 1)]
         det += [_angle(R[-1], extrapolated(R[-2], R[-3]))]
         k = int(np.argmax(det))
         if det[k] <= max_detour_deg:
