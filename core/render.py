@@ -280,6 +280,275 @@ def shade(material: torch.Tensor, px: PixelSet, lights: Lights, flash_only: bool
     return encode(radiance, lights.transfer)
 
 
+# ============================================================================ fused shading
+#
+# The same model as `shade`, written out by hand with its own backward: eager autograd makes some 40 passes
+# over the pixels forward and as many backward, each a round trip through memory. Here the pixels go through
+# in blocks small enough to stay in cache (CPU), channel-major ([C, block], every row contiguous), and the
+# backward recomputes the few forward terms it needs instead of saving them. `shade_sse` also fuses the loss:
+# the guidance needs only L = sum (render - target)^2 and dL/dmaterial, so it computes both in one pass and
+# backward only scales the saved gradient. `shade` stays the reference (tests/test_render_fused.py).
+
+SHADE_BLOCK_CPU = 16384  # pixels per block on CPU: ~30 live [block] float32 temporaries fit in L2
+
+
+def shading_geometry(px: PixelSet) -> torch.Tensor:
+    """[13, K] channel-major (T 3, B 3, N 3, to_cam 3, inv_d2 1), built once per PixelSet (geometry is fixed)."""
+    g = px.__dict__.get("_geometry")
+    if g is None:
+        T, B, N = px.frame()
+        g = torch.cat([T, B, N, px.to_cam, px.inv_d2[:, None].to(T.dtype)], 1).t().contiguous()
+        px.__dict__["_geometry"] = g
+    return g
+
+
+def _shade_block(m, geo, flash, sh, beta, transfer, flash_only, grad_out=None, target=None, light_grads=False):
+    """One block of pixels. m [8, C] and geo [13, C] channel-major; flash [3], sh [9, 3].
+
+    Value mode (grad_out and target None): returns the encoded values [3, C].
+    Gradient mode: grad_out [3, C] = dL/dvalues, or target [3, C] for L = sum (values - target)^2.
+    Returns (L or None, dL/dm [8, C], dL/dflash [3] or None, dL/dsh [9, 3] or None).
+    """
+    c, s, t, r = m[0:3], m[3], m[4:7], m[7]
+    v, inv_d2 = geo[9:12], geo[12]
+    n = geo[0:3] * t[0]
+    n.addcmul_(geo[3:6], t[1]).addcmul_(geo[6:9], t[2])
+    len2 = (n * n).sum(0)
+    inv = len2.clamp_min(1e-24).rsqrt_()
+    n.mul_(inv)
+    ndv_raw = (n * v).sum(0)
+    ndv = ndv_raw.clamp(1e-4, 1.0)
+    # Burley diffuse with l = v: fd = 1 + (F_D90 - 1)(1 - n.v)^5, diffuse = c fd^2 / pi
+    om = 1.0 - ndv
+    om4 = om * om
+    om4.mul_(om4)
+    om5 = om4 * om
+    rr = 2.0 * r - 0.5
+    fd = rr * om5
+    fd.add_(1.0)
+    dif = fd * fd
+    dif.mul_(1.0 / math.pi)
+    # GGX D * Smith G1^2 * F0 / (4 n.v^2) with alpha = r^2, rewritten without the 1/n.v^2 pole:
+    # G1 = 2 n.v / (n.v + u), u = sqrt(n.v^2 (1 - a2) + a2), q = 1 - n.v^2 (1 - a2):
+    # spec = s * A, A = 0.08 / pi * a2 / (q (n.v + u))^2
+    r2 = r * r
+    a2 = r2 * r2
+    ndv2 = ndv * ndv
+    oma = 1.0 - a2
+    e = ndv2 * oma
+    q = 1.0 - e
+    u = e.add_(a2).sqrt_()
+    w = ndv + u
+    p = q * w
+    b0 = p.mul_(p).reciprocal_().mul_(0.08 / math.pi)  # A / a2
+    A = a2 * b0
+    h = c * dif
+    h.add_(s * A)  # c dif + s A: f_pbr (n.l) / (n.l) without the flash
+    wgt = ndv_raw.clamp_min(0.0).mul_(inv_d2)
+    k = flash[:, None] * wgt  # [3, C]
+    rad = k * h
+    if not flash_only:
+        Y = _sh_rows(n)
+        z = sh.t().to(Y.dtype) @ Y  # [3, C]
+        sp = F.softplus(z, beta=beta, threshold=30.0)
+        rad.addcmul_(c, sp)
+    if transfer == "srgb":
+        x = rad.clamp(0.0, 1.0)
+        hi = x.clamp_min(0.0031308).pow_(1 / 2.4)
+        low = x <= 0.0031308
+        val = torch.where(low, 12.92 * x, 1.055 * hi - 0.055)
+    else:
+        x = rad.clamp(1e-8, 1.0)
+        hi = x.pow(1.0 / float(transfer))
+        val = hi
+    if grad_out is None and target is None:
+        return val
+    loss = None
+    if target is not None:
+        res = val - target
+        loss = (res * res).sum()
+        grad_out = res.mul_(2.0)
+    # ---- backward
+    lo_clamp = 0.0 if transfer == "srgb" else 1e-8
+    inside = (rad >= lo_clamp) & (rad <= 1.0)
+    if transfer == "srgb":
+        d = torch.where(low, torch.full_like(x, 12.92), hi.div_(x.clamp_min(0.0031308)).mul_(1.055 / 2.4))
+    else:
+        d = hi.div_(x).mul_(1.0 / float(transfer))
+    g_rad = d.mul_(grad_out).mul_(inside)
+    g_m = torch.empty_like(m)
+    torch.mul(g_rad, k * dif, out=g_m[0:3])  # d/dc of the flash term (the SH term is added below)
+    gk = g_rad * k
+    g_dif = (gk * c).sum(0)
+    g_sa = gk.sum(0)
+    torch.mul(g_sa, A, out=g_m[3])
+    g_a = g_sa.mul_(s)
+    gh = g_rad * h
+    g_flash = (gh @ wgt) if light_grads else None
+    g_ndv_raw = (flash.to(gh.dtype) @ gh).mul_(inv_d2).mul_(ndv_raw >= 0.0)
+    # d dif / dr and d dif / d ndv
+    f2 = fd.mul_(2.0 / math.pi)
+    d_dif_r = f2 * om5 * 2.0
+    d_dif_ndv = f2.mul_(rr).mul_(om4).mul_(-5.0)
+    # dA/da2 = A / a2 - A (2 ndv2 / q + (1 - ndv2) / (u w)),  dA/dndv = A (4 ndv oma / q - 2 (1 + ndv oma / u) / w)
+    iq = q.reciprocal_()
+    uw = u * w
+    dA_a2 = b0 - A * (2.0 * ndv2 * iq + (1.0 - ndv2) / uw)
+    nom = ndv * oma
+    dA_ndv = A * (4.0 * nom * iq - 2.0 * (1.0 + nom / u) / w)
+    g_ndv = g_dif * d_dif_ndv
+    g_ndv.addcmul_(g_a, dA_ndv)
+    g_ndv.mul_((ndv_raw >= 1e-4) & (ndv_raw <= 1.0))
+    g_ndv_raw.add_(g_ndv)
+    g_r = g_m[7]
+    torch.mul(g_dif, d_dif_r, out=g_r)
+    g_r.addcmul_(g_a, dA_a2 * (4.0 * r * r2))
+    g_n = v * g_ndv_raw
+    g_sh = None
+    if not flash_only:
+        g_m[0:3].addcmul_(g_rad, sp)
+        g_z = g_rad.mul_(c).mul_(torch.sigmoid(z.mul_(beta)))  # softplus' derivative
+        if light_grads:
+            g_sh = Y @ g_z.t()
+        _sh_rows_backward(n, sh.to(g_z.dtype), g_z, g_n)
+    # n = n_raw / |n_raw| (the clamp of |n_raw|^2 at 1e-24 stops the projection)
+    nd = (n * g_n).sum(0).mul_(len2 >= 1e-24)
+    g_n.sub_(n * nd).mul_(inv)
+    torch.sum(geo[0:9].view(3, 3, -1) * g_n, 1, out=g_m[4:7])
+    return loss, g_m, g_flash, g_sh
+
+
+def _sh_rows(n: torch.Tensor) -> torch.Tensor:
+    """[9, C] SH basis (sh_basis's, channel-major) of unit normals n [3, C]."""
+    x, y, z = n
+    Y = torch.empty((9,) + x.shape, dtype=n.dtype, device=n.device)
+    Y[0] = SH_C0
+    torch.mul(y, SH_C1, out=Y[1])
+    torch.mul(z, SH_C1, out=Y[2])
+    torch.mul(x, SH_C1, out=Y[3])
+    torch.mul(x * y, SH_C2, out=Y[4])
+    torch.mul(y * z, SH_C2, out=Y[5])
+    torch.mul(z * z, 3 * SH_C3, out=Y[6]).sub_(SH_C3)
+    torch.mul(x * z, SH_C2, out=Y[7])
+    torch.mul((x - y) * (x + y), SH_C4, out=Y[8])
+    return Y
+
+
+def _sh_rows_backward(n: torch.Tensor, sh: torch.Tensor, g_z: torch.Tensor, g_n: torch.Tensor) -> None:
+    """g_n [3, C] += d(sh^T Y(n))/dn applied to g_z [3, C]: the SH basis is at most quadratic in n, so the
+    Jacobian is a constant plus terms linear in n; the rows below are the coefficients of those terms."""
+    m = torch.stack([SH_C1 * sh[3], SH_C1 * sh[1], SH_C1 * sh[2], SH_C2 * sh[4], SH_C2 * sh[5], SH_C2 * sh[7],
+                     2 * SH_C4 * sh[8], 6 * SH_C3 * sh[6]])  # [8, 3]
+    G = m @ g_z  # [8, C]
+    x, y, z = n
+    gx, gy, gz = g_n
+    gx.add_(G[0]).addcmul_(G[3], y).addcmul_(G[5], z).addcmul_(G[6], x)
+    gy.add_(G[1]).addcmul_(G[3], x).addcmul_(G[4], z).addcmul_(G[6], y, value=-1.0)
+    gz.add_(G[2]).addcmul_(G[4], y).addcmul_(G[5], x).addcmul_(G[7], z)
+
+
+def _blocks(k: int, device: torch.device):
+    step = SHADE_BLOCK_CPU if device.type == "cpu" else max(k, 1)  # on a GPU one block: kernels are launch-bound
+    return [(i, min(i + step, k)) for i in range(0, k, step)]
+
+
+def _shade_all(material, geo, flash, sh, beta, transfer, flash_only, grad_out=None, target=None,
+               light_grads=False):
+    """`_shade_block` over all pixels: values [K, 3], or (L, dL/dmaterial [K, 8], dL/dflash, dL/dsh)."""
+    kpx = material.shape[0]
+    dev, dt = material.device, material.dtype
+    value_mode = grad_out is None and target is None
+    if value_mode:
+        out = torch.empty(kpx, 3, dtype=dt, device=dev)
+    else:
+        g_mat = torch.empty(kpx, MATERIAL_CHANNELS, dtype=dt, device=dev)
+        loss = torch.zeros((), dtype=dt, device=dev)
+        g_flash = torch.zeros(3, dtype=dt, device=dev) if light_grads else None
+        g_sh = torch.zeros(9, 3, dtype=dt, device=dev) if light_grads and not flash_only else None
+    flash = flash.to(dt)
+    for i, j in _blocks(kpx, dev):
+        m = material[i:j].t().contiguous()
+        gb = geo[:, i:j]
+        go = None if grad_out is None else grad_out[i:j].t()
+        tg = None if target is None else target[i:j].t()
+        r = _shade_block(m, gb, flash, sh, beta, transfer, flash_only, go, tg, light_grads)
+        if value_mode:
+            out[i:j] = r.t()
+            continue
+        l, gm, gf, gs = r
+        g_mat[i:j] = gm.t()
+        if l is not None:
+            loss += l
+        if gf is not None:
+            g_flash += gf
+        if gs is not None:
+            g_sh += gs
+    if value_mode:
+        return out
+    if g_sh is None and light_grads:
+        g_sh = torch.zeros(9, 3, dtype=dt, device=dev)
+    return loss, g_mat, g_flash, g_sh
+
+
+class _ShadeFn(torch.autograd.Function):
+    """Values [K, 3]; backward recomputes the block's forward terms (nothing per pixel is saved but the input)."""
+
+    @staticmethod
+    def forward(ctx, material, flash, sh, geo, beta, transfer, flash_only):
+        ctx.save_for_backward(material, flash, sh, geo)
+        ctx.meta = (beta, transfer, flash_only)
+        return _shade_all(material, geo, flash, sh, beta, transfer, flash_only)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):
+        material, flash, sh, geo = ctx.saved_tensors
+        lights = ctx.needs_input_grad[1] or ctx.needs_input_grad[2]
+        _, gm, gf, gs = _shade_all(material, geo, flash, sh, *ctx.meta, grad_out=grad.contiguous(),
+                                   light_grads=lights)
+        return gm, _cast(gf, flash), _cast(gs, sh), None, None, None, None
+
+
+class _ShadeSSEFn(torch.autograd.Function):
+    """L = sum (values - target)^2 [scalar]; the gradients are computed in forward (when asked for) and saved."""
+
+    @staticmethod
+    def forward(ctx, material, flash, sh, geo, target, beta, transfer, flash_only):
+        want = ctx.needs_input_grad[:3]
+        if not any(want):
+            with torch.no_grad():
+                val = _shade_all(material, geo, flash, sh, beta, transfer, flash_only)
+            return ((val - target) ** 2).sum()
+        loss, gm, gf, gs = _shade_all(material, geo, flash, sh, beta, transfer, flash_only, target=target,
+                                      light_grads=want[1] or want[2])
+        ctx.save_for_backward(gm, _cast(gf, flash), _cast(gs, sh))
+        return loss
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):
+        gm, gf, gs = ctx.saved_tensors
+        scale = lambda g: None if g is None else g * grad
+        return scale(gm), scale(gf), scale(gs), None, None, None, None, None
+
+
+def _cast(g, like):
+    return None if g is None else g.to(like.dtype)
+
+
+def shade_fused(material: torch.Tensor, px: PixelSet, lights: Lights, flash_only: bool = False) -> torch.Tensor:
+    """`shade` as one autograd Function (values and gradients agree with it to rounding, clamps included)."""
+    return _ShadeFn.apply(material, lights.flash, lights.sh, shading_geometry(px), float(lights.beta),
+                          lights.transfer, flash_only)
+
+
+def shade_sse(material: torch.Tensor, px: PixelSet, lights: Lights, target: torch.Tensor,
+              flash_only: bool = False) -> torch.Tensor:
+    """sum over px's pixels of (shade(material) - target)^2, value and gradient in one pass. target [K, 3]."""
+    return _ShadeSSEFn.apply(material, lights.flash, lights.sh, shading_geometry(px), target.to(material.dtype),
+                             float(lights.beta), lights.transfer, flash_only)
+
+
 # ============================================================================ textures
 
 
