@@ -302,21 +302,23 @@ def shading_geometry(px: PixelSet) -> torch.Tensor:
     return g
 
 
-def _shade_block(m, geo, flash, sh, beta, transfer, flash_only, grad_out=None, target=None, light_grads=False):
-    """One block of pixels. m [8, C] and geo [13, C] channel-major; flash [3], sh [9, 3].
+def _shade_block(m, geo, lt, grad_out=None, target=None, light_grads=False):
+    """One block of pixels. m [8, C] and geo [13, C] channel-major; lt: `_BlockLights`.
 
     Value mode (grad_out and target None): returns the encoded values [3, C].
     Gradient mode: grad_out [3, C] = dL/dvalues, or target [3, C] for L = sum (values - target)^2.
     Returns (L or None, dL/dm [8, C], dL/dflash [3] or None, dL/dsh [9, 3] or None).
+    Masks are applied with masked_fill_ (the comparisons of each clamp's backward, inclusive bounds):
+    multiplying by a bool tensor costs a type conversion per use.
     """
     c, s, t, r = m[0:3], m[3], m[4:7], m[7]
     v, inv_d2 = geo[9:12], geo[12]
     n = geo[0:3] * t[0]
     n.addcmul_(geo[3:6], t[1]).addcmul_(geo[6:9], t[2])
-    len2 = (n * n).sum(0)
+    len2 = _dot3(n, n)
     inv = len2.clamp_min(1e-24).rsqrt_()
     n.mul_(inv)
-    ndv_raw = (n * v).sum(0)
+    ndv_raw = _dot3(n, v)
     ndv = ndv_raw.clamp(1e-4, 1.0)
     # Burley diffuse with l = v: fd = 1 + (F_D90 - 1)(1 - n.v)^5, diffuse = c fd^2 / pi
     om = 1.0 - ndv
@@ -328,38 +330,41 @@ def _shade_block(m, geo, flash, sh, beta, transfer, flash_only, grad_out=None, t
     fd.add_(1.0)
     dif = fd * fd
     dif.mul_(1.0 / math.pi)
-    # GGX D * Smith G1^2 * F0 / (4 n.v^2) with alpha = r^2, rewritten without the 1/n.v^2 pole:
-    # G1 = 2 n.v / (n.v + u), u = sqrt(n.v^2 (1 - a2) + a2), q = 1 - n.v^2 (1 - a2):
-    # spec = s * A, A = 0.08 / pi * a2 / (q (n.v + u))^2
+    # GGX D * Smith G1^2 * F0 / (4 n.v^2), alpha = r^2, a2 = alpha^2, written without the 1/n.v^2 pole:
+    # G1 = 2 n.v / (n.v + u), u = sqrt(n.v^2 (1 - a2) + a2), q = 1 - n.v^2 (1 - a2) (D's denominator), so
+    # spec = s A, A = 0.08 / pi * a2 / (q (n.v + u))^2
     r2 = r * r
     a2 = r2 * r2
     ndv2 = ndv * ndv
     oma = 1.0 - a2
-    e = ndv2 * oma
-    q = 1.0 - e
-    u = e.add_(a2).sqrt_()
+    q = ndv + 1.0
+    q.mul_(om).addcmul_(ndv2, a2)  # (1 - n.v)(1 + n.v) + n.v^2 a2: no cancellation near n.v = 1, unlike 1 - e
+    u = ndv2 * oma
+    u.add_(a2).sqrt_()
     w = ndv + u
     p = q * w
     b0 = p.mul_(p).reciprocal_().mul_(0.08 / math.pi)  # A / a2
     A = a2 * b0
-    h = c * dif
-    h.add_(s * A)  # c dif + s A: f_pbr (n.l) / (n.l) without the flash
-    wgt = ndv_raw.clamp_min(0.0).mul_(inv_d2)
-    k = flash[:, None] * wgt  # [3, C]
+    h = c * dif  # the BRDF times pi, per colour: c dif + s A
+    h.add_(s * A)
+    wgt = ndv_raw.clamp_min(0.0).mul_(inv_d2)  # the flash's irradiance per unit intensity
+    k = lt.flash * wgt  # [3, C]
     rad = k * h
-    if not flash_only:
+    if not lt.flash_only:
         Y = _sh_rows(n)
-        z = sh.t().to(Y.dtype) @ Y  # [3, C]
-        sp = F.softplus(z, beta=beta, threshold=30.0)
+        bz = torch.mm(lt.sh_t, Y).mul_(lt.beta)  # beta * (Y @ sh), [3, C]
+        # softplus_beta = (max(bz, 0) + log1p(exp(-|bz|))) / beta: F.softplus's value (its threshold 30 is
+        # below float32 resolution of this form), without its slow path
+        ex = bz.abs().neg_().exp_()
+        sp = ex.log1p().add_(bz.clamp_min(0.0)).mul_(1.0 / lt.beta)
         rad.addcmul_(c, sp)
-    if transfer == "srgb":
-        x = rad.clamp(0.0, 1.0)
-        hi = x.clamp_min(0.0031308).pow_(1 / 2.4)
+    x = rad.clamp(lt.lo, 1.0)
+    hi = x.clamp_min(0.0031308) if lt.srgb else x
+    hi = hi.log().mul_(lt.power).exp_()  # x^(1/2.4) or x^(1/g): exp-log, several times faster than pow
+    if lt.srgb:
         low = x <= 0.0031308
         val = torch.where(low, 12.92 * x, 1.055 * hi - 0.055)
     else:
-        x = rad.clamp(1e-8, 1.0)
-        hi = x.pow(1.0 / float(transfer))
         val = hi
     if grad_out is None and target is None:
         return val
@@ -369,53 +374,89 @@ def _shade_block(m, geo, flash, sh, beta, transfer, flash_only, grad_out=None, t
         loss = (res * res).sum()
         grad_out = res.mul_(2.0)
     # ---- backward
-    lo_clamp = 0.0 if transfer == "srgb" else 1e-8
-    inside = (rad >= lo_clamp) & (rad <= 1.0)
-    if transfer == "srgb":
-        d = torch.where(low, torch.full_like(x, 12.92), hi.div_(x.clamp_min(0.0031308)).mul_(1.055 / 2.4))
+    if lt.srgb:
+        d = hi.div_(x.clamp_min(0.0031308)).mul_(1.055 / 2.4).masked_fill_(low, 12.92)
     else:
-        d = hi.div_(x).mul_(1.0 / float(transfer))
-    g_rad = d.mul_(grad_out).mul_(inside)
+        d = hi.div_(x).mul_(lt.power)
+    g_rad = d.mul_(grad_out).masked_fill_(x != rad, 0.0)  # encode's clamp
     g_m = torch.empty_like(m)
-    torch.mul(g_rad, k * dif, out=g_m[0:3])  # d/dc of the flash term (the SH term is added below)
-    gk = g_rad * k
-    g_dif = (gk * c).sum(0)
-    g_sa = gk.sum(0)
+    gf = g_rad * lt.flash
+    gk = gf * wgt  # dL/d(k h), per colour
+    kd = k.mul_(dif)
+    if not lt.flash_only:
+        kd.add_(sp)
+    torch.mul(g_rad, kd, out=g_m[0:3])
+    g_dif = _dot3(gk, c)
+    g_sa = _sum3(gk)
     torch.mul(g_sa, A, out=g_m[3])
     g_a = g_sa.mul_(s)
-    gh = g_rad * h
-    g_flash = (gh @ wgt) if light_grads else None
-    g_ndv_raw = (flash.to(gh.dtype) @ gh).mul_(inv_d2).mul_(ndv_raw >= 0.0)
-    # d dif / dr and d dif / d ndv
+    g_flash = (g_rad * h) @ wgt if light_grads else None
+    g_ndv_raw = _dot3(gf, h).mul_(inv_d2).masked_fill_(ndv_raw < 0.0, 0.0)
     f2 = fd.mul_(2.0 / math.pi)
-    d_dif_r = f2 * om5 * 2.0
+    d_dif_r = f2 * om5
+    d_dif_r.mul_(2.0)
     d_dif_ndv = f2.mul_(rr).mul_(om4).mul_(-5.0)
     # dA/da2 = A / a2 - A (2 ndv2 / q + (1 - ndv2) / (u w)),  dA/dndv = A (4 ndv oma / q - 2 (1 + ndv oma / u) / w)
     iq = q.reciprocal_()
-    uw = u * w
-    dA_a2 = b0 - A * (2.0 * ndv2 * iq + (1.0 - ndv2) / uw)
+    t1 = ndv2 * iq
+    t1.mul_(2.0).add_((1.0 - ndv2).div_(u * w))
+    dA_a2 = b0.sub_(t1.mul_(A))
     nom = ndv * oma
-    dA_ndv = A * (4.0 * nom * iq - 2.0 * (1.0 + nom / u) / w)
+    t2 = nom / u
+    t2.add_(1.0).div_(w).mul_(-2.0)
+    dA_ndv = nom.mul_(iq).mul_(4.0).add_(t2).mul_(A)
     g_ndv = g_dif * d_dif_ndv
-    g_ndv.addcmul_(g_a, dA_ndv)
-    g_ndv.mul_((ndv_raw >= 1e-4) & (ndv_raw <= 1.0))
+    g_ndv.addcmul_(g_a, dA_ndv).masked_fill_(ndv != ndv_raw, 0.0)  # the n.v clamp
     g_ndv_raw.add_(g_ndv)
     g_r = g_m[7]
     torch.mul(g_dif, d_dif_r, out=g_r)
-    g_r.addcmul_(g_a, dA_a2 * (4.0 * r * r2))
+    g_r.addcmul_(g_a, dA_a2.mul_(r2).mul_(r).mul_(4.0))
     g_n = v * g_ndv_raw
     g_sh = None
-    if not flash_only:
-        g_m[0:3].addcmul_(g_rad, sp)
-        g_z = g_rad.mul_(c).mul_(torch.sigmoid(z.mul_(beta)))  # softplus' derivative
+    if not lt.flash_only:
+        g_z = g_rad.mul_(c).mul_(bz.sigmoid_())  # softplus' derivative
         if light_grads:
             g_sh = Y @ g_z.t()
-        _sh_rows_backward(n, sh.to(g_z.dtype), g_z, g_n)
-    # n = n_raw / |n_raw| (the clamp of |n_raw|^2 at 1e-24 stops the projection)
-    nd = (n * g_n).sum(0).mul_(len2 >= 1e-24)
+        _sh_rows_backward(n, lt.sh_jac, g_z, g_n)
+    # n = n_raw / |n_raw|: project out the radial part (not where the clamp of |n_raw|^2 at 1e-24 holds)
+    nd = _dot3(n, g_n).masked_fill_(len2 < 1e-24, 0.0)
     g_n.sub_(n * nd).mul_(inv)
-    torch.sum(geo[0:9].view(3, 3, -1) * g_n, 1, out=g_m[4:7])
+    for i in range(3):  # t enters as t0 T + t1 B + t2 N
+        _dot3(geo[3 * i:3 * i + 3], g_n, out=g_m[4 + i])
     return loss, g_m, g_flash, g_sh
+
+
+def _dot3(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """sum over the 3 rows of a * b, [C]: two addcmuls, faster than a reduction over the leading dim."""
+    o = torch.mul(a[0], b[0], out=out)
+    return o.addcmul_(a[1], b[1]).addcmul_(a[2], b[2])
+
+
+def _sum3(a: torch.Tensor) -> torch.Tensor:
+    return (a[0] + a[1]).add_(a[2])
+
+
+@dataclass
+class _BlockLights:
+    """What every block needs of the lights, prepared once per call."""
+
+    flash: torch.Tensor  # [3, 1]
+    sh_t: torch.Tensor  # [3, 9]
+    sh_jac: torch.Tensor  # [8, 3], see _sh_rows_backward
+    beta: float
+    flash_only: bool
+    srgb: bool
+    lo: float  # encode's lower clamp
+    power: float  # 1/2.4 (srgb) or 1/g
+
+    @staticmethod
+    def of(flash, sh, beta, transfer, flash_only, dtype) -> "_BlockLights":
+        srgb = transfer == "srgb"
+        sh = sh.detach().to(dtype)
+        jac = torch.stack([SH_C1 * sh[3], SH_C1 * sh[1], SH_C1 * sh[2], SH_C2 * sh[4], SH_C2 * sh[5],
+                           SH_C2 * sh[7], 2 * SH_C4 * sh[8], 6 * SH_C3 * sh[6]])
+        return _BlockLights(flash.detach().to(dtype).reshape(3, 1), sh.t().contiguous(), jac, float(beta),
+                            flash_only, srgb, 0.0 if srgb else 1e-8, 1 / 2.4 if srgb else 1.0 / float(transfer))
 
 
 def _sh_rows(n: torch.Tensor) -> torch.Tensor:
@@ -434,12 +475,11 @@ def _sh_rows(n: torch.Tensor) -> torch.Tensor:
     return Y
 
 
-def _sh_rows_backward(n: torch.Tensor, sh: torch.Tensor, g_z: torch.Tensor, g_n: torch.Tensor) -> None:
-    """g_n [3, C] += d(sh^T Y(n))/dn applied to g_z [3, C]: the SH basis is at most quadratic in n, so the
-    Jacobian is a constant plus terms linear in n; the rows below are the coefficients of those terms."""
-    m = torch.stack([SH_C1 * sh[3], SH_C1 * sh[1], SH_C1 * sh[2], SH_C2 * sh[4], SH_C2 * sh[5], SH_C2 * sh[7],
-                     2 * SH_C4 * sh[8], 6 * SH_C3 * sh[6]])  # [8, 3]
-    G = m @ g_z  # [8, C]
+def _sh_rows_backward(n: torch.Tensor, jac: torch.Tensor, g_z: torch.Tensor, g_n: torch.Tensor) -> None:
+    """g_n [3, C] += d(sh^T Y(n))/dn applied to g_z [3, C]. The basis is at most quadratic in n, so the
+    Jacobian is a constant plus terms linear in n; jac's rows (sh's rows times the basis constants, see
+    _BlockLights) are their coefficients: x gets C1 Y3' + C2 (Y4' y + Y7' z) + 2 C4 Y8' x, and so on."""
+    G = jac @ g_z  # [8, C]
     x, y, z = n
     gx, gy, gz = g_n
     gx.add_(G[0]).addcmul_(G[3], y).addcmul_(G[5], z).addcmul_(G[6], x)
@@ -465,13 +505,13 @@ def _shade_all(material, geo, flash, sh, beta, transfer, flash_only, grad_out=No
         loss = torch.zeros((), dtype=dt, device=dev)
         g_flash = torch.zeros(3, dtype=dt, device=dev) if light_grads else None
         g_sh = torch.zeros(9, 3, dtype=dt, device=dev) if light_grads and not flash_only else None
-    flash = flash.to(dt)
+    lt = _BlockLights.of(flash, sh, beta, transfer, flash_only, dt)
     for i, j in _blocks(kpx, dev):
         m = material[i:j].t().contiguous()
         gb = geo[:, i:j]
         go = None if grad_out is None else grad_out[i:j].t()
         tg = None if target is None else target[i:j].t()
-        r = _shade_block(m, gb, flash, sh, beta, transfer, flash_only, go, tg, light_grads)
+        r = _shade_block(m, gb, lt, go, tg, light_grads)
         if value_mode:
             out[i:j] = r.t()
             continue
