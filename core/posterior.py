@@ -168,12 +168,10 @@ class PatchContext:
         mat = material_from_model(x0p.to(self.px.normal.dtype), self.roughness, self.layout, self.space)
         out = []
         for b, k in enumerate(ids):
-            idx = self.renderer.pixels(k)
-            if len(idx) == 0:
+            if len(self.renderer.pixels(k)) == 0:
                 out.append(mat.sum() * 0.0)
                 continue
-            pred = self.renderer.render(k, mat[b], self.lights)
-            out.append(((pred - self.px.target[idx]) ** 2).sum())
+            out.append(self.renderer.sse(k, mat[b], self.lights))
         return torch.stack(out)
 
 
@@ -358,9 +356,9 @@ def residual_stats(x: torch.Tensor, px: PixelSet, lights: Lights, roughness: flo
     sub = px if renderer is not None else px.subset(torch.nonzero(px.mask).reshape(-1))
     mr = renderer or MapRenderer(sub, x.shape[-1])
     with torch.no_grad():
-        pred = mr.render(material_from_model(x, roughness, layout), lights)
-        r2 = ((pred - mr.px.target) ** 2)
-    return {"residual_ms": float(r2.mean()), "n_values": int(r2.numel())}
+        sse = mr.sse(material_from_model(x, roughness, layout), lights)
+    n_values = mr.px.target.numel()
+    return {"residual_ms": float(sse) / max(n_values, 1), "n_values": n_values}
 
 
 @dataclass
@@ -408,8 +406,7 @@ def refine_maps(x_dps: torch.Tensor, px: PixelSet, lights: Lights, roughness: fl
     best, best_chi2 = anchor, float("inf")
     for it in range(settings.iters):
         check_cancel(cancel)
-        pred = mr.render(material_from_model(x, roughness, layout), lights)
-        data = ((pred - sub.target) ** 2).sum() / noise_var
+        data = mr.sse(material_from_model(x, roughness, layout), lights) / noise_var
         chi2_now = float(data.detach())
         if chi2_now < best_chi2:  # the iterate that explains the frames best (early stopping)
             best, best_chi2 = x.detach().clone(), chi2_now
@@ -426,8 +423,7 @@ def refine_maps(x_dps: torch.Tensor, px: PixelSet, lights: Lights, roughness: fl
         if callback is not None:
             callback({"i": it, "steps": settings.iters, "x": x.detach(), "chi2": float(data.detach()) / n_val})
     with torch.no_grad():
-        pred = mr.render(material_from_model(x, roughness, layout), lights)
-        last = float(((pred - sub.target) ** 2).sum()) / noise_var
+        last = float(mr.sse(material_from_model(x, roughness, layout), lights)) / noise_var
     return x.detach() if last <= best_chi2 else best
 
 

@@ -289,7 +289,8 @@ def shade(material: torch.Tensor, px: PixelSet, lights: Lights, flash_only: bool
 # the guidance needs only L = sum (render - target)^2 and dL/dmaterial, so it computes both in one pass and
 # backward only scales the saved gradient. `shade` stays the reference (tests/test_render_fused.py).
 
-SHADE_BLOCK_CPU = 16384  # pixels per block on CPU: ~30 live [block] float32 temporaries fit in L2
+SHADE_BLOCK_CPU = 16384  # pixels per block on CPU: the block's ~40 live float32 temporaries stay in L2
+FUSED = True  # the renderers' default: shade_fused / shade_sse (False: the eager `shade`, the reference)
 
 
 def shading_geometry(px: PixelSet) -> torch.Tensor:
@@ -589,6 +590,14 @@ def shade_sse(material: torch.Tensor, px: PixelSet, lights: Lights, target: torc
                              float(lights.beta), lights.transfer, flash_only)
 
 
+def squared_error(material: torch.Tensor, px: PixelSet, lights: Lights, target: torch.Tensor,
+                  flash_only: bool = False, fused: bool = True) -> torch.Tensor:
+    """sum (shade(material) - target)^2: shade_sse, or the eager reference."""
+    if fused:
+        return shade_sse(material, px, lights, target, flash_only)
+    return ((shade(material, px, lights, flash_only) - target) ** 2).sum()
+
+
 # ============================================================================ textures
 
 
@@ -707,10 +716,13 @@ def lod_of(px: PixelSet, resolution: int) -> torch.Tensor:
 
 
 class MapRenderer:
-    """Render a full N x N material map into every pixel of a PixelSet."""
+    """Render a full N x N material map into every pixel of a PixelSet. fused: shade_fused / shade_sse
+    (None: the module's FUSED), else the eager reference `shade`."""
 
-    def __init__(self, px: PixelSet, resolution: int, max_level: int | None = None, dtype=torch.float32):
+    def __init__(self, px: PixelSet, resolution: int, max_level: int | None = None, dtype=torch.float32,
+                 fused: bool | None = None):
         self.px = px
+        self.fused = FUSED if fused is None else fused
         self.resolution = resolution
         self.max_level = mip_levels_possible(resolution, resolution) if max_level is None else max_level
         n = resolution
@@ -722,7 +734,11 @@ class MapRenderer:
 
     def render(self, maps: torch.Tensor, lights: Lights, flash_only: bool = False) -> torch.Tensor:
         """[K, 3] encoded pixel values."""
-        return shade(self.material(maps), self.px, lights, flash_only)
+        return (shade_fused if self.fused else shade)(self.material(maps), self.px, lights, flash_only)
+
+    def sse(self, maps: torch.Tensor, lights: Lights, flash_only: bool = False) -> torch.Tensor:
+        """sum over the pixels of (render - px.target)^2, a scalar (fused: value and gradient in one pass)."""
+        return squared_error(self.material(maps), self.px, lights, self.px.target, flash_only, self.fused)
 
 
 @dataclass
@@ -740,8 +756,10 @@ class PatchRenderer:
     """
 
     def __init__(self, px: PixelSet, resolution: int, patches: list[Patch], max_level: int | None = None,
-                 dtype=torch.float32, only_masked: bool = False, interior_only: bool = False):
+                 dtype=torch.float32, only_masked: bool = False, interior_only: bool = False,
+                 fused: bool | None = None):
         self.px = px
+        self.fused = FUSED if fused is None else fused
         self.resolution = resolution
         self.patches = patches
         n = resolution
@@ -803,7 +821,13 @@ class PatchRenderer:
     def render(self, k: int, patch_maps: torch.Tensor, lights: Lights, flash_only: bool = False) -> torch.Tensor:
         """[K_k, 3] encoded values for patch k's pixels from its material [8, size, size]."""
         mat = self.samplers[k].sample(mip_table(patch_maps, self.levels[k]))
-        return shade(mat, self._subset(k), lights, flash_only)
+        return (shade_fused if self.fused else shade)(mat, self._subset(k), lights, flash_only)
+
+    def sse(self, k: int, patch_maps: torch.Tensor, lights: Lights, flash_only: bool = False) -> torch.Tensor:
+        """sum over patch k's pixels of (render - target)^2, a scalar."""
+        sub = self._subset(k)
+        mat = self.samplers[k].sample(mip_table(patch_maps, self.levels[k]))
+        return squared_error(mat, sub, lights, sub.target, flash_only, self.fused)
 
     def _subset(self, k: int) -> PixelSet:
         """Patch k's pixels, gathered once (with their bitangents) rather than at every render: the geometry

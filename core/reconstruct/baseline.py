@@ -34,7 +34,7 @@ def optimize_maps(px: PixelSet, lights: Lights, resolution: int, steps: int, rou
     def loss_fn():
         m = model_to_maps(x, roughness)
         mat = torch.cat([m.diffuse, m.specular, m.normal, m.roughness], 0)
-        err = ((mr.render(mat, lights) - sub.target) ** 2).sum()
+        err = mr.sse(mat, lights)
         return err / npx + smooth * total_variation(x, "sum") / (n * n), float(err.detach())
 
     on_step = None if callback is None else (lambda it, err: callback(it, steps, err, x.detach()))

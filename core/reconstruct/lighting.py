@@ -57,9 +57,9 @@ def estimate_lighting(px: PixelSet, given: Lighting, steps: int = 400, resolutio
         maps = torch.cat([albedo.clamp(0, 1), torch.sigmoid(spec_logit), const], 0)
         flash = torch.exp(log_flash).expand(3) if est_flash else \
             torch.as_tensor(given.flash_intensity, dtype=torch.float32, device=dev)
-        pred = mr.render(maps, Lights(flash, sh, given.softplus_beta, given.transfer))
+        sse = mr.sse(maps, Lights(flash, sh, given.softplus_beta, given.transfer))
         # smoothness keeps the low-resolution maps from explaining shading
-        loss = ((pred - sub.target) ** 2).mean() + 1e-3 * (total_variation(albedo_logit) + total_variation(spec_logit))
+        loss = sse / max(sub.target.numel(), 1) + 1e-3 * (total_variation(albedo_logit) + total_variation(spec_logit))
         return loss, float(loss.detach())
 
     history = adam_fit(groups, steps, loss_fn, eta_min=1e-4, cancel=cancel)
