@@ -58,14 +58,14 @@ def _case_raster(q, views: int):
            "pixels_per_view": len(gb), "peak_rss_mb": peak_rss_mb()})
 
 
-def _views_pixelset(views: int):
+def _views_pixelset(views: int, cached: bool = False):
     import torch
 
-    from .raster import rasterize_views
+    from .raster import default_cache_dir, rasterize_views
     from .render import PixelSet
 
     t, cams = sweep_cameras(views)
-    gbs = rasterize_views(t.mesh, cams)
+    gbs = rasterize_views(t.mesh, cams, default_cache_dir() if cached else None)
     return PixelSet.from_gbuffers(gbs), torch
 
 
@@ -152,6 +152,92 @@ def _case_patch(q, views: int, resolution: int, patch: int, threads: int | None)
            "peak_rss_mb": peak_rss_mb()})
 
 
+# Bytes a one-pass fused render must move per pixel, forward and backward (the floor of `_case_step`): its
+# 8 trilinear taps (int32 texel index + float32 weight: 64 B), its geometry (T, B, N, view vector, 1/d^2:
+# 13 float32, 52 B) and target (12 B) read once forward; backward the same 64 B of taps again to scatter the
+# 8 channels' gradient to the texels (the per-pixel gradient kept in registers). The texel tables (a patch's
+# mip pyramid, a few MB) are left out: they stay in cache and are shared by many pixels.
+FLOOR_BYTES_PER_PIXEL = 64 + 52 + 12 + 64
+
+
+def measured_bandwidth_gbs(mb: int = 512) -> float:
+    """A STREAM-like copy bandwidth of this machine (GB/s, read + write), best of 5 big torch copies."""
+    import torch
+
+    a = torch.ones(mb * 2**18)
+    b = torch.empty_like(a)
+    return 2 * a.numel() * 4 / best_time(lambda: b.copy_(a), repeat=5) / 1e9
+
+
+def _case_step(q, views: int, resolution: int, threads: int | None, repeat: int):
+    """The render's share of one DPS step at `resolution` with the CPU tiling: every patch's pixels rendered,
+    their sum of squared errors, and its gradient back to the patch maps; eager and fused alternately."""
+    px, torch = _views_pixelset(views, cached=True)
+    if threads:
+        torch.set_num_threads(threads)
+    from .posterior import patch_grid, split_patches
+    from .render import PatchRenderer, mip_table, squared_error
+    from .settings import default_tiling
+
+    lights = _lights(torch)
+    px.target = torch.rand(len(px), 3, generator=torch.Generator().manual_seed(1))
+    t0 = time.perf_counter()
+    patches = patch_grid(resolution, *default_tiling(resolution, "cpu"))
+    pr = PatchRenderer(px, resolution, patches, only_masked=True, interior_only=True)
+    setup = time.perf_counter() - t0
+    maps = split_patches(_random_maps(torch, resolution), patches)
+    pixels = sum(len(pr.pixels(k)) for k in range(len(patches)))
+    mats = []
+    with torch.no_grad():
+        for k in range(len(patches)):
+            mats.append(pr.samplers[k].sample(mip_table(maps[k], pr.levels[k])))
+
+    def step(fused: bool, grad: bool = True):
+        pr.fused = fused
+        xp = maps.clone().requires_grad_(grad)
+        with torch.set_grad_enabled(grad):  # unbind, as patch_losses does
+            loss = sum(pr.sse(k, m, lights) for k, m in enumerate(xp.unbind(0)))
+        if grad:
+            loss.backward()
+
+    def shading(fused: bool):  # the shading alone, on materials sampled beforehand
+        for k, m in enumerate(mats):
+            m = m.clone().requires_grad_(True)
+            sub = pr._subset(k)
+            squared_error(m, sub, lights, sub.target, fused=fused).backward()
+
+    cases = {"eager_s": lambda: step(False), "fused_s": lambda: step(True),
+             "eager_forward_s": lambda: step(False, False), "fused_forward_s": lambda: step(True, False),
+             "eager_shading_s": lambda: shading(False), "fused_shading_s": lambda: shading(True)}
+    for fn in cases.values():  # warm-up: the CSR transposes, the cached geometry
+        fn()
+    best = {k: float("inf") for k in cases}
+    for _ in range(repeat):  # alternately, so that a load change on the machine hits both
+        for k, fn in cases.items():
+            t = time.perf_counter()
+            fn()
+            best[k] = min(best[k], time.perf_counter() - t)
+    bw = measured_bandwidth_gbs()
+    floor = FLOOR_BYTES_PER_PIXEL * pixels / (bw * 1e9)
+    q.put({"resolution": resolution, "views": views, "patches": len(patches), "pixels": pixels,
+           "setup_s": setup, **best, "bandwidth_gbs": bw, "floor_s": floor,
+           "bytes_per_pixel": FLOOR_BYTES_PER_PIXEL, "threads": torch.get_num_threads(),
+           "peak_rss_mb": peak_rss_mb()})
+
+
+def print_step(r: dict) -> None:
+    print(f"  {r['patches']} patches, {r['pixels'] / 1e6:.2f} M patch pixels (overlaps counted), "
+          f"{r['threads']} threads; setup {r['setup_s']:.1f} s; peak RSS {r['peak_rss_mb'] / 1024:.2f} GB")
+    print(f"  {'per step':34s} {'eager':>8s} {'fused':>8s} {'ratio':>7s}")
+    for key, what in (("", "forward + backward"), ("_forward", "forward only (no grad)"),
+                      ("_shading", "shading alone, forward + backward")):
+        e, f = r[f"eager{key}_s"], r[f"fused{key}_s"]
+        print(f"  {what:34s} {e:7.2f}s {f:7.2f}s {e / f:6.2f}x")
+    print(f"  floor: {r['bytes_per_pixel']} B/pixel x {r['pixels'] / 1e6:.2f} M pixels at {r['bandwidth_gbs']:.1f} GB/s"
+          f" (copy bandwidth, measured now) = {r['floor_s']:.3f} s; fused forward + backward = "
+          f"{r['fused_s'] / r['floor_s']:.1f}x the floor")
+
+
 def run_case(fn, *args) -> dict:
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
@@ -164,6 +250,9 @@ def run_case(fn, *args) -> dict:
 
 def bench_render(views: int = 20, threads: int | None = None, big: bool = True) -> dict:
     res = {}
+    print(f"the render's share of a DPS step: 1024x1024 map, CPU tiling, {views} views 960x720, eager vs fused")
+    res["step_1024"] = r = run_case(_case_step, views, 1024, threads, 3)
+    print_step(r)
     print(f"rasterization: 960x720, ICT face region ({views} views of a phone sweep)")
     res["raster"] = r = run_case(_case_raster, min(views, 5))
     print(f"  {r['raster_s_per_view']:.2f} s per view (max {r['raster_s_max']:.2f}), "

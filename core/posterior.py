@@ -167,11 +167,12 @@ class PatchContext:
         """[B] L_pho of each patch's clean estimate (sum of squared errors over its masked pixels)."""
         mat = material_from_model(x0p.to(self.px.normal.dtype), self.roughness, self.layout, self.space)
         out = []
-        for b, k in enumerate(ids):
+        # unbind, not mat[b]: one stack in backward instead of a zero-filled [B, 8, s, s] gradient per patch
+        for m, k in zip(mat.unbind(0), ids):
             if len(self.renderer.pixels(k)) == 0:
-                out.append(mat.sum() * 0.0)
+                out.append(m.sum() * 0.0)
                 continue
-            out.append(self.renderer.sse(k, mat[b], self.lights))
+            out.append(self.renderer.sse(k, m, self.lights))
         return torch.stack(out)
 
 

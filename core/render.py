@@ -289,7 +289,8 @@ def shade(material: torch.Tensor, px: PixelSet, lights: Lights, flash_only: bool
 # the guidance needs only L = sum (render - target)^2 and dL/dmaterial, so it computes both in one pass and
 # backward only scales the saved gradient. `shade` stays the reference (tests/test_render_fused.py).
 
-SHADE_BLOCK_CPU = 16384  # pixels per block on CPU: the block's ~40 live float32 temporaries stay in L2
+SHADE_BLOCK_CPU = 8192  # pixels per block on CPU: [3, block] stays under torch's intra-op grain, and in L2
+SHADE_THREADS: int | None = None  # threads over the blocks (None: torch.get_num_threads())
 FUSED = True  # the renderers' default: shade_fused / shade_sse (False: the eager `shade`, the reference)
 
 
@@ -488,9 +489,42 @@ def _sh_rows_backward(n: torch.Tensor, jac: torch.Tensor, g_z: torch.Tensor, g_n
     gz.add_(G[2]).addcmul_(G[4], y).addcmul_(G[5], x).addcmul_(G[7], z)
 
 
-def _blocks(k: int, device: torch.device):
+def _blocks(k: int, device: torch.device) -> list[tuple[int, int]]:
     step = SHADE_BLOCK_CPU if device.type == "cpu" else max(k, 1)  # on a GPU one block: kernels are launch-bound
     return [(i, min(i + step, k)) for i in range(0, k, step)]
+
+
+_POOL: dict = {}  # the thread pool and its size, made on first use
+
+
+def _run_parallel(fn, jobs: list, device: torch.device) -> list:
+    """fn over groups of jobs, one group per thread: on CPU SHADE_THREADS or torch.get_num_threads() threads,
+    each without torch's intra-op threads. A block's ops are small, and on a loaded machine the per-op thread
+    synchronisation of intra-op parallelism cost more than the work; whole blocks in parallel need none (the
+    kernels release the GIL)."""
+    n = torch.get_num_threads()
+    workers = min(SHADE_THREADS or n, len(jobs)) if device.type == "cpu" else 1
+    if workers <= 1 and n == 1:
+        return [fn(jobs)]
+    if _POOL.get("size") != workers:
+        from concurrent.futures import ThreadPoolExecutor
+
+        if "pool" in _POOL:
+            _POOL["pool"].shutdown()
+        _POOL.update(pool=ThreadPoolExecutor(workers, "dora-shade", initializer=_single_threaded), size=workers)
+    try:
+        return list(_POOL["pool"].map(fn, [jobs[w::workers] for w in range(workers)]))
+    finally:
+        torch.set_num_threads(n)  # a new pool thread set the process-wide count to 1 (see _single_threaded)
+
+
+def _single_threaded() -> None:
+    """Runs once in each pool thread: torch's intra-op thread count off for this thread. OpenMP keeps the
+    count per thread; torch.set_num_threads also writes the process-wide value, which _run_parallel puts
+    back. get_num_threads first: it does torch's per-thread lazy initialisation, which would otherwise
+    overwrite the 1 at this thread's first parallel op."""
+    torch.get_num_threads()
+    torch.set_num_threads(1)
 
 
 def _shade_all(material, geo, flash, sh, beta, transfer, flash_only, grad_out=None, target=None,
@@ -499,36 +533,35 @@ def _shade_all(material, geo, flash, sh, beta, transfer, flash_only, grad_out=No
     kpx = material.shape[0]
     dev, dt = material.device, material.dtype
     value_mode = grad_out is None and target is None
-    if value_mode:
-        out = torch.empty(kpx, 3, dtype=dt, device=dev)
-    else:
-        g_mat = torch.empty(kpx, MATERIAL_CHANNELS, dtype=dt, device=dev)
-        loss = torch.zeros((), dtype=dt, device=dev)
-        g_flash = torch.zeros(3, dtype=dt, device=dev) if light_grads else None
-        g_sh = torch.zeros(9, 3, dtype=dt, device=dev) if light_grads and not flash_only else None
+    out = torch.empty(kpx, 3 if value_mode else MATERIAL_CHANNELS, dtype=dt, device=dev)
     lt = _BlockLights.of(flash, sh, beta, transfer, flash_only, dt)
-    for i, j in _blocks(kpx, dev):
-        m = material[i:j].t().contiguous()
-        gb = geo[:, i:j]
-        go = None if grad_out is None else grad_out[i:j].t()
-        tg = None if target is None else target[i:j].t()
-        r = _shade_block(m, gb, lt, go, tg, light_grads)
-        if value_mode:
-            out[i:j] = r.t()
-            continue
-        l, gm, gf, gs = r
-        g_mat[i:j] = gm.t()
-        if l is not None:
-            loss += l
-        if gf is not None:
-            g_flash += gf
-        if gs is not None:
-            g_sh += gs
+
+    def run(blocks):  # a group of blocks; each writes its own rows of `out`, the sums are returned
+        sums = [None, None, None]
+        with torch.no_grad():  # grad mode is per thread
+            for i, j in blocks:
+                m = material[i:j].t().contiguous()
+                go = None if grad_out is None else grad_out[i:j].t()
+                tg = None if target is None else target[i:j].t()
+                r = _shade_block(m, geo[:, i:j], lt, go, tg, light_grads)
+                if value_mode:
+                    out[i:j] = r.t()
+                    continue
+                out[i:j] = r[1].t()
+                for q, part in enumerate((r[0], r[2], r[3])):
+                    if part is not None:
+                        sums[q] = part if sums[q] is None else sums[q] + part
+        return sums
+
+    parts = _run_parallel(run, _blocks(kpx, dev), dev)
     if value_mode:
         return out
-    if g_sh is None and light_grads:
-        g_sh = torch.zeros(9, 3, dtype=dt, device=dev)
-    return loss, g_mat, g_flash, g_sh
+    total = lambda q, shape: sum((p[q] for p in parts if p[q] is not None),
+                                 torch.zeros(shape, dtype=dt, device=dev))
+    loss = total(0, ())
+    g_flash = total(1, (3,)) if light_grads else None
+    g_sh = total(2, (9, 3)) if light_grads else None
+    return loss, out, g_flash, g_sh
 
 
 class _ShadeFn(torch.autograd.Function):
