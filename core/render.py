@@ -502,9 +502,11 @@ def _run_parallel(fn, jobs: list, device: torch.device) -> list:
     each without torch's intra-op threads. A block's ops are small, and on a loaded machine the per-op thread
     synchronisation of intra-op parallelism cost more than the work; whole blocks in parallel need none (the
     kernels release the GIL)."""
+    if not jobs:
+        return []
     n = torch.get_num_threads()
     workers = min(SHADE_THREADS or n, len(jobs)) if device.type == "cpu" else 1
-    if workers <= 1 and n == 1:
+    if workers <= 1 and (n == 1 or device.type != "cpu"):
         return [fn(jobs)]
     if _POOL.get("size") != workers:
         from concurrent.futures import ThreadPoolExecutor
