@@ -353,8 +353,9 @@ def _shade_block(m, geo, lt, grad_out=None, target=None, light_grads=False):
     k = lt.flash * wgt  # [3, C]
     rad = k * h
     if not lt.flash_only:
-        Y = _sh_rows(n)
-        bz = torch.mm(lt.sh_t, Y).mul_(lt.beta)  # beta * (Y @ sh), [3, C]
+        # sum_k sh_k Y_k(n) per colour is a quadratic form, n^T Q n + l . n + k0 (see _BlockLights)
+        outer = (n[:, None] * n[None]).view(9, -1)  # n_i n_j
+        bz = torch.addmm(lt.sh_k0, lt.sh_q, outer).addmm_(lt.sh_l, n).mul_(lt.beta)  # beta * (Y @ sh), [3, C]
         # softplus_beta = (max(bz, 0) + log1p(exp(-|bz|))) / beta: F.softplus's value (its threshold 30 is
         # below float32 resolution of this form), without its slow path
         ex = bz.abs().neg_().exp_()
@@ -418,8 +419,10 @@ def _shade_block(m, geo, lt, grad_out=None, target=None, light_grads=False):
     if not lt.flash_only:
         g_z = g_rad.mul_(c).mul_(bz.sigmoid_())  # softplus' derivative
         if light_grads:
-            g_sh = Y @ g_z.t()
-        _sh_rows_backward(n, lt.sh_jac, g_z, g_n)
+            g_sh = _sh_rows(n) @ g_z.t()
+        # d/dn (n^T Q n + l . n) = 2 Q n + l, summed over the colours with weights g_z
+        qg = torch.mm(lt.sh_q_t, g_z).view(3, 3, -1)
+        g_n.add_((qg * n[None]).sum(1), alpha=2.0).addmm_(lt.sh_l_t, g_z)
     # n = n_raw / |n_raw|: project out the radial part (not where the clamp of |n_raw|^2 at 1e-24 holds)
     nd = _dot3(n, g_n).masked_fill_(len2 < 1e-24, 0.0)
     g_n.sub_(n * nd).mul_(inv)
@@ -443,8 +446,11 @@ class _BlockLights:
     """What every block needs of the lights, prepared once per call."""
 
     flash: torch.Tensor  # [3, 1]
-    sh_t: torch.Tensor  # [3, 9]
-    sh_jac: torch.Tensor  # [8, 3], see _sh_rows_backward
+    sh_q: torch.Tensor  # [3, 9]: per colour the symmetric Q of the SH quadratic form, flattened (row i, col j)
+    sh_l: torch.Tensor  # [3, 3]: its linear part
+    sh_k0: torch.Tensor  # [3, 1]: its constant
+    sh_q_t: torch.Tensor  # [9, 3] and [3, 3]: the transposes, for backward
+    sh_l_t: torch.Tensor
     beta: float
     flash_only: bool
     srgb: bool
@@ -455,10 +461,14 @@ class _BlockLights:
     def of(flash, sh, beta, transfer, flash_only, dtype) -> "_BlockLights":
         srgb = transfer == "srgb"
         sh = sh.detach().to(dtype)
-        jac = torch.stack([SH_C1 * sh[3], SH_C1 * sh[1], SH_C1 * sh[2], SH_C2 * sh[4], SH_C2 * sh[5],
-                           SH_C2 * sh[7], 2 * SH_C4 * sh[8], 6 * SH_C3 * sh[6]])
-        return _BlockLights(flash.detach().to(dtype).reshape(3, 1), sh.t().contiguous(), jac, float(beta),
-                            flash_only, srgb, 0.0 if srgb else 1e-8, 1 / 2.4 if srgb else 1.0 / float(transfer))
+        # sh_basis: Y1..3 = C1 (y, z, x); Y4, Y5, Y7 = C2 (xy, yz, xz); Y6 = C3 (3 z^2 - 1); Y8 = C4 (x^2 - y^2)
+        xy, yz, xz = 0.5 * SH_C2 * sh[4], 0.5 * SH_C2 * sh[5], 0.5 * SH_C2 * sh[7]
+        q = torch.stack([SH_C4 * sh[8], xy, xz, xy, -SH_C4 * sh[8], yz, xz, yz, 3 * SH_C3 * sh[6]], 1)
+        lin = SH_C1 * torch.stack([sh[3], sh[1], sh[2]], 1)
+        k0 = (SH_C0 * sh[0] - SH_C3 * sh[6])[:, None]
+        return _BlockLights(flash.detach().to(dtype).reshape(3, 1), q.contiguous(), lin.contiguous(), k0,
+                            q.t().contiguous(), lin.t().contiguous(), float(beta), flash_only, srgb,
+                            0.0 if srgb else 1e-8, 1 / 2.4 if srgb else 1.0 / float(transfer))
 
 
 def _sh_rows(n: torch.Tensor) -> torch.Tensor:
@@ -475,18 +485,6 @@ def _sh_rows(n: torch.Tensor) -> torch.Tensor:
     torch.mul(x * z, SH_C2, out=Y[7])
     torch.mul((x - y) * (x + y), SH_C4, out=Y[8])
     return Y
-
-
-def _sh_rows_backward(n: torch.Tensor, jac: torch.Tensor, g_z: torch.Tensor, g_n: torch.Tensor) -> None:
-    """g_n [3, C] += d(sh^T Y(n))/dn applied to g_z [3, C]. The basis is at most quadratic in n, so the
-    Jacobian is a constant plus terms linear in n; jac's rows (sh's rows times the basis constants, see
-    _BlockLights) are their coefficients: x gets C1 Y3' + C2 (Y4' y + Y7' z) + 2 C4 Y8' x, and so on."""
-    G = jac @ g_z  # [8, C]
-    x, y, z = n
-    gx, gy, gz = g_n
-    gx.add_(G[0]).addcmul_(G[3], y).addcmul_(G[5], z).addcmul_(G[6], x)
-    gy.add_(G[1]).addcmul_(G[3], x).addcmul_(G[4], z).addcmul_(G[6], y, value=-1.0)
-    gz.add_(G[2]).addcmul_(G[4], y).addcmul_(G[5], x).addcmul_(G[7], z)
 
 
 def _blocks(k: int, device: torch.device) -> list[tuple[int, int]]:
@@ -648,11 +646,52 @@ def mip_levels_possible(h: int, w: int) -> int:
 
 def mip_table(tex: torch.Tensor, max_level: int) -> torch.Tensor:
     """[T, C] channels-last concatenation of mip levels 0..max_level of tex [C, H, W] (2x2 box filter)."""
-    levels = [tex]
-    for _ in range(max_level):
-        levels.append(F.avg_pool2d(levels[-1][None], 2)[0])
-    c = tex.shape[0]
-    return torch.cat([lv.permute(1, 2, 0).reshape(-1, c) for lv in levels], dim=0)
+    return _MipTableFn.apply(tex, max_level)
+
+
+class _MipTableFn(torch.autograd.Function):
+    """The pyramid built in place in its channels-last table (each level the mean of the 2x2 texels below it),
+    and its backward by hand, coarse to fine (each level's gradient plus a quarter of the next coarser one's,
+    repeated 2x2): about two passes over level 0 each way, where avg_pool2d per level, the permutes, cat and
+    their autograd backward (zero-filled per level) made about a dozen."""
+
+    @staticmethod
+    def forward(ctx, tex, max_level):
+        c, h, w = tex.shape
+        sizes = [(h >> lv, w >> lv) for lv in range(max_level + 1)]
+        out = tex.new_empty(sum(a * b for a, b in sizes), c)
+        off, prev = 0, None
+        for hl, wl in sizes:
+            dst = out[off:off + hl * wl].view(hl, wl, c)
+            if prev is None:
+                dst.copy_(tex.permute(1, 2, 0))
+            else:
+                q = prev.view(hl, 2, wl, 2, c)
+                torch.add(q[:, 0, :, 0], q[:, 1, :, 0], out=dst)
+                dst.add_(q[:, 0, :, 1]).add_(q[:, 1, :, 1]).mul_(0.25)
+            prev, off = dst, off + hl * wl
+        ctx.sizes = sizes
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):
+        grad = grad.contiguous()
+        c = grad.shape[1]
+        offs = [0]
+        for hl, wl in ctx.sizes:
+            offs.append(offs[-1] + hl * wl)
+        acc = None
+        for lv in range(len(ctx.sizes) - 1, -1, -1):
+            hl, wl = ctx.sizes[lv]
+            g = grad[offs[lv]:offs[lv + 1]].view(hl, wl, c)
+            if acc is None:
+                acc = g
+                continue
+            g = g.clone()
+            g.view(hl // 2, 2, wl // 2, 2, c).add_(acc[:, None, :, None, :], alpha=0.25)
+            acc = g
+        return acc.permute(2, 0, 1), None
 
 
 class MipSampler:
