@@ -284,10 +284,12 @@ def shade(material: torch.Tensor, px: PixelSet, lights: Lights, flash_only: bool
 #
 # The same model as `shade`, written out by hand with its own backward: eager autograd makes some 40 passes
 # over the pixels forward and as many backward, each a round trip through memory. Here the pixels go through
-# in blocks small enough to stay in cache (CPU), channel-major ([C, block], every row contiguous), and the
-# backward recomputes the few forward terms it needs instead of saving them. `shade_sse` also fuses the loss:
-# the guidance needs only L = sum (render - target)^2 and dL/dmaterial, so it computes both in one pass and
-# backward only scales the saved gradient. `shade` stays the reference (tests/test_render_fused.py).
+# in blocks small enough to stay in cache (CPU), channel-major ([C, block], every row contiguous), the blocks
+# spread over a few threads that each run torch single-threaded, and the backward recomputes the few forward
+# terms it needs instead of saving them. `shade_sse` also fuses the loss: the guidance needs only
+# L = sum (render - target)^2 and dL/dmaterial, so it computes both in one pass and backward only scales the
+# saved gradient. On a GPU the whole pixel set is one block (plain torch ops, nothing CPU-only).
+# `shade` stays the reference (tests/test_render_fused.py).
 
 SHADE_BLOCK_CPU = 8192  # pixels per block on CPU: [3, block] stays under torch's intra-op grain, and in L2
 SHADE_THREADS: int | None = None  # threads over the blocks (None: torch.get_num_threads())
@@ -347,7 +349,7 @@ def _shade_block(m, geo, lt, grad_out=None, target=None, light_grads=False):
     p = q * w
     b0 = p.mul_(p).reciprocal_().mul_(0.08 / math.pi)  # A / a2
     A = a2 * b0
-    h = c * dif  # the BRDF times pi, per colour: c dif + s A
+    h = c * dif  # f_pbr per colour: c dif + s A
     h.add_(s * A)
     wgt = ndv_raw.clamp_min(0.0).mul_(inv_d2)  # the flash's irradiance per unit intensity
     k = lt.flash * wgt  # [3, C]
