@@ -335,23 +335,29 @@ def _case_reconstruct(q, resolution: int, steps: int, prior_path, patch, pad, vi
     flops_batch = fc.get_total_flops()
     flops_patch = flops_batch / len(xp)
 
-    rows = []
+    # Each step twice from the same state, the eager reference renderer and the fused one alternately (so that
+    # a load change on the machine hits both); the fused step's result goes on.
+    rows, eager_rows = [], []
     for i in range(steps):
-        t = time.perf_counter()
-        r = dps_step(prior, x, float(sigmas[i]), float(sigmas[i + 1]), dps, guide)
+        for fused in (False, True):
+            dps.renderer.fused = fused
+            t = time.perf_counter()
+            r = dps_step(prior, x, float(sigmas[i]), float(sigmas[i + 1]), dps, guide)
+            r["timings"]["total"] = time.perf_counter() - t
+            (rows if fused else eager_rows).append(r["timings"])
         x = r["x"]
-        r["timings"]["total"] = time.perf_counter() - t
-        rows.append(r["timings"])
     # the first step also builds the per-patch sparse transposes: report it apart
     keep = rows[1:] if len(rows) > 1 else rows
     mean = {k: float(np.mean([r[k] for r in keep])) for k in keep[0]}
+    keep_e = eager_rows[1:] if len(eager_rows) > 1 else eager_rows
+    mean_eager = {k: float(np.mean([r[k] for r in keep_e])) for k in keep_e[0]}
     n_patches = len(dps.patches)
     den_flops = flops_patch * n_patches  # forward, per step
     fwd_bwd_flops = 3 * den_flops  # backward through the network costs about 2 forwards
     out = {"resolution": resolution, "views": views, "pixels": len(px), "masked_pixels": int(px.mask.sum()),
            "p": p_used, "p_pad": pad_used, "patch_size": dps.patches[0].size, "n_patches": n_patches,
            "batch": s.batch, "bf16": s.bf16, "setup_s": setup, "first_step_s": rows[0]["total"],
-           "step_s": mean, "denoiser_gflop_per_patch_forward": flops_patch / 1e9,
+           "step_s": mean, "step_s_eager_renderer": mean_eager, "denoiser_gflop_per_patch_forward": flops_patch / 1e9,
            "denoiser_gflop_per_step_forward_backward": fwd_bwd_flops / 1e9,
            "achieved_gflops": fwd_bwd_flops / 1e9 / max(mean["denoise"] + mean["backward"], 1e-9),
            "peak_rss_mb": peak_rss_mb(), "threads": torch.get_num_threads()}
@@ -406,6 +412,9 @@ def bench_reconstruct(args) -> dict:
           f"batch {r['batch']}, bf16 {r['bf16']}; setup {r['setup_s']:.1f} s, first step {r['first_step_s']:.1f} s")
     print(f"  per step: denoiser forward {st['denoise']:.2f} s, rendering {st['render']:.2f} s, "
           f"backward {st['backward']:.2f} s, blending {st['blend']:.3f} s, total {st['total']:.2f} s")
+    se = r["step_s_eager_renderer"]
+    print(f"  the same steps with the eager reference renderer: rendering {se['render']:.2f} s, backward "
+          f"{se['backward']:.2f} s, total {se['total']:.2f} s -> fused/eager {st['total'] / se['total']:.2f}x")
     print(f"  denoiser: {r['denoiser_gflop_per_patch_forward']:.1f} GFLOP per patch forward, "
           f"{r['denoiser_gflop_per_step_forward_backward']:.0f} GFLOP per step forward+backward -> "
           f"{r['achieved_gflops']:.0f} GFLOP/s = {100 * r['achieved_gflops'] / peak:.0f}% of the bf16 conv rate")
