@@ -18,6 +18,31 @@ def core_error(e: Exception) -> str:
     return for_blender(str(e))
 
 
+def finish_reporter(label: str, interactive: bool, then=None):
+    """A job's on_finish: `then(job)` first (it may change the job's state and message), then in the UI the
+    outcome as a report ("<label> done: ..."); headless, `job_answer` reports it instead."""
+    def on_finish(job):
+        if then is not None:
+            then(job)
+        if interactive:
+            level = {"done": "INFO", "cancelled": "WARNING"}.get(job.state, "ERROR")
+            report_later(level, f"{label} {job.state}: {job.message}")
+    return on_finish
+
+
+def job_answer(op, label: str, job, wait: bool, started: str | None = None) -> set[str]:
+    """What an operator returns once its background job has started: in the UI (or headless without `wait`) at
+    once, with `started` as an INFO report; headless with `wait`, after the job, reporting how it ended."""
+    if not bpy.app.background or not wait:
+        if started:
+            op.report({"INFO"}, started)
+        return {"FINISHED"}
+    state = job.wait()
+    level = {"done": "INFO", "cancelled": "WARNING"}.get(state, "ERROR")
+    op.report({level}, f"{label} {state}: {job.message}")
+    return {"FINISHED"} if state == "done" else {"CANCELLED"}
+
+
 def report_later(level: str, message: str) -> None:
     """A report from a timer (the operator that started the job has returned): via DORA_OT_report."""
     print(f"DoRA {level}: {message}")

@@ -10,7 +10,7 @@ import bpy
 
 from ..core.errors import DoraError
 from ..dora_addon import deps, jobs, preferences
-from ._common import report_later, core_error
+from ._common import core_error, finish_reporter, job_answer
 
 
 def synth_work(out: Path, ict: Path | None, views: int, width: int, height: int, map_resolution: int, seed: int,
@@ -94,7 +94,7 @@ class DORA_OT_demo_capture(bpy.types.Operator):
         def on_done(job, result):
             job.message = f"demo capture written to {result}"
 
-        def on_finish(job):
+        def import_it(job):
             # Imported with Import Capture itself (same scene set-up); after the job, whose run blocks its poll.
             if job.state == "done":
                 bpy.context.scene.dora.capture_dir = str(job.result)
@@ -103,24 +103,17 @@ class DORA_OT_demo_capture(bpy.types.Operator):
                     job.message += " and imported"
                 except RuntimeError as e:  # the operator's error report
                     job.state, job.message = "failed", f"{job.message}, but importing it failed: {e}".strip()
-            if interactive:
-                level = {"done": "INFO", "cancelled": "WARNING"}.get(job.state, "ERROR")
-                report_later(level, f"Make Demo Capture {job.state}: {job.message}")
 
         work = synth_work(out, ict, self.views, self.width, self.height, self.map_resolution, self.seed,
                           self.overwrite)
         try:
-            job = jobs.start(jobs.Job("Demo capture", work, on_done=on_done, on_finish=on_finish),
+            job = jobs.start(jobs.Job("Demo capture", work, on_done=on_done,
+                                      on_finish=finish_reporter("Make Demo Capture", interactive, import_it)),
                              interactive=interactive)
         except DoraError as e:
             self.report({"ERROR"}, core_error(e))
             return {"CANCELLED"}
-        if interactive or not self.wait:
-            self.report({"INFO"}, f"Writing the demo capture to {out}")
-            return {"FINISHED"}
-        state = job.wait()
-        self.report({"INFO" if state == "done" else "ERROR"}, f"Make Demo Capture {state}: {job.message}")
-        return {"FINISHED"} if state == "done" else {"CANCELLED"}
+        return job_answer(self, "Make Demo Capture", job, self.wait, f"Writing the demo capture to {out}")
 
 
 CLASSES = (DORA_OT_demo_capture,)

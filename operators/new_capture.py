@@ -8,7 +8,7 @@ import bpy
 from ..core.errors import DoraError
 from ..dora_addon import jobs, preferences
 from ..dora_addon.builders import importer
-from ._common import abspath, core_error, report_later
+from ._common import abspath, core_error, finish_reporter, job_answer
 
 JOB_NAME = "New Capture"
 
@@ -91,27 +91,16 @@ class DORA_OT_new_capture(bpy.types.Operator):
             self.report({"ERROR"}, core_error(e))
             return {"CANCELLED"}
 
-        def on_finish(job):
-            if interactive:
-                level = {"done": "INFO", "cancelled": "WARNING"}.get(job.state, "ERROR")
-                report_later(level, f"{JOB_NAME} {job.state}: {job.message}")
-
         try:
             job = jobs.start(jobs.Job(JOB_NAME, capture_work(video, out, ict, self.count, self.flash or None,
                                                              self.overwrite),
-                                      on_done=import_result(out, ict), on_finish=on_finish, translate=core_error),
+                                      on_done=import_result(out, ict), on_finish=finish_reporter(JOB_NAME, interactive),
+                                      translate=core_error),
                              interactive=interactive)
         except DoraError as e:
             self.report({"ERROR"}, core_error(e))
             return {"CANCELLED"}
-        if interactive or not self.wait:
-            return {"FINISHED"}
-        state = job.wait()
-        if state == "done":
-            self.report({"INFO"}, f"{JOB_NAME}: {job.message}")
-            return {"FINISHED"}
-        self.report({"WARNING" if state == "cancelled" else "ERROR"}, f"{JOB_NAME} {state}: {job.message}")
-        return {"CANCELLED"}
+        return job_answer(self, JOB_NAME, job, self.wait)
 
 
 CLASSES = (DORA_OT_new_capture,)

@@ -9,7 +9,7 @@ import bpy
 
 from ..core.errors import DoraError
 from ..dora_addon import jobs, preferences
-from ._common import report_later, core_error
+from ._common import core_error, finish_reporter, job_answer
 
 
 def prepare_work(src: Path, out: Path):
@@ -65,23 +65,14 @@ class DORA_OT_prepare_ict(bpy.types.Operator):
         def on_done(job, result):
             job.message = f"ICT template written to {result}"
 
-        def on_finish(job):
-            if interactive:
-                level = {"done": "INFO", "cancelled": "WARNING"}.get(job.state, "ERROR")
-                report_later(level, f"Prepare ICT Template {job.state}: {job.message}")
-
         try:
             job = jobs.start(jobs.Job("Prepare ICT", prepare_work(Path(bpy.path.abspath(src)), out),
-                                      on_done=on_done, on_finish=on_finish), interactive=interactive)
+                                      on_done=on_done, on_finish=finish_reporter("Prepare ICT Template", interactive)),
+                             interactive=interactive)
         except DoraError as e:
             self.report({"ERROR"}, core_error(e))
             return {"CANCELLED"}
-        if interactive or not self.wait:
-            self.report({"INFO"}, f"Preparing the ICT template in {out}")
-            return {"FINISHED"}
-        state = job.wait()
-        self.report({"INFO" if state == "done" else "ERROR"}, f"Prepare ICT Template {state}: {job.message}")
-        return {"FINISHED"} if state == "done" else {"CANCELLED"}
+        return job_answer(self, "Prepare ICT Template", job, self.wait, f"Preparing the ICT template in {out}")
 
 
 CLASSES = (DORA_OT_prepare_ict,)

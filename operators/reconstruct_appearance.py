@@ -17,7 +17,7 @@ from ..core.settings import DEFAULT_ROUGHNESS
 from ..dora_addon import deps, jobs, messages, preferences
 from ..dora_addon.builders import materials
 from ..dora_addon.output_dir import default_output_dir
-from ._common import abspath, core_error, report_later
+from ._common import abspath, core_error, finish_reporter, job_answer
 
 
 def build_config(settings, prefs):
@@ -98,13 +98,8 @@ def start_job(context, work=None, wait: bool | None = None) -> jobs.Job:
         raise SettingsError("No face object. Fix: Import Capture (or pick the face as Target).")
     interactive = not bpy.app.background
 
-    def on_finish(job):
-        if interactive:
-            level = {"done": "INFO", "cancelled": "WARNING"}.get(job.state, "ERROR")
-            report_later(level, f"Reconstruct Appearance {job.state}: {job.message}")
-
     job = jobs.Job("Reconstruct", work or reconstruct_work(cfg), on_done=apply_result(s.target.name),
-                   on_finish=on_finish, translate=messages.for_blender)
+                   on_finish=finish_reporter("Reconstruct Appearance", interactive), translate=messages.for_blender)
     job.config = cfg
     return jobs.start(job, interactive=interactive)
 
@@ -141,17 +136,8 @@ class DORA_OT_reconstruct_appearance(bpy.types.Operator):
         except DoraError as e:
             self.report({"ERROR"}, core_error(e))
             return {"CANCELLED"}
-        if not bpy.app.background:
-            self.report({"INFO"}, f"Reconstruction started; maps go to {job.config.out}")
-            return {"FINISHED"}
-        if not self.wait:
-            return {"FINISHED"}
-        state = job.wait()
-        if state == "done":
-            self.report({"INFO"}, f"Reconstruct Appearance: {job.message}")
-            return {"FINISHED"}
-        self.report({"WARNING" if state == "cancelled" else "ERROR"}, f"Reconstruct Appearance {state}: {job.message}")
-        return {"CANCELLED"}
+        return job_answer(self, "Reconstruct Appearance", job, self.wait,
+                          f"Reconstruction started; maps go to {job.config.out}")
 
 
 CLASSES = (DORA_OT_reconstruct_appearance,)

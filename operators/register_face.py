@@ -8,7 +8,7 @@ import bpy
 from ..core.errors import DoraError
 from ..dora_addon import jobs, preferences
 from ..dora_addon.builders import importer
-from ._common import abspath, report_later, core_error
+from ._common import abspath, core_error, finish_reporter, job_answer
 
 
 def register_work(capture_dir, ict_dir, ipd_mm: float | None, keep_scale: bool):
@@ -72,26 +72,15 @@ class DORA_OT_register_face(bpy.types.Operator):
         ict = abspath(preferences.get_prefs(context).ict_dir)
         interactive = not bpy.app.background
 
-        def on_finish(job):
-            if interactive:
-                level = {"done": "INFO", "cancelled": "WARNING"}.get(job.state, "ERROR")
-                report_later(level, f"Register Face {job.state}: {job.message}")
-
         try:
             job = jobs.start(jobs.Job("Register", register_work(folder, ict, self.ipd or None, self.keep_scale),
-                                      on_done=import_result(folder, ict), on_finish=on_finish),
+                                      on_done=import_result(folder, ict),
+                                      on_finish=finish_reporter("Register Face", interactive)),
                              interactive=interactive)
         except DoraError as e:
             self.report({"ERROR"}, core_error(e))
             return {"CANCELLED"}
-        if interactive or not self.wait:
-            return {"FINISHED"}
-        state = job.wait()
-        if state == "done":
-            self.report({"INFO"}, f"Register Face: {job.message}")
-            return {"FINISHED"}
-        self.report({"WARNING" if state == "cancelled" else "ERROR"}, f"Register Face {state}: {job.message}")
-        return {"CANCELLED"}
+        return job_answer(self, "Register Face", job, self.wait)
 
 
 CLASSES = (DORA_OT_register_face,)

@@ -136,7 +136,8 @@ def main(argv=None) -> int:
                                                                                            else [4096]), args.steps
         result["timing"] = timing(work, dev, res_list, steps, cs)
         for r in result["timing"]:
-            print(f"{dev} {r['resolution']}^2, {cs['views']} views {cs['width']}x{cs['height']}: {r['step_s']:.2f} s per "
+            print(f"{dev} {r['resolution']}^2, {cs['views']} views {cs['width']}x{cs['height']}: "
+                  f"{r['step_s']:.2f} s per "
                   f"DPS step ({', '.join(f'{k} {v:.2f}' for k, v in r['step_parts_s'].items())}), setup "
                   f"{r['setup_s']:.1f} s -> 50 steps ~{r['extrapolated_50_steps_min']:.1f} min; peak CUDA "
                   f"{r['peak_cuda_gb'] if r['peak_cuda_gb'] is None else round(r['peak_cuda_gb'], 2)} GB, peak RSS "
