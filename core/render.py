@@ -293,7 +293,11 @@ def shade(material: torch.Tensor, px: PixelSet, lights: Lights, flash_only: bool
 
 SHADE_BLOCK_CPU = 8192  # pixels per block on CPU: [3, block] stays under torch's intra-op grain, and in L2
 SHADE_THREADS: int | None = None  # threads over the blocks (None: torch.get_num_threads())
-FUSED = True  # the renderers' default: shade_fused / shade_sse (False: the eager `shade`, the reference)
+# The renderers' default: False, the eager `shade` (the reference); True: shade_fused / shade_sse, about 2x faster
+# per render. Off by default while a 1K demo run with it ends its data-consistency phase at chi^2 1.46 instead of
+# 1.40 (held-out 39.70 vs 40.20 dB) although value and gradient agree to float32 rounding and the DPS stage
+# agrees (docs/reconstruction.md, "The fused renderer"); the cause is not found yet.
+FUSED = False
 
 
 def shading_geometry(px: PixelSet) -> torch.Tensor:
