@@ -372,7 +372,15 @@ class Refine:
     move a texel only as far as they can tell (tau: per channel group, diffuse / specular / normal, model units);
     specular and normals get tighter anchors because under a co-located flash the frames only weakly separate
     them from diffuse shading. The smooth term (squared gradient, weighted by 1 - confidence) acts on texels the
-    frames hardly see, so what the prior guessed there cannot turn into speckle."""
+    frames hardly see, so what the prior guessed there cannot turn into speckle.
+
+    The anchor is right for detail, wrong for level: one texel's specular barely moves its pixels, but a
+    specular level shared by thousands of texels moves all their highlights together, and the frames measure
+    it well. On a face unlike the prior's training data the sampler's specular is off mostly in its level
+    (ood-medium: mean 0.23 where the truth has 0.33, the same bias at well and poorly seen texels). So the
+    specular also gets a free coarse field: `coarse` x `coarse` cells over the UV tile, bilinearly upsampled and
+    added to the map, not anchored (only a weak smoothness between cells, so that cells no frame sees follow
+    their neighbours). The prior keeps the specular's pattern, the frames set its level region by region."""
 
     iters: int = 0  # 0: off
     # 0.01 overshot on the demo subject at 256^2 (chi^2 6.7 -> 2.27 at iteration 9, then back up to 2.9 while
@@ -380,6 +388,15 @@ class Refine:
     lr: float = 0.004
     tau: tuple[float, float, float] = (0.05, 0.02, 0.02)  # diffuse, specular, normal
     smooth: float = 1.0
+    coarse: int = 8  # cells per side of the free specular field (0: none); 128 texels at 1K, ~2.5 cm of face
+    # Adam's step on the field, in model units (0.015 specular albedo): the level moves ~0.1 in 30 iterations
+    coarse_lr: float = 0.03
+    coarse_smooth: float = 1e-3  # weight of the squared difference between neighbouring cells
+
+
+def coarse_field(g: torch.Tensor, resolution: int) -> torch.Tensor:
+    """[1, gc, gc] cell values -> [1, N, N], bilinear (texel centres, replicated at the border)."""
+    return F.interpolate(g[None], size=(resolution, resolution), mode="bilinear", align_corners=False)[0]
 
 
 def refine_maps(x_dps: torch.Tensor, px: PixelSet, lights: Lights, roughness: float, settings: Refine,
@@ -399,33 +416,52 @@ def refine_maps(x_dps: torch.Tensor, px: PixelSet, lights: Lights, roughness: fl
     inv_tau2 = 1.0 / tau**2
     anchor = x_dps.detach().clone()
     x = anchor.clone().requires_grad_(True)
-    opt = torch.optim.Adam([x], lr=settings.lr)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(settings.iters, 1), eta_min=settings.lr * 0.05)
+    groups = [{"params": [x], "lr": settings.lr}]
+    g = None
+    if settings.coarse > 0:
+        g = torch.zeros(1, settings.coarse, settings.coarse, device=dev, dtype=x.dtype, requires_grad=True)
+        groups.append({"params": [g], "lr": settings.coarse_lr})
+    opt = torch.optim.Adam(groups)
+    # every group's rate falls by the same cosine to 5 % of its start
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda k: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(k, settings.iters) / max(settings.iters, 1))))
     w_smooth = None
     if confidence is not None and settings.smooth > 0:
         w_smooth = (settings.smooth * (1 - confidence.to(dev).clamp(0, 1)))[None] * inv_tau2
+
+    def full() -> torch.Tensor:  # the maps: the anchored fine part plus the free coarse specular field
+        if g is None:
+            return x
+        return torch.cat([x[:3], x[3:4] + coarse_field(g, n), x[4:]])
+
     best, best_chi2 = anchor, float("inf")
     for it in range(settings.iters):
         check_cancel(cancel)
-        data = mr.sse(material_from_model(x, roughness, layout), lights) / noise_var
+        xf = full()
+        data = mr.sse(material_from_model(xf, roughness, layout), lights) / noise_var
         chi2_now = float(data.detach())
         if chi2_now < best_chi2:  # the iterate that explains the frames best (early stopping)
-            best, best_chi2 = x.detach().clone(), chi2_now
+            best, best_chi2 = xf.detach().clone(), chi2_now
         prox = ((x - anchor) ** 2 * inv_tau2).sum()
         loss = data + prox
         if w_smooth is not None:
             gx = (x[:, :, 1:] - x[:, :, :-1]) ** 2
             gy = (x[:, 1:, :] - x[:, :-1, :]) ** 2
             loss = loss + (gx * w_smooth[:, :, 1:]).sum() + (gy * w_smooth[:, 1:, :]).sum()
+        loss = loss / n_val
+        if g is not None:
+            loss = loss + settings.coarse_smooth * (((g[:, 1:] - g[:, :-1]) ** 2).sum()
+                                                    + ((g[:, :, 1:] - g[:, :, :-1]) ** 2).sum())
         opt.zero_grad()
-        (loss / n_val).backward()
+        loss.backward()
         opt.step()
         sched.step()
         if callback is not None:
-            callback({"i": it, "steps": settings.iters, "x": x.detach(), "chi2": float(data.detach()) / n_val})
+            callback({"i": it, "steps": settings.iters, "x": xf.detach(), "chi2": chi2_now / n_val})
     with torch.no_grad():
-        last = float(mr.sse(material_from_model(x, roughness, layout), lights)) / noise_var
-    return x.detach() if last <= best_chi2 else best
+        xf = full()
+        last = float(mr.sse(material_from_model(xf, roughness, layout), lights)) / noise_var
+    return xf.detach() if last <= best_chi2 else best
 
 
 # ============================================================================ confidence

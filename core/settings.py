@@ -47,6 +47,10 @@ DEFAULT_REFINE = 30
 # Texels whose confidence is below this get the low-passed prior fill (no speckle, no saturated blobs where no
 # frame sees the skin); 0.2 is about a fifth of one full-on observation per texel.
 DEFAULT_FILL_BELOW = 0.2
+# Cells per side of the data-consistency phase's free coarse specular field (core/posterior.py Refine): the
+# frames set the specular level region by region, the prior keeps its pattern. On ood-medium at 1K it took the
+# specular from 17.9 to 21.9 dB (docs/reconstruction.md, "The coarse specular field").
+DEFAULT_REFINE_COARSE = 8
 
 # The output file table (docs/capture_format.md, 'Reflectance maps'): map name -> (file stem, channels).
 MAP_FILES = {
@@ -184,6 +188,8 @@ class ReconstructConfig:
     warm_start: float = _opt(0.0, "start sampling at this sigma from a quick prior-free fit (0: from noise)")
     posterior_samples: int = _opt(1, "posterior samples averaged into the result (1: a single sample)")
     refine: int = _opt(DEFAULT_REFINE, "Adam iterations of the final data-consistency phase (0: none)")
+    refine_coarse: int = _opt(DEFAULT_REFINE_COARSE, "cells per side of the data-consistency phase's free coarse "
+                                                     "specular field (0: none, the specular anchored texel by texel)")
     fill_below: float = _opt(DEFAULT_FILL_BELOW, "low-pass the prior's fill where the confidence is below this "
                                                  "(0: off)")
 
@@ -217,7 +223,7 @@ class ReconstructConfig:
             raise SettingsError(f"--device must be 'cpu' or 'cuda' (got {self.device!r}).")
         if self.posterior_samples < 1:
             raise SettingsError(f"--posterior-samples must be at least 1 (got {self.posterior_samples}).")
-        for name in ("refine", "warm_start", "zeta_taper", "fill_below"):
+        for name in ("refine", "refine_coarse", "warm_start", "zeta_taper", "fill_below"):
             v = getattr(self, name)
             if v < 0 or not math.isfinite(v):
                 raise SettingsError(f"--{name.replace('_', '-')} must be a finite number >= 0 (got {v}).")

@@ -279,7 +279,7 @@ def test_refinement_fits_the_frames_and_leaves_unseen_texels_to_the_anchor(tiny)
     nv = P.residual_stats(truth, px, lights, rough)["residual_ms"]
     chi_start = P.residual_stats(start, px, lights, rough)["residual_ms"] / nv
     conf = P.confidence_map(px, 64)
-    out = P.refine_maps(start, px, lights, rough, P.Refine(iters=60, lr=0.01, smooth=0.0), nv, conf)
+    out = P.refine_maps(start, px, lights, rough, P.Refine(iters=60, lr=0.01, smooth=0.0, coarse=0), nv, conf)
     chi_end = P.residual_stats(out, px, lights, rough)["residual_ms"] / nv
     assert chi_start > 5 and chi_end < 0.5 * chi_start
     # the diffuse channels moved towards the truth where the frames see them
@@ -287,11 +287,45 @@ def test_refinement_fits_the_frames_and_leaves_unseen_texels_to_the_anchor(tiny)
     err = lambda t: float((t[0:3] - truth[0:3]).abs()[:, seen].mean())
     assert err(out) < 0.7 * err(start)
     # texels far from any pixel's lookups get no data gradient: Adam leaves them exactly at the anchor (the tiny
-    # capture sees every texel a little, so keep only the pixels on the left 40 % of the UV tile)
+    # capture sees every texel a little, so keep only the pixels on the left 40 % of the UV tile); without the
+    # coarse field, whose cells reach across the tile
     left = px.subset(torch.nonzero(px.X < 0.4).reshape(-1))
-    out_l = P.refine_maps(start, left, lights, rough, P.Refine(iters=10, lr=0.01, smooth=0.0), nv)
+    out_l = P.refine_maps(start, left, lights, rough, P.Refine(iters=10, lr=0.01, smooth=0.0, coarse=0), nv)
     assert float((out_l[:, :, :20] - start[:, :, :20]).abs().max()) > 1e-3  # the seen part moved
     torch.testing.assert_close(out_l[:, :, 36:], start[:, :, 36:], rtol=0, atol=0)
+
+
+def test_coarse_field_recovers_a_specular_level_the_texel_anchor_holds(tiny):
+    """The prior's specular off by a constant level (as on faces unlike its training data): with the anchor
+    alone the phase barely moves it; the free coarse field takes it most of the way back, region by region,
+    and the fit to the frames is better for it."""
+    c, px, lights, gt, mu = tiny
+    truth = maps_to_model(gt)
+    start = truth.clone()
+    start[3] -= 0.3  # specular albedo 0.15 below the truth everywhere
+    rough = float(gt.roughness.mean())
+    nv = P.residual_stats(truth, px, lights, rough)["residual_ms"]
+    conf = P.confidence_map(px, 64)
+    seen = conf > 0.5
+    level = lambda t: float((t[3] - truth[3])[seen].mean())
+    anchored = P.refine_maps(start, px, lights, rough, P.Refine(iters=30, coarse=0), nv, conf)
+    free = P.refine_maps(start, px, lights, rough, P.Refine(iters=30, coarse=4), nv, conf)
+    assert level(anchored) < -0.25  # the anchor (tau 0.02) keeps the wrong level (measured -0.29, free -0.08)
+    assert abs(level(free)) < 0.5 * abs(level(anchored))
+    chi2 = lambda t: P.residual_stats(t, px, lights, rough)["residual_ms"] / nv
+    assert chi2(free) < chi2(anchored)
+    # the field only adds a smooth level to the specular: the other channels' fine parts stay as anchored
+    assert float((free[:3] - start[:3]).abs().mean()) < 0.05
+
+
+def test_coarse_field_is_bilinear_and_flat_for_a_constant():
+    g = torch.full((1, 4, 4), 0.2)
+    f = P.coarse_field(g, 32)
+    assert f.shape == (1, 32, 32)
+    torch.testing.assert_close(f, torch.full((1, 32, 32), 0.2))
+    g[0, 0, 0] = 1.0
+    f = P.coarse_field(g, 32)
+    assert float(f[0, 0, 0]) == pytest.approx(1.0) and float(f[0, 31, 31]) == pytest.approx(0.2)
 
 
 def test_confidence_is_zero_where_unseen_and_grows_with_views(tiny):
