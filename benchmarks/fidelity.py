@@ -55,16 +55,32 @@ def run_reconstruction(capture: Path, out: Path, method: str, resolution: int, s
     from ..core.bench import run_case
 
     rp = out / "report.json"
+    stamp = out.parent / f"{out.name}.code"  # beside OUT: the reconstruction's own files stay the contract's
+    code = code_fingerprint()
     if rp.is_file() and not rerun:
         rep = read_json(rp)
         st = rep.get("settings", {})
-        if st.get("method") == method and rep.get("resolution") == resolution and st.get("views") == views and \
-                st.get("steps") == (steps or st.get("steps")):
+        same_code = stamp.is_file() and stamp.read_text().strip() == code
+        if same_code and st.get("method") == method and rep.get("resolution") == resolution and \
+                st.get("views") == views and st.get("steps") == (steps or st.get("steps")):
             return rep
     kw = dict(capture=capture, out=out, method=method, resolution=resolution, steps=steps, views=views,
               holdout=HOLDOUT, force=True, seed=0, preview_every=0)
     run_case(_case_reconstruct, kw)
+    stamp.write_text(code + "\n")
     return read_json(rp)
+
+
+def code_fingerprint() -> str:
+    """SHA-256 over the engine's sources (core/**/*.py): a cached reconstruction is reused only when the code
+    that made it is the code under test (a changed default must not be measured by an old result)."""
+    import hashlib
+
+    root = Path(__file__).resolve().parents[1] / "core"
+    h = hashlib.sha256()
+    for f in sorted(root.rglob("*.py")):
+        h.update(str(f.relative_to(root)).encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()
 
 
 def truth_reference(capture, gt_dir: Path, lighting, held: list[int], resolution: int) -> dict:

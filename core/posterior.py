@@ -377,25 +377,31 @@ class Refine:
     The anchor is right for detail, wrong for level: one texel's specular barely moves its pixels, but a
     specular level shared by thousands of texels moves all their highlights together, and the frames measure
     it well. On a face unlike the prior's training data the sampler's specular is off mostly in its level
-    (ood-medium: mean 0.23 where the truth has 0.33, the same bias at well and poorly seen texels). So the
-    specular also gets a free coarse field: `coarse` x `coarse` cells over the UV tile, bilinearly upsampled and
-    added to the map, not anchored (only a weak smoothness between cells, so that cells no frame sees follow
-    their neighbours). The prior keeps the specular's pattern, the frames set its level region by region."""
+    (ood-medium: mean 0.23 where the truth has 0.33, the same bias at well and poorly seen texels). So diffuse
+    and specular also get a free coarse field: `coarse` x `coarse` cells over the UV tile, bilinearly upsampled
+    and added to the map, not anchored (only a weak smoothness between cells, so that cells no frame sees follow
+    their neighbours). The frames set the level region by region; the texel-level detail stays anchored to the
+    prior (tau 0.02 also for diffuse: with 0.05 and no field the phase fitted the frames' noise into the demo's
+    diffuse texels, 42.3 -> 40.6 dB, while the field and 0.02 gave 42.8; docs/reconstruction.md). The normals
+    get no field: one did not help on ood-medium (2.91 vs 2.89 deg)."""
 
     iters: int = 0  # 0: off
     # 0.01 overshot on the demo subject at 256^2 (chi^2 6.7 -> 2.27 at iteration 9, then back up to 2.9 while
     # Adam's momentum carried on): the maps need to move by only ~0.04 model units in all, about 4 steps of 0.01
     lr: float = 0.004
-    tau: tuple[float, float, float] = (0.05, 0.02, 0.02)  # diffuse, specular, normal
+    tau: tuple[float, float, float] = (0.02, 0.02, 0.02)  # diffuse, specular, normal
     smooth: float = 1.0
-    coarse: int = 8  # cells per side of the free specular field (0: none); 128 texels at 1K, ~2.5 cm of face
-    # Adam's step on the field, in model units (0.015 specular albedo): the level moves ~0.1 in 30 iterations
+    coarse: int = 8  # cells per side of the free diffuse + specular field (0: none); 128 texels at 1K
+    # Adam's step on the field, in model units (0.015 specular albedo): a level moves ~0.1 in 30 iterations
     coarse_lr: float = 0.03
     coarse_smooth: float = 1e-3  # weight of the squared difference between neighbouring cells
 
 
+COARSE_CHANNELS = 4  # the coarse field covers the model channels 0-3: diffuse rgb and specular
+
+
 def coarse_field(g: torch.Tensor, resolution: int) -> torch.Tensor:
-    """[1, gc, gc] cell values -> [1, N, N], bilinear (texel centres, replicated at the border)."""
+    """[C, gc, gc] cell values -> [C, N, N], bilinear (texel centres, replicated at the border)."""
     return F.interpolate(g[None], size=(resolution, resolution), mode="bilinear", align_corners=False)[0]
 
 
@@ -419,7 +425,8 @@ def refine_maps(x_dps: torch.Tensor, px: PixelSet, lights: Lights, roughness: fl
     groups = [{"params": [x], "lr": settings.lr}]
     g = None
     if settings.coarse > 0:
-        g = torch.zeros(1, settings.coarse, settings.coarse, device=dev, dtype=x.dtype, requires_grad=True)
+        g = torch.zeros(COARSE_CHANNELS, settings.coarse, settings.coarse, device=dev, dtype=x.dtype,
+                        requires_grad=True)
         groups.append({"params": [g], "lr": settings.coarse_lr})
     opt = torch.optim.Adam(groups)
     # every group's rate falls by the same cosine to 5 % of its start
@@ -429,10 +436,10 @@ def refine_maps(x_dps: torch.Tensor, px: PixelSet, lights: Lights, roughness: fl
     if confidence is not None and settings.smooth > 0:
         w_smooth = (settings.smooth * (1 - confidence.to(dev).clamp(0, 1)))[None] * inv_tau2
 
-    def full() -> torch.Tensor:  # the maps: the anchored fine part plus the free coarse specular field
+    def full() -> torch.Tensor:  # the maps: the anchored fine part plus the free coarse diffuse + specular field
         if g is None:
             return x
-        return torch.cat([x[:3], x[3:4] + coarse_field(g, n), x[4:]])
+        return torch.cat([x[:COARSE_CHANNELS] + coarse_field(g, n), x[COARSE_CHANNELS:]])
 
     best, best_chi2 = anchor, float("inf")
     for it in range(settings.iters):

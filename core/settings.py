@@ -47,9 +47,9 @@ DEFAULT_REFINE = 30
 # Texels whose confidence is below this get the low-passed prior fill (no speckle, no saturated blobs where no
 # frame sees the skin); 0.2 is about a fifth of one full-on observation per texel.
 DEFAULT_FILL_BELOW = 0.2
-# Cells per side of the data-consistency phase's free coarse specular field (core/posterior.py Refine): the
-# frames set the specular level region by region, the prior keeps its pattern. On ood-medium at 1K it took the
-# specular from 17.9 to 21.9 dB (docs/reconstruction.md, "The coarse specular field").
+# Cells per side of the data-consistency phase's free coarse diffuse + specular field (core/posterior.py Refine):
+# the frames set the levels region by region, the prior keeps the texel-level pattern (docs/reconstruction.md,
+# "The coarse field").
 DEFAULT_REFINE_COARSE = 8
 
 # The output file table (docs/capture_format.md, 'Reflectance maps'): map name -> (file stem, channels).
@@ -189,7 +189,7 @@ class ReconstructConfig:
     posterior_samples: int = _opt(1, "posterior samples averaged into the result (1: a single sample)")
     refine: int = _opt(DEFAULT_REFINE, "Adam iterations of the final data-consistency phase (0: none)")
     refine_coarse: int = _opt(DEFAULT_REFINE_COARSE, "cells per side of the data-consistency phase's free coarse "
-                                                     "specular field (0: none, the specular anchored texel by texel)")
+                                                     "diffuse + specular field (0: none, every texel anchored)")
     fill_below: float = _opt(DEFAULT_FILL_BELOW, "low-pass the prior's fill where the confidence is below this "
                                                  "(0: off)")
 

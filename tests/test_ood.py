@@ -271,3 +271,28 @@ def test_a_tiny_cycles_subject_has_unknown_ambient_and_looks_like_the_model_rend
         img, m = cap.load_image(i), cap.load_mask(i)
         p = psnr(model[i], img, m)
         assert 18.0 < p < 45.0, p  # the same face under the same flash, but another ambient and renderer
+
+
+def test_bench_fidelity_reuses_a_cached_reconstruction_only_from_the_same_code(tmp_path, monkeypatch):
+    """A changed default must be measured, not answered by a result the old code made."""
+    from dora_face.benchmarks import fidelity as fb
+    from dora_face.core import bench
+    from dora_face.core.fileio import write_json
+
+    out = tmp_path / "recon" / "s_dps_64_default_20"
+    calls = []
+
+    def fake_run_case(fn, kw):
+        calls.append(kw["out"])
+        out.mkdir(parents=True, exist_ok=True)
+        write_json(out / "report.json", {"settings": {"method": "dps", "views": 20, "steps": 50}, "resolution": 64})
+
+    monkeypatch.setattr(bench, "run_case", fake_run_case)
+    fb.run_reconstruction(tmp_path, out, "dps", 64, None, 20, rerun=False)
+    assert len(calls) == 1  # nothing cached: made
+    fb.run_reconstruction(tmp_path, out, "dps", 64, None, 20, rerun=False)
+    assert len(calls) == 1  # same code, same settings: reused
+    (out.parent / f"{out.name}.code").write_text("another version\n")
+    fb.run_reconstruction(tmp_path, out, "dps", 64, None, 20, rerun=False)
+    assert len(calls) == 2  # made by other code: made again
+    assert len(fb.code_fingerprint()) == 64 and fb.code_fingerprint() == fb.code_fingerprint()

@@ -314,7 +314,7 @@ def test_coarse_field_recovers_a_specular_level_the_texel_anchor_holds(tiny):
     assert abs(level(free)) < 0.5 * abs(level(anchored))
     chi2 = lambda t: P.residual_stats(t, px, lights, rough)["residual_ms"] / nv
     assert chi2(free) < chi2(anchored)
-    # the field only adds a smooth level to the specular: the other channels' fine parts stay as anchored
+    # the diffuse, right from the start, stays right (its own field has nothing to correct)
     assert float((free[:3] - start[:3]).abs().mean()) < 0.05
 
 
