@@ -51,6 +51,9 @@ DEFAULT_FILL_BELOW = 0.2
 # the frames set the levels region by region, the prior keeps the texel-level pattern (docs/reconstruction.md,
 # "The coarse field").
 DEFAULT_REFINE_COARSE = 8
+# The normal map low-passed below the frames' resolution: Gaussian std = this x the median pixel footprint in
+# texels (core/posterior.py band_limit_normals).
+DEFAULT_NORMAL_BAND = 0.5
 
 # The output file table (docs/capture_format.md, 'Reflectance maps'): map name -> (file stem, channels).
 MAP_FILES = {
@@ -190,6 +193,9 @@ class ReconstructConfig:
     refine: int = _opt(DEFAULT_REFINE, "Adam iterations of the final data-consistency phase (0: none)")
     refine_coarse: int = _opt(DEFAULT_REFINE_COARSE, "cells per side of the data-consistency phase's free coarse "
                                                      "diffuse + specular field (0: none, every texel anchored)")
+    normal_band: float = _opt(DEFAULT_NORMAL_BAND, "low-pass the normal map's detail finer than the frames "
+                                                   "resolve: Gaussian std = this x the pixel footprint in texels "
+                                                   "(0: keep the prior's detail)")
     fill_below: float = _opt(DEFAULT_FILL_BELOW, "low-pass the prior's fill where the confidence is below this "
                                                  "(0: off)")
 
@@ -223,7 +229,7 @@ class ReconstructConfig:
             raise SettingsError(f"--device must be 'cpu' or 'cuda' (got {self.device!r}).")
         if self.posterior_samples < 1:
             raise SettingsError(f"--posterior-samples must be at least 1 (got {self.posterior_samples}).")
-        for name in ("refine", "refine_coarse", "warm_start", "zeta_taper", "fill_below"):
+        for name in ("refine", "refine_coarse", "warm_start", "zeta_taper", "fill_below", "normal_band"):
             v = getattr(self, name)
             if v < 0 or not math.isfinite(v):
                 raise SettingsError(f"--{name.replace('_', '-')} must be a finite number >= 0 (got {v}).")

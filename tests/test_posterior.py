@@ -328,6 +328,35 @@ def test_coarse_field_is_bilinear_and_flat_for_a_constant():
     assert float(f[0, 0, 0]) == pytest.approx(1.0) and float(f[0, 31, 31]) == pytest.approx(0.2)
 
 
+def test_normal_band_limit_removes_detail_finer_than_the_pixels_and_keeps_the_rest():
+    n = 64
+    x = torch.zeros(7, n, n)
+    x[:4] = torch.rand(4, n, n, generator=torch.Generator().manual_seed(1))
+    j = torch.arange(n, dtype=torch.float32)
+    fine = 0.05 * (-1.0) ** (j[:, None] + j[None, :])  # texel-scale detail, a 1-texel checkerboard
+    tilt = 0.1 * torch.sin(2 * math.pi * j / 32)[None, :].expand(n, n)  # a wavelength of 32 texels
+    x[4] = fine + tilt
+    x[6] = 1.0
+    out = P.band_limit_normals(x, footprint=2.0, factor=0.5)
+    torch.testing.assert_close(out[:4], x[:4], rtol=0, atol=0)  # diffuse and specular untouched
+    inner = (slice(8, -8), slice(8, -8))
+    resid_fine = float((out[4][inner] - tilt[inner]).abs().max())
+    assert resid_fine < 0.1 * 0.05  # the checkerboard is gone (to below a tenth)
+    kept = float((out[4][inner] * tilt[inner]).sum() / (tilt[inner] ** 2).sum())
+    assert kept > 0.9  # the tilt stays (a 1-texel Gaussian keeps 96 % of a 32-texel wave)
+    torch.testing.assert_close(out[6], x[6])  # a constant channel is unchanged
+    assert P.band_limit_normals(x, 2.0, 0.0) is x  # 0: off
+
+
+def test_pixel_footprint_is_the_median_of_each_texels_finest_view(tiny):
+    c, px, lights, gt, mu = tiny
+    fp = P.pixel_footprint(px, 64)
+    assert 0 < fp <= float((px.rho[px.mask] * 64).max())
+    closer = px.subset(torch.arange(len(px)))
+    closer.rho = px.rho * 0.5  # every view twice as sharp: half the footprint
+    assert P.pixel_footprint(closer, 64) == pytest.approx(fp * 0.5, rel=1e-5)
+
+
 def test_confidence_is_zero_where_unseen_and_grows_with_views(tiny):
     c, px, lights, gt, mu = tiny
     full = P.confidence_map(px, 64)

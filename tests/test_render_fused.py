@@ -196,12 +196,19 @@ def test_dps_steps_and_refinement_are_the_same_fused_and_eager(tiny, monkeypatch
         x = P.sample_dps(den, initial_noise((7, 64, 64), float(sigmas[0]), 0), sigmas, ctx=ctx, guide=P.Guide())
         rough = float(gt.roughness.mean())
         nv = P.residual_stats(truth, px, lt, rough)["residual_ms"]
-        ref = P.refine_maps(x, px, lt, rough, P.Refine(iters=8, lr=0.01), nv, P.confidence_map(px, 64))
-        results[fused] = (x, ref, P.residual_stats(ref, px, lt, rough)["residual_ms"] / nv)
-    (x_e, r_e, chi_e), (x_f, r_f, chi_f) = results[False], results[True]
+        conf = P.confidence_map(px, 64)
+        # texel by texel (no coarse field): the maps themselves must agree
+        ref = P.refine_maps(x, px, lt, rough, P.Refine(iters=8, lr=0.01, coarse=0), nv, conf)
+        # with the coarse field (the default): Adam turns a cell's near-zero gradient into a full step of either
+        # sign, so float rounding moves such cells by up to the field's step; the fit must still agree
+        ref_c = P.refine_maps(x, px, lt, rough, P.Refine(iters=8, lr=0.01), nv, conf)
+        chi = lambda t: P.residual_stats(t, px, lt, rough)["residual_ms"] / nv
+        results[fused] = (x, ref, chi(ref), chi(ref_c))
+    (x_e, r_e, chi_e, chic_e), (x_f, r_f, chi_f, chic_f) = results[False], results[True]
     assert float((x_e - x_f).abs().max()) < 1e-3
     assert float((r_e - r_f).abs().max()) < 1e-3
     assert chi_f == pytest.approx(chi_e, rel=1e-3)
+    assert chic_f == pytest.approx(chic_e, rel=1e-3)
 
 
 def test_a_short_reconstruction_fused_is_within_a_tenth_of_a_db_of_eager(tiny_capture_dir, tmp_path, monkeypatch):

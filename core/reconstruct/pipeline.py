@@ -332,6 +332,8 @@ def _run_dps(cfg, prior, px, lights, resolution, roughness, noise, *, emit, cloc
         clock.mark("refine", t)
     if cfg.fill_below > 0:
         x = P.smooth_unobserved(x, confidence, c0=cfg.fill_below)
+    footprint = P.pixel_footprint(px, resolution)
+    x = P.band_limit_normals(x, footprint, cfg.normal_band)
     final = P.residual_stats(x, px, lights, roughness, mr, layout)
     fit |= {"residual_ms": final["residual_ms"], "n_values": final["n_values"],
             "chi2": final["residual_ms"] / noise_var}
@@ -341,7 +343,7 @@ def _run_dps(cfg, prior, px, lights, resolution, roughness, noise, *, emit, cloc
             "zeta_taper": cfg.zeta_taper, "warm_start": cfg.warm_start, "posterior_samples": samples,
             "refine": refine.iters, "refine_lr": refine.lr, "refine_tau": list(refine.tau),
             "refine_coarse": refine.coarse, "refine_coarse_lr": refine.coarse_lr,
-            "fill_below": cfg.fill_below}
+            "fill_below": cfg.fill_below, "normal_band": cfg.normal_band, "pixel_footprint_texels": footprint}
     return SampleRun(x, used, losses, step_times, confidence, fit)
 
 
