@@ -7,6 +7,16 @@ from pathlib import Path
 import bpy
 
 
+def no_job_running(cls, message: str = "A job is running") -> bool:
+    """An operator's poll while a background job holds the worker: False, with the reason in the tooltip."""
+    from ..dora_addon import jobs
+
+    if jobs.is_running():
+        cls.poll_message_set(message)
+        return False
+    return True
+
+
 def abspath(p: str) -> Path | None:
     return Path(bpy.path.abspath(p)).resolve() if p else None
 

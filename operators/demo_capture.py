@@ -10,7 +10,7 @@ import bpy
 
 from ..core.errors import DoraError
 from ..dora_addon import deps, jobs, preferences
-from ._common import core_error, finish_reporter, job_answer
+from ._common import core_error, finish_reporter, job_answer, no_job_running
 
 
 def synth_work(out: Path, ict: Path | None, views: int, width: int, height: int, map_resolution: int, seed: int,
@@ -64,10 +64,7 @@ class DORA_OT_demo_capture(bpy.types.Operator):
     def poll(cls, context):
         if getattr(context.scene, "dora", None) is None:
             return False
-        if jobs.is_running():
-            cls.poll_message_set("A job is running")
-            return False
-        return True
+        return no_job_running(cls)
 
     def invoke(self, context, event):
         context.window_manager.fileselect_add(self)

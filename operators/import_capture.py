@@ -5,9 +5,9 @@ from __future__ import annotations
 import bpy
 
 from ..core.errors import DoraError
-from ..dora_addon import deps, jobs, preferences
+from ..dora_addon import deps, preferences
 from ..dora_addon.builders import importer
-from ._common import abspath, core_error
+from ._common import abspath, core_error, no_job_running
 
 
 class DORA_OT_import_capture(bpy.types.Operator):
@@ -23,10 +23,7 @@ class DORA_OT_import_capture(bpy.types.Operator):
         if s is None or not s.capture_dir:
             cls.poll_message_set("Choose the capture folder first")
             return False
-        if jobs.is_running():
-            cls.poll_message_set("A reconstruction is running")
-            return False
-        return True
+        return no_job_running(cls, "A reconstruction is running")
 
     def execute(self, context):
         from ..core.capture import load_capture

@@ -8,7 +8,7 @@ import bpy
 from ..core.errors import DoraError
 from ..dora_addon import jobs, preferences
 from ..dora_addon.builders import importer
-from ._common import abspath, core_error, finish_reporter, job_answer
+from ._common import abspath, core_error, finish_reporter, job_answer, no_job_running
 
 JOB_NAME = "New Capture"
 
@@ -63,10 +63,7 @@ class DORA_OT_new_capture(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        if jobs.is_running():
-            cls.poll_message_set("A job is running")
-            return False
-        return True
+        return no_job_running(cls)
 
     def invoke(self, context, event):
         return context.window_manager.invoke_props_dialog(self, width=420)

@@ -9,7 +9,7 @@ import bpy
 
 from ..core.errors import DoraError
 from ..dora_addon import jobs, preferences
-from ._common import core_error, finish_reporter, job_answer
+from ._common import core_error, finish_reporter, job_answer, no_job_running
 
 
 def prepare_work(src: Path, out: Path):
@@ -41,10 +41,7 @@ class DORA_OT_prepare_ict(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        if jobs.is_running():
-            cls.poll_message_set("A job is running")
-            return False
-        return True
+        return no_job_running(cls)
 
     def execute(self, context):
         prefs = preferences.get_prefs(context)

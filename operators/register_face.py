@@ -8,7 +8,7 @@ import bpy
 from ..core.errors import DoraError
 from ..dora_addon import jobs, preferences
 from ..dora_addon.builders import importer
-from ._common import abspath, core_error, finish_reporter, job_answer
+from ._common import abspath, core_error, finish_reporter, job_answer, no_job_running
 
 
 def register_work(capture_dir, ict_dir, ipd_mm: float | None, keep_scale: bool):
@@ -62,10 +62,7 @@ class DORA_OT_register_face(bpy.types.Operator):
         if s is None or not s.capture_dir:
             cls.poll_message_set("Choose the capture folder first")
             return False
-        if jobs.is_running():
-            cls.poll_message_set("A job is running")
-            return False
-        return True
+        return no_job_running(cls)
 
     def execute(self, context):
         folder = abspath(context.scene.dora.capture_dir)
