@@ -369,9 +369,8 @@ class Refine:
         min_x  sum |R(x) - I|^2 / sigma_n^2  +  sum_c |x_c - x_dps,c|^2 / tau_c^2  +  smooth term,
 
     started from and anchored to the sampler's estimate x_dps (the prior's answer). The anchor lets the data
-    move a texel only as far as they can tell (tau: per channel group, diffuse / specular / normal, model units);
-    specular and normals get tighter anchors because under a co-located flash the frames only weakly separate
-    them from diffuse shading. The smooth term (squared gradient, weighted by 1 - confidence) acts on texels the
+    move a texel only as far as they can tell (tau: per channel group, diffuse / specular / normal, model units;
+    0.02 for all three). The smooth term (squared gradient, weighted by 1 - confidence) acts on texels the
     frames hardly see, so what the prior guessed there cannot turn into speckle.
 
     The anchor is right for detail, wrong for level: one texel's specular barely moves its pixels, but a

@@ -295,8 +295,8 @@ SHADE_BLOCK_CPU = 8192  # pixels per block on CPU: [3, block] stays under torch'
 SHADE_THREADS: int | None = None  # threads over the blocks (None: torch.get_num_threads())
 # The renderers' default: False, the eager `shade` (the reference); True: shade_fused / shade_sse, about 2x faster
 # per render. Off by default while a 1K demo run with it ends its data-consistency phase at chi^2 1.46 instead of
-# 1.40 (held-out 39.70 vs 40.20 dB) although value and gradient agree to float32 rounding and the DPS stage
-# agrees (docs/reconstruction.md, "The fused renderer"); the cause is not found yet.
+# 1.40 (held-out 39.70 vs 40.20 dB) although value and gradient agree to float32 rounding. The 1K result moves
+# that much from rounding alone (docs/reconstruction.md, "The fused renderer"), so the check needs seeded repeats.
 FUSED = False
 
 
