@@ -49,6 +49,10 @@ class SynthConfig:
     # "dora_synthetic" block records it (core/evaluate.py's known_noise_sigma reads it).
     noise_model: str = "shot"
     write_lighting: bool = True  # False: lighting.json without flash/sh (to be estimated)
+    # a textured room behind the face (core/backdrop.py), so SfM has features; the face's pixels, masks and
+    # truth are those without it
+    backdrop: bool = False
+    torso: bool = False  # a textured torso under the neck (with or without the backdrop)
 
 
 def face_centre(template: Template, mesh=None) -> np.ndarray:
@@ -182,6 +186,9 @@ def make_synthetic_capture(out: str | Path, cfg: SynthConfig | None = None, temp
     cams = phone_sweep(cfg.views, face_centre(template, mesh), rng, cfg.width, cfg.height, cfg.focal)
     stage(1, f"rendering {cfg.views} frames {cfg.width}x{cfg.height}")
     images, gbs = render_capture_images(mesh, cams, maps, lighting, rng, cfg.noise, noise_model=cfg.noise_model)
+    scene_info = {}
+    if cfg.backdrop or cfg.torso:
+        scene_info = {"backdrop": add_backdrop(images, gbs, cams, mesh, template, lighting, cfg)}
     stage(2, "masks")
 
     skin = skin_uv_mask(template, 512)
@@ -202,10 +209,30 @@ def make_synthetic_capture(out: str | Path, cfg: SynthConfig | None = None, temp
     write_capture(out, cams, images, mesh, masks, stored,
                   extra={"dora_synthetic": {"seed": cfg.seed, "map_resolution": cfg.map_resolution,
                                             "noise": cfg.noise, "noise_model": cfg.noise_model,
-                                            "quantization_bits": 8} | (extra or {})})
+                                            "quantization_bits": 8} | scene_info | (extra or {})})
     contact_sheet(images, out / "contact_sheet.png")
     stage(4, f"wrote {out}")
     return out
+
+
+def add_backdrop(images: list[np.ndarray], gbs, cams: list[Camera], mesh, template: Template, lighting: Lighting,
+                 cfg: SynthConfig) -> dict:
+    """Paint the backdrop (and torso) into the pixels of `images` that the mesh does not cover (in place).
+
+    Its noise comes from a random stream of its own (seeded by cfg.seed), so the face's pixels stay bit-identical
+    to a capture without a backdrop. Returns what transforms.json's "dora_synthetic" block records."""
+    from .backdrop import render_backdrop, scene_for
+
+    scene = scene_for(mesh.vertices, face_centre(template, mesh), cfg.torso, cfg.seed)
+    rng = np.random.default_rng([cfg.seed, 0xBAC4D])
+    for i, (gb, cam) in enumerate(zip(gbs, cams)):
+        covered = np.zeros(gb.height * gb.width, bool)
+        covered[gb.pix] = True
+        vals, idx = render_backdrop(scene, cam, lighting, covered, rng, cfg.noise, cfg.noise_model, wall=cfg.backdrop)
+        flat = images[i].reshape(-1, 3).copy()
+        flat[idx] = vals
+        images[i] = flat.reshape(images[i].shape)
+    return scene.describe() | {"wall": cfg.backdrop}
 
 
 def ground_truth_maps(template: Template, resolution: int, seed: int) -> Maps:
@@ -240,10 +267,11 @@ def contact_sheet(images: list[np.ndarray], path: Path, thumb_width: int = 240) 
 def _cmd_synth(args: argparse.Namespace) -> int:
     cfg = SynthConfig(seed=args.seed, views=args.views, width=args.width, height=args.height,
                       map_resolution=args.map_resolution, noise=args.noise,
-                      write_lighting=not args.no_lighting)
+                      write_lighting=not args.no_lighting, backdrop=args.backdrop, torso=args.torso)
     t0 = time.perf_counter()
     out = make_synthetic_capture(args.out, cfg, force=args.force)
-    print(f"wrote {out} ({cfg.views} views {cfg.width}x{cfg.height}, {cfg.map_resolution}^2 maps) "
+    scene = " + backdrop" * cfg.backdrop + " + torso" * cfg.torso
+    print(f"wrote {out} ({cfg.views} views {cfg.width}x{cfg.height}{scene}, {cfg.map_resolution}^2 maps) "
           f"in {time.perf_counter() - t0:.1f} s")
     return 0
 
@@ -259,5 +287,9 @@ def add_commands(sub) -> None:
     p.add_argument("--map-resolution", type=int, default=1024)
     p.add_argument("--noise", type=float, default=0.01, help="sensor noise std (linear, at full signal)")
     p.add_argument("--no-lighting", action="store_true", help="omit flash_intensity and sh from lighting.json")
+    p.add_argument("--backdrop", action="store_true",
+                   help="a textured wall around the scene (flash-lit), so SfM finds features; face pixels and masks "
+                        "are unchanged")
+    p.add_argument("--torso", action="store_true", help="a textured torso under the neck")
     p.add_argument("--force", action="store_true", help="overwrite a non-empty output folder")
     p.set_defaults(func=_cmd_synth)
