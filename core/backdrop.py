@@ -8,7 +8,8 @@ real capture has a room, clothes and hair. This paints, into the pixels that the
 - optionally a torso: an elliptic cylinder (36 x 20 cm, capped on top) under the neck.
 
 Both carry a procedural, high-frequency albedo (multi-octave value noise in centimetre coordinates on the
-surface, 0.7-11 cm cells, octaves finer than about 3 pixels faded out so nothing aliases) and are lit by the
+surface, 0.7-11 cm cells, coarser for low-resolution captures so the finest spans 3 pixels on the wall; the same
+texture in every view) and are lit by the
 capture's own light: the co-located flash with its 1/d^2 falloff on a Lambertian surface, plus the SH ambient
 through the same softplus (docs/capture_format.md), then the same sensor noise and transfer curve. The face's
 pixels, the masks and every piece of ground truth are those of the capture without a backdrop: the backdrop is
@@ -28,7 +29,8 @@ import torch
 
 WALL_RADIUS_CM = 70.0
 OCTAVES_CM = (0.7, 1.4, 2.8, 5.6, 11.2)  # value-noise cell sizes of the albedo
-MIN_CELL_PX = 3.0  # an octave whose cell spans fewer pixels than this is faded out (no aliasing)
+MIN_CELL_PX = 3.0  # the finest cell spans at least this many pixels at REF_DISTANCE_CM (little aliasing)
+REF_DISTANCE_CM = 100.0  # about where the sweep sees the wall
 
 
 @dataclass
@@ -40,66 +42,72 @@ class Scene:
     torso_centre: np.ndarray  # [3] (x, -, z) of the torso's axis
     torso_axes: tuple[float, float] = (18.0, 10.0)  # semi-axes in x and z
     seed: int = 0
+    cell: float = OCTAVES_CM[0]  # the finest octave's cell (cm): finest_cell() of the capture's focal length
 
     def describe(self) -> dict:
-        d = {"wall_radius_cm": WALL_RADIUS_CM, "wall_axis": [float(self.centre[0]), float(self.centre[2])]}
+        d = {"wall_radius_cm": WALL_RADIUS_CM, "wall_axis": [float(self.centre[0]), float(self.centre[2])],
+             "finest_cell_cm": self.cell}
         if self.torso_top is not None:
             d["torso"] = {"top_y": float(self.torso_top), "axis": [float(self.torso_centre[0]), float(self.torso_centre[2])],
                           "semi_axes_cm": list(self.torso_axes)}
         return d
 
 
-def scene_for(mesh_vertices: np.ndarray, centre: np.ndarray, torso: bool, seed: int) -> Scene:
+def scene_for(mesh_vertices: np.ndarray, centre: np.ndarray, torso: bool, seed: int, focal_px: float) -> Scene:
     """The wall around the face centre; the torso 1.5 cm under the mesh's lowest point, under the neck."""
     v = np.asarray(mesh_vertices, dtype=np.float64)
     low = v[:, 1] < v[:, 1].min() + 3.0  # the bottom of the neck
     tc = np.array([float(v[low, 0].mean()), 0.0, float(v[low, 2].mean()) - 4.0])
     return Scene(centre=np.asarray(centre, dtype=np.float64), torso_top=float(v[:, 1].min()) - 1.5 if torso else None,
-                 torso_centre=tc, seed=int(seed))
+                 torso_centre=tc, seed=int(seed), cell=finest_cell(focal_px))
 
 
 # ============================================================================ the texture
 
 
 def _hash01(ix: np.ndarray, iy: np.ndarray, seed: int) -> np.ndarray:
-    """A uniform [0, 1) value per integer lattice point (splitmix64 of the packed coordinates): no period, so the
-    texture never repeats (a repeating one would give SfM false matches)."""
+    """A uniform [0, 1) value per integer lattice point (murmur3's finaliser of the packed coordinates): no
+    period, so the texture never repeats (a repeating one would give SfM false matches)."""
     with np.errstate(over="ignore"):
-        h = (ix.astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15)) ^ (iy.astype(np.uint64) * np.uint64(0xC2B2AE3D27D4EB4F))
-        h = h ^ np.uint64((seed * 0x165667B19E3779F9) & 0xFFFFFFFFFFFFFFFF)
-        h ^= h >> np.uint64(30)
-        h *= np.uint64(0xBF58476D1CE4E5B9)
-        h ^= h >> np.uint64(27)
-        h *= np.uint64(0x94D049BB133111EB)
-        h ^= h >> np.uint64(31)
-    return (h >> np.uint64(11)).astype(np.float64) / float(1 << 53)
+        h = (ix.astype(np.uint32) * np.uint32(0x8DA6B343)) ^ (iy.astype(np.uint32) * np.uint32(0xD8163841))
+        h ^= np.uint32((seed * 0xCB1AB31F) & 0xFFFFFFFF)
+        h ^= h >> np.uint32(16)
+        h *= np.uint32(0x85EBCA6B)
+        h ^= h >> np.uint32(13)
+        h *= np.uint32(0xC2B2AE35)
+        h ^= h >> np.uint32(16)
+    return h.astype(np.float32) * np.float32(1.0 / 4294967296.0)
 
 
 def value_noise(p: np.ndarray, cell: float, seed: int) -> np.ndarray:
     """Smooth value noise in [0, 1] at surface points p [N, 2] (cm), lattice spacing `cell` cm."""
     q = p / cell
     i = np.floor(q)
-    f = q - i
+    f = (q - i).astype(np.float32)
     s = f * f * (3 - 2 * f)
     ix, iy = i[:, 0].astype(np.int64), i[:, 1].astype(np.int64)
     a, b = _hash01(ix, iy, seed), _hash01(ix + 1, iy, seed)
     c, d = _hash01(ix, iy + 1, seed), _hash01(ix + 1, iy + 1, seed)
-    return (a * (1 - s[:, 0]) + b * s[:, 0]) * (1 - s[:, 1]) + (c * (1 - s[:, 0]) + d * s[:, 0]) * s[:, 1]
+    return (a + (b - a) * s[:, 0]) * (1 - s[:, 1]) + (c + (d - c) * s[:, 0]) * s[:, 1]
 
 
-def albedo(p: np.ndarray, footprint_cm: np.ndarray, seed: int) -> np.ndarray:
-    """Linear RGB albedo [N, 3] in about [0.04, 0.85] at surface points p [N, 2] (cm) seen with a pixel footprint
-    [N] (cm per pixel): octaves finer than MIN_CELL_PX pixels fade out."""
-    lum = np.zeros(len(p))
-    norm = np.zeros(len(p))
-    for k, cell in enumerate(OCTAVES_CM):
-        w = np.clip(cell / (MIN_CELL_PX * footprint_cm) - 1.0, 0.0, 1.0)
-        lum += w * (value_noise(p, cell, seed * 16 + k) - 0.5)
-        norm += w * w
-    lum = lum / np.sqrt(np.maximum(norm, 1e-12)) * 0.29  # about unit variance over the octaves kept
-    grey = 0.42 + 0.4 * np.tanh(2.0 * lum / 0.29)
+def finest_cell(focal_px: float) -> float:
+    """The finest octave's cell (cm) for a capture's focal length: OCTAVES_CM[0], or coarser where that would span
+    fewer than MIN_CELL_PX pixels at REF_DISTANCE_CM. One value per capture, so every view sees the same texture
+    (a per-pixel level of detail moved the features between views and cost SfM accuracy)."""
+    return max(OCTAVES_CM[0], MIN_CELL_PX * REF_DISTANCE_CM / focal_px)
+
+
+def albedo(p: np.ndarray, cell0: float, seed: int) -> np.ndarray:
+    """Linear RGB albedo [N, 3] in about [0.04, 0.85] at surface points p [N, 2] (cm); octaves of value noise from
+    cell0 cm up, doubling."""
+    lum = np.zeros(len(p), np.float32)
+    for k in range(len(OCTAVES_CM)):
+        lum += value_noise(p, cell0 * 2 ** k, seed * 16 + k) - 0.5
+    lum /= np.float32(0.29 * math.sqrt(len(OCTAVES_CM)))  # about unit variance
+    grey = 0.42 + 0.4 * np.tanh(2.0 * lum)
     tint = np.stack([0.75 + 0.5 * value_noise(p, 17.0, seed * 16 + 8 + c) for c in range(3)], 1)
-    return np.clip(grey[:, None] * tint, 0.04, 0.85)
+    return np.clip(grey[:, None] * tint, 0.04, 0.85).astype(np.float64)
 
 
 # ============================================================================ rays and surfaces
@@ -188,11 +196,10 @@ def render_backdrop(scene: Scene, cam, lighting, covered: np.ndarray, rng: np.ra
     idx, t, uv, n, sid = idx[hit], t[hit], uv[hit], n[hit], sid[hit]
     d = d_all[idx]
     cos = np.clip(-(n * d).sum(1), 0.0, 1.0)
-    foot = t * np.maximum(cos, 0.2) ** -1 / cam.fl_x  # cm per pixel along the surface (foreshortened)
     c = np.zeros((len(idx), 3))
     for k in np.unique(sid):  # a texture of its own per surface
         s = sid == k
-        c[s] = albedo(uv[s], foot[s], scene.seed * 4 + int(k))
+        c[s] = albedo(uv[s], scene.cell, scene.seed * 4 + int(k))
     flash = np.asarray(lighting.flash_intensity, dtype=np.float64)
     lin = flash[None] / (t * t)[:, None] * c / math.pi * cos[:, None]
     nt = torch.as_tensor(n, dtype=torch.float64)

@@ -223,7 +223,7 @@ def add_backdrop(images: list[np.ndarray], gbs, cams: list[Camera], mesh, templa
     to a capture without a backdrop. Returns what transforms.json's "dora_synthetic" block records."""
     from .backdrop import render_backdrop, scene_for
 
-    scene = scene_for(mesh.vertices, face_centre(template, mesh), cfg.torso, cfg.seed)
+    scene = scene_for(mesh.vertices, face_centre(template, mesh), cfg.torso, cfg.seed, cams[0].fl_x)
     rng = np.random.default_rng([cfg.seed, 0xBAC4D])
     for i, (gb, cam) in enumerate(zip(gbs, cams)):
         covered = np.zeros(gb.height * gb.width, bool)

@@ -25,6 +25,7 @@ The cameras come out metric (the template's centimetres) up to the identity's si
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,8 +44,6 @@ MIN_FRAMES = 3
 # from -23 / -29 % to -20 / -26 % and the median rotation error from 4.5 / 7.7 to 4.4 / 6.9 deg
 MAX_SIGMA_CM = 0.4
 CV_TO_GL = np.diag([1.0, -1.0, -1.0])  # OpenCV camera axes (y down, looks along +Z) <-> ours
-SFM_HELP = ("--method sfm: pycolmap is not installed. Fix: pip install pycolmap (large, not in the capture "
-            "extra), or use --method landmarks (the cameras from the face).")
 
 
 @dataclass
@@ -63,7 +62,11 @@ class CalibrateConfig:
     # more than this (deg) is dropped (MediaPipe sometimes snaps a turned face toward frontal; its residual is
     # ordinary, its pose 20-30 deg off)
     max_detour_deg: float = 15.0
-    method: str = "auto"  # auto: the landmarks (the SfM path with pycolmap is not built yet)
+    # auto: SfM (sfm.py) when pycolmap is importable and registers at least `min_registered` of the frames,
+    # else the landmarks; sfm: SfM or an error; landmarks: the landmarks only
+    method: str = "auto"
+    min_registered: float = 0.5
+    camera_model: str = "SIMPLE_PINHOLE"  # SfM's shared camera; SIMPLE_RADIAL fits k1 and undistorts (sfm.py)
     force: bool = False  # replace a transforms.json that another tool (or the user) wrote
     ict_dir: Path | None = None
 
@@ -306,16 +309,39 @@ def calibrate(cfg: CalibrateConfig, log=print, progress=None, cancel=None) -> di
     if tpath.is_file() and not cfg.force and "dora_calibration" not in read_json(tpath):
         raise SettingsError(f"{tpath} already holds cameras (not from `dora cameras calibrate`). Fix: pass --force "
                             "to replace them, or calibrate a copy of the capture.")
-    try:
-        import pycolmap  # noqa: F401
-        sfm = "pycolmap found, but its SfM path is not built yet: calibrated from the face landmarks"
-    except ModuleNotFoundError:
-        if cfg.method == "sfm":
-            raise SettingsError(SFM_HELP) from None
-        sfm = "pycolmap not installed: no SfM tried, calibrated from the face landmarks"
-    if cfg.method == "sfm":
-        raise SettingsError("--method sfm: the pycolmap path is not built yet. Fix: calibrate with COLMAP and "
-                            "`dora cameras import`, or use --method landmarks.")
+    sfm_report = None
+    if cfg.method in ("auto", "sfm"):
+        from .sfm import SfmSettings, SfmUnavailable, run_sfm
+
+        if cfg.camera_model == "SIMPLE_RADIAL" and (folder / "image_distorted").exists():
+            raise SettingsError(f"{folder / 'image_distorted'} exists (frames of an earlier undistortion). Fix: move "
+                                "it away, or calibrate with --camera-model SIMPLE_PINHOLE.")
+        need = max(MIN_FRAMES, math.ceil(cfg.min_registered * len(names)))
+        try:
+            res = run_sfm(folder, names, width, height, SfmSettings(camera_model=cfg.camera_model, focal=cfg.focal,
+                                                                    min_frames=need),
+                          progress=progress, cancel=cancel, log=log)
+        except SfmUnavailable as e:
+            if cfg.method == "sfm":
+                raise SettingsError(f"--method sfm: {e}") from None
+            sfm = "pycolmap not installed: no SfM tried"
+        else:
+            k = len(res.registered)
+            sfm = f"SfM registered {k} of {len(names)} frames"
+            sfm_report = {"registered": k, "frames": len(names), "needed": need, "unregistered": res.unregistered,
+                          "models": res.models, "points": res.points, "camera_model": cfg.camera_model,
+                          "undistorted": res.undistorted, "distortion": res.distortion, "timings": res.timings}
+            if res.frames:
+                return _write_sfm(folder, tpath, cfg, res, sfm, sfm_report, t_start, log)
+            short = (f"{folder / 'image'}: SfM registered {k} of {len(names)} frames (need {need}: too little "
+                     "texture to match, e.g. a bare face on a plain background)")
+            if cfg.method == "sfm":
+                raise RegistrationError(f"{short}. Fix: film in front of a textured background (books, a patterned "
+                                        "cloth), or use --method landmarks.")
+            log(f"  {short}: falling back to the face landmarks")
+            sfm += f" (need {need}): fell back to the face landmarks"
+    else:
+        sfm = "not tried (--method landmarks)"
     template = load_template(cfg.ict_dir)
     table = load_table()
 
@@ -388,20 +414,46 @@ def calibrate(cfg: CalibrateConfig, log=print, progress=None, cancel=None) -> di
                                 f"{MIN_FRAMES}). Fix: film the face larger, lit and sharp, in a slow sweep.")
     posed = {fr["file_path"] for fr in frames}
     res = np.array([cal.residual_px[j] for j, i in enumerate(keep) if names[i] in posed])
-    report = {"method": "landmarks", "sfm": sfm, "frames": F, "frames_posed": len(frames), "dropped": dropped,
-              "focal_px": cal.focal, "focal_fixed": cfg.focal is not None,
-              "residual_px": {"median": float(np.median(res)), "p90": float(np.percentile(res, 90)),
-                              "per_frame": {fr["file_path"]: round(float(r), 3) for fr, r in zip(frames, res)}},
-              "identity_weights": cal.weights.round(4).tolist(), "iterations": len(cal.history),
-              "landmarks": str(src), "timings": {"landmarks_s": t_lm, "bundle_adjustment_s": t_ba,
-                                                 "total_s": time.perf_counter() - t_start}}
+    report = {"method": "landmarks", "sfm": sfm, "sfm_run": sfm_report, "frames": F, "frames_posed": len(frames),
+              "dropped": dropped, "focal_px": cal.focal, "focal_fixed": cfg.focal is not None,
+              "residual_px": _residual_summary(frames, res), "identity_weights": cal.weights.round(4).tolist(),
+              "iterations": len(cal.history), "landmarks": str(src),
+              "timings": {"sfm_s": sum(v for k, v in (sfm_report or {}).get("timings", {}).items() if k.endswith("_s")),
+                          "landmarks_s": t_lm, "bundle_adjustment_s": t_ba, "total_s": time.perf_counter() - t_start}}
     cam = {"w": width, "h": height, "fl_x": cal.focal, "fl_y": cal.focal, "cx": width / 2.0, "cy": height / 2.0}
+    _write_cameras(folder, tpath, cam, frames, report)
+    return report
+
+
+def _residual_summary(frames: list[dict], res: np.ndarray) -> dict:
+    return {"median": float(np.median(res)), "p90": float(np.percentile(res, 90)),
+            "per_frame": {fr["file_path"]: round(float(r), 3) for fr, r in zip(frames, res)}}
+
+
+def _write_cameras(folder: Path, tpath: Path, cam: dict, frames: list[dict], report: dict) -> None:
+    """calibration.json, then transforms.json (keeping a synthetic capture's truth block)."""
     old = read_json(tpath) if tpath.is_file() else {}
-    extra = {k: v for k, v in old.items() if k.startswith("dora_synthetic")}  # a synthetic capture's truth block
+    extra = {k: v for k, v in old.items() if k.startswith("dora_synthetic")}
     write_json(folder / "calibration.json", report)
     write_json(tpath, cam | extra | {"dora_calibration": {
-        "method": "landmarks", "frames_posed": len(frames), "residual_px_median": report["residual_px"]["median"],
-        "dropped": dropped}} | {"frames": frames})
+        "method": report["method"], "frames_posed": len(frames), "residual_px_median": report["residual_px"]["median"],
+        "dropped": report["dropped"]}} | {"frames": frames})
+
+
+def _write_sfm(folder: Path, tpath: Path, cfg: CalibrateConfig, res, sfm: str, sfm_report: dict, t_start: float,
+               log) -> dict:
+    """transforms.json and calibration.json from an SfM result (sfm.py); its world has a nominal scale only."""
+    for n in res.unregistered:
+        log(f"  {folder / n}: not registered by SfM: frame left out")
+    frames = res.frames
+    r = np.array([res.residual_px.get(f["file_path"], np.nan) for f in frames])
+    report = {"method": "sfm", "sfm": sfm, "sfm_run": sfm_report, "frames": sfm_report["frames"],
+              "frames_posed": len(frames), "dropped": [f"{n}: not registered by SfM" for n in res.unregistered],
+              "focal_px": float(res.camera["fl_x"]), "focal_fixed": cfg.focal is not None,
+              "residual_px": _residual_summary(frames, r), "scale": "nominal (arm's length): `dora register` fixes it",
+              "timings": {"sfm_s": sum(v for k, v in res.timings.items() if k.endswith("_s")),
+                          "total_s": time.perf_counter() - t_start}}
+    _write_cameras(folder, tpath, res.camera, frames, report)
     return report
 
 

@@ -42,15 +42,19 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
     with _StageBars() as bars:
         rep = calibrate(CalibrateConfig(capture=args.capture, landmarks=args.landmarks, focal=args.focal,
-                                        method=args.method, force=args.force, ict_dir=args.ict_dir),
+                                        method=args.method, camera_model=args.camera_model, force=args.force,
+                                        ict_dir=args.ict_dir),
                         log=bars.write, progress=lambda st, i, n: bars.update(st, i, n))
     t = rep["timings"]
-    print(f"wrote {args.capture / 'transforms.json'}: {rep['frames_posed']}/{rep['frames']} frames posed from the "
-          f"face landmarks ({rep['sfm']}), focal {rep['focal_px']:.1f} px{' (given)' if rep['focal_fixed'] else ''}, "
-          f"reprojection error median {rep['residual_px']['median']:.2f} px (p90 {rep['residual_px']['p90']:.2f})")
-    print(f"timings: landmarks {t['landmarks_s']:.1f} s, bundle adjustment {t['bundle_adjustment_s']:.1f} s, "
-          f"total {t['total_s']:.1f} s")
-    print(f"next: `dora register {args.capture} --keep-scale` (the cameras are in the template's centimetres)")
+    how = "by SfM" if rep["method"] == "sfm" else f"from the face landmarks ({rep['sfm']})"
+    print(f"wrote {args.capture / 'transforms.json'}: {rep['frames_posed']}/{rep['frames']} frames posed {how}, "
+          f"focal {rep['focal_px']:.1f} px{' (given)' if rep['focal_fixed'] else ''}, reprojection error median "
+          f"{rep['residual_px']['median']:.2f} px (p90 {rep['residual_px']['p90']:.2f})")
+    print("timings: " + ", ".join(f"{k[:-2].replace('_', ' ')} {v:.1f} s" for k, v in t.items() if v or k == "total_s"))
+    if rep["method"] == "sfm":
+        print(f"next: `dora register {args.capture}` (SfM has no scale: it is fixed from the face, or pass --ipd MM)")
+    else:
+        print(f"next: `dora register {args.capture} --keep-scale` (the cameras are in the template's centimetres)")
     return 0
 
 
@@ -171,18 +175,23 @@ def add_commands(sub) -> None:
     v.add_argument("--blur-ratio", type=float, default=0.5,
                    help="frames sharper than this fraction of the video's median sharpness count as sharp")
     v.set_defaults(func=_cmd_frames)
-    k = csub.add_parser("calibrate", help="cameras from the face itself (MediaPipe landmarks, bundle adjustment)",
-                        description="Pose the frames in CAPTURE/image/ from their face landmarks: one shared pinhole "
-                                    "focal length (principal point at the image centre), a pose per frame and the "
-                                    "face's identity by robust bundle adjustment; writes CAPTURE/transforms.json "
-                                    "(the template's centimetres), landmarks.json and calibration.json. Frames "
-                                    "without a face or turned past 45 deg are left out and named.")
+    k = csub.add_parser("calibrate", help="cameras for the frames: SfM (pycolmap), or from the face landmarks",
+                        description="Pose the frames in CAPTURE/image/ with one shared pinhole camera (principal "
+                                    "point at the image centre). SfM (pycolmap: SIFT, matching, incremental mapping) "
+                                    "when it registers at least half the frames; otherwise from the face landmarks "
+                                    "(MediaPipe, a robust bundle adjustment of poses, focal length and the face's "
+                                    "identity, in the template's centimetres). Writes CAPTURE/transforms.json and "
+                                    "calibration.json; frames left out are named.")
     k.add_argument("capture", type=Path, help="capture folder with the frames in image/")
     k.add_argument("--landmarks", type=Path, default=None, help="landmarks.json from another run or detector")
     k.add_argument("--focal", type=float, default=None, metavar="PX",
                    help="the focal length in pixels, when known (EXIF, a calibration): kept fixed")
     k.add_argument("--method", choices=("auto", "landmarks", "sfm"), default="auto",
-                   help="auto: landmarks (the SfM path with pycolmap is not built yet)")
+                   help="sfm: structure from motion (pycolmap; needs texture around the face); landmarks: from the "
+                        "face; auto (default): SfM, and the landmarks when SfM registers under half the frames")
+    k.add_argument("--camera-model", choices=("SIMPLE_PINHOLE", "SIMPLE_RADIAL"), default="SIMPLE_PINHOLE",
+                   help="SfM's shared camera: SIMPLE_PINHOLE (default; frames already undistorted, as phone video "
+                        "is) or SIMPLE_RADIAL (fits k1, then undistorts the frames; originals kept in image_distorted/)")
     k.add_argument("--force", action="store_true", help="replace a transforms.json written by another tool")
     k.add_argument("--ict-dir", type=Path, default=None, help="ICT template folder (default: $DORA_ICT_DIR)")
     k.set_defaults(func=_cmd_calibrate)
