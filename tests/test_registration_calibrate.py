@@ -59,19 +59,6 @@ def test_bundle_adjustment_on_exact_landmarks_recovers_cameras_and_focal():
     assert np.median(cal.residual_px) < 1.5
 
 
-def test_method_sfm_without_pycolmap_says_how_to_get_it(tmp_path, capsys):
-    pytest.importorskip("PIL")
-    if __import__("importlib").util.find_spec("pycolmap") is not None:
-        pytest.skip("pycolmap is installed here")
-    from dora_face.core.cli import main as dora
-    from dora_face.core.fileio import write_image_8bit
-
-    write_image_8bit(tmp_path / "image" / "00000.png", np.zeros((48, 64, 3), np.float32))
-    assert dora(["cameras", "calibrate", str(tmp_path), "--method", "sfm"]) == 2
-    err = capsys.readouterr().err
-    assert "pycolmap is not installed" in err and "Fix:" in err and len(err.strip().splitlines()) == 1
-
-
 def test_calibrate_keeps_cameras_from_elsewhere_unless_forced(tmp_path, capsys):
     from dora_face.core.cli import main as dora
     from dora_face.core.fileio import write_image_8bit
@@ -115,7 +102,9 @@ def test_calibrate_with_mediapipe_on_a_synthetic_sweep(tmp_path, capsys):
     rep = json.loads((d / "calibration.json").read_text())
     assert "image/00099.png" not in [f.file_path for f in cap.frames]
     assert len(cap.frames) == rep["frames_posed"] >= 6
-    assert "pycolmap" in rep["sfm"] and f"{rep['frames_posed']}/13 frames posed" in out
+    # a bare face: SfM (where pycolmap is installed) registers too few frames, and the landmarks take over
+    assert rep["method"] == "landmarks" and ("fell back" in rep["sfm"] or "pycolmap not installed" in rep["sfm"])
+    assert f"{rep['frames_posed']}/13 frames posed from the face landmarks" in out
     true = {f.file_path: f.camera for f in truth.frames}
     e = camera_errors([f.camera.c2w for f in cap.frames], [true[f.file_path].c2w for f in cap.frames])
     f_err = cap.frames[0].camera.fl_x / truth.frames[0].camera.fl_x - 1

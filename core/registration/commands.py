@@ -66,9 +66,10 @@ def _cmd_capture(args: argparse.Namespace) -> int:
     with _StageBars() as bars:
         rep = capture_from_video(cfg, progress=lambda p: bars.update(p.stage, p.step, p.total), log=bars.write)
     t = rep["timings"]
-    print(f"wrote {args.out}: {rep['frames_kept']} frames of {rep['video_frames']}, {rep['frames_posed']} posed "
+    how = "by SfM" if rep["cameras"] == "sfm" else "from the face landmarks"
+    print(f"wrote {args.out}: {rep['frames_kept']} frames of {rep['video_frames']}, {rep['frames_posed']} posed {how} "
           f"(focal {rep['focal_px']:.1f} px, reprojection error median {rep['calibration_residual_px']:.2f} px; "
-          f"{rep['sfm']}), {rep['frames_registered']} used for the mesh; flash {rep['flash']}")
+          f"{rep['sfm']}), {rep['frames_registered']} used for the mesh, scale {rep['scale']}; flash {rep['flash']}")
     print(f"timings: frames {t['frames_s']:.1f} s, cameras {t['cameras_s']:.1f} s, register {t['register_s']:.1f} s, "
           f"total {t['total_s']:.1f} s")
     print(f"next: dora reconstruct {args.out} --out MAPS")
@@ -198,7 +199,8 @@ def add_commands(sub) -> None:
 
     c = sub.add_parser("capture", help="a phone video to a capture folder: frames, cameras, mesh, masks",
                        description="From a phone video to a capture folder in one go: keep N sharp frames, pose "
-                                   "them from the face landmarks, register the ICT template (mesh.obj, mask/), "
+                                   "them (SfM with pycolmap when it registers half of them, else from the face "
+                                   "landmarks), register the ICT template (mesh.obj, mask/), "
                                    "write lighting.json (the flash estimated by `dora reconstruct` unless --flash). "
                                    "Built in a staging folder; OUT appears only when every stage passed.")
     c.add_argument("video", type=Path)

@@ -1,7 +1,9 @@
 """`dora capture VIDEO OUT`: a phone video to a capture folder in one go.
 
-Stages: frames (video.py) -> cameras (calibrate.py, from the face landmarks) -> registered mesh and masks
-(register.py, in the calibrated frame, so `--keep-scale`) -> lighting.json. The flash is unknown unless
+Stages: frames (video.py) -> cameras (calibrate.py, `--method auto`: SfM when pycolmap registers at least half
+the frames, else from the face landmarks) -> registered mesh and masks (register.py; landmark cameras are in the
+template's centimetres, so `--keep-scale`; SfM cameras have a nominal scale only, so the scale comes from the
+template, or from --ipd) -> lighting.json. The flash is unknown unless
 given (`flash`): lighting.json then holds only the contract's constants, and `dora reconstruct` estimates
 the flash and the ambient SH from the frames.
 
@@ -99,13 +101,14 @@ def capture_from_video(cfg: CaptureConfig, progress=None, cancel=None, log=print
         timings["frames_s"] = time.perf_counter() - t
 
         t = time.perf_counter()
-        cal = calibrate(CalibrateConfig(capture=stage_dir, focal=cfg.focal, ict_dir=cfg.ict_dir), log=log,
-                        progress=lambda st, i, n: report("cameras", i, n, st), cancel=cancel)
+        cal = calibrate(CalibrateConfig(capture=stage_dir, focal=cfg.focal, method="auto", ict_dir=cfg.ict_dir),
+                        log=log, progress=lambda st, i, n: report("cameras", i, n, st), cancel=cancel)
         timings["cameras_s"] = time.perf_counter() - t
 
         t = time.perf_counter()
         report("register", 0, 1, "fitting the face")
-        reg = register(RegisterConfig(capture=stage_dir, ipd_mm=cfg.ipd_mm, keep_scale=cfg.ipd_mm is None,
+        metric = cal["method"] == "landmarks"  # SfM's world has a nominal scale: register fixes it
+        reg = register(RegisterConfig(capture=stage_dir, ipd_mm=cfg.ipd_mm, keep_scale=metric and cfg.ipd_mm is None,
                                       ict_dir=cfg.ict_dir), log=lambda m: report("register", 0, 1, m.strip()))
         timings["register_s"] = time.perf_counter() - t
 
@@ -115,9 +118,11 @@ def capture_from_video(cfg: CaptureConfig, progress=None, cancel=None, log=print
         load_capture(stage_dir, ict_dir=cfg.ict_dir)  # what `dora reconstruct` will read: it must load
         timings["total_s"] = time.perf_counter() - t_start
         summary = {"video": str(cfg.video), "video_frames": ch.n_frames, "frames_kept": len(ch.kept),
-                   "frames_posed": cal["frames_posed"], "frames_registered": reg["frames_used"],
+                   "cameras": cal["method"], "frames_posed": cal["frames_posed"],
+                   "sfm_registered": (cal.get("sfm_run") or {}).get("registered"), "frames_registered": reg["frames_used"],
                    "focal_px": cal["focal_px"], "calibration_residual_px": cal["residual_px"]["median"],
                    "registration_residual_px": reg["residual_px"]["median"], "sfm": cal["sfm"],
+                   "scale": reg["scale_source"],
                    "flash": "given" if cfg.flash is not None else "estimated by dora reconstruct",
                    "timings": timings}
         write_json(stage_dir / "capture.json", summary)

@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import DoraError, SettingsError, check_cancel
+from ..errors import Cancelled, DoraError, SettingsError, check_cancel
 
 NOMINAL_DISTANCE_CM = 40.0
 CAMERA_MODELS = ("SIMPLE_PINHOLE", "SIMPLE_RADIAL")
@@ -89,7 +89,7 @@ def import_pycolmap():
 @contextmanager
 def _token(pycolmap, cancel):
     """pycolmap's CancellationToken, cancelled as soon as our cancel event is set (a watcher thread), so a long
-    extraction or mapping stops early; Cancelled is raised by the check after the call."""
+    extraction or mapping stops early: pycolmap then raises InterruptedError, which becomes our Cancelled."""
     tok = pycolmap.CancellationToken()
     if cancel is None:
         yield tok
@@ -106,6 +106,10 @@ def _token(pycolmap, cancel):
     th.start()
     try:
         yield tok
+    except InterruptedError:
+        if cancel.is_set():
+            raise Cancelled() from None
+        raise
     finally:
         done.set()
         th.join()
