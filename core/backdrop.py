@@ -48,8 +48,8 @@ class Scene:
         d = {"wall_radius_cm": WALL_RADIUS_CM, "wall_axis": [float(self.centre[0]), float(self.centre[2])],
              "finest_cell_cm": self.cell}
         if self.torso_top is not None:
-            d["torso"] = {"top_y": float(self.torso_top), "axis": [float(self.torso_centre[0]), float(self.torso_centre[2])],
-                          "semi_axes_cm": list(self.torso_axes)}
+            d["torso"] = {"top_y": float(self.torso_top), "semi_axes_cm": list(self.torso_axes),
+                          "axis": [float(self.torso_centre[0]), float(self.torso_centre[2])]}
         return d
 
 
@@ -142,7 +142,8 @@ def _surfaces(scene: Scene, o: np.ndarray, d: np.ndarray, wall: bool = True):
     """For rays (o, d [N, 3]): hit distance t [N] (np.inf: none), surface coordinates [N, 2] (cm), unit normals
     facing the ray [N, 3] and a surface id [N] (0 wall, 1 torso side, 2 torso cap) of the nearest surface."""
     c = scene.centre
-    t = _hit_cylinder(o, d, c[0], c[2], WALL_RADIUS_CM, WALL_RADIUS_CM, inside=True) if wall else np.full(len(d), np.inf)
+    t = (_hit_cylinder(o, d, c[0], c[2], WALL_RADIUS_CM, WALL_RADIUS_CM, inside=True) if wall
+         else np.full(len(d), np.inf))
     sid = np.zeros(len(d), np.int64)
     if scene.torso_top is not None:
         A, B = scene.torso_axes

@@ -1,4 +1,4 @@
-"""New Capture from Video: `dora capture VIDEO OUT` (frames, landmark cameras, registered face, lighting.json) on the
+"""New Capture from Video: `dora capture VIDEO OUT` (frames, cameras, registered face, lighting.json) on the
 worker thread, then the new capture becomes the panel's Capture and is imported on the main thread."""
 
 from __future__ import annotations
@@ -42,8 +42,8 @@ def import_result(out, ict_dir):
 
 
 class DORA_OT_new_capture(bpy.types.Operator):
-    """Make a capture folder from a phone video (sharp frames, cameras from the face landmarks, the registered ICT
-    face and its masks), then import it"""
+    """Make a capture folder from a phone video (sharp frames, cameras by SfM or from the face landmarks, the
+    registered ICT face and its masks), then import it"""
 
     bl_idname = "dora.new_capture"
     bl_label = "New Capture from Video"

@@ -33,10 +33,11 @@ fi
 .venv/bin/python -c "import torch, bpy, pytest, dora_face.core.render; print('setup: ok (torch', torch.__version__, '+ bpy', bpy.app.version_string + ')')"
 
 # ---- The `capture` extra (issue 11), for `dora cameras frames` and `dora register` without
-# --landmarks, and the tests that need it (tests/test_registration_video.py, test_registration_detector.py
-# need it). mediapipe==0.10.14 + PyAV: about 780 MB and 1 min more. On by default, so that the whole test
+# --landmarks, `dora cameras calibrate --method sfm`, and the tests that need it (tests/test_registration_video.py,
+# test_registration_detector.py, test_registration_sfm.py). mediapipe==0.10.14 + PyAV + pycolmap 4.2.1: about
+# 920 MB and 1 min more. On by default, so that the whole test
 # suite runs (CI included); DORA_CAPTURE=0 makes a lean environment without them.
 if [ "${DORA_CAPTURE:-1}" = "1" ]; then
   .venv/bin/python -m pip install -q -e ".[dev,capture]"
-  .venv/bin/python -c "import mediapipe, av, numpy; assert int(numpy.__version__.split('.')[0]) < 2, 'bpy needs numpy < 2'; print('setup: capture extra ok (mediapipe', mediapipe.__version__ + ', av', av.__version__ + ')')"
+  .venv/bin/python -c "import mediapipe, av, pycolmap, numpy; assert int(numpy.__version__.split('.')[0]) < 2, 'bpy needs numpy < 2'; print('setup: capture extra ok (mediapipe', mediapipe.__version__ + ', av', av.__version__ + ', pycolmap', pycolmap.__version__ + ')')"
 fi

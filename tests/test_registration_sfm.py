@@ -172,9 +172,10 @@ def test_simple_radial_undistorts_to_the_contract_pinhole(backdrop_sweep, tmp_pa
 
     assert _image_size(d / "image" / before[0]) == (res.camera["w"], res.camera["h"])
     truth = {f.file_path: f.camera.c2w for f in load_capture(backdrop_sweep, with_mesh=False).frames}
-    e = camera_errors([np.asarray(f["transform_matrix"]) for f in res.frames], [truth[f["file_path"]] for f in res.frames])
-    print(f"undistorted {res.camera}, k1 {res.distortion['k1']:.4f}: rotation median {np.median(e['rotation_deg']):.3f} "
-          f"deg, centre median {10 * np.median(e['centre']):.2f} mm")
+    e = camera_errors([np.asarray(f["transform_matrix"]) for f in res.frames],
+                      [truth[f["file_path"]] for f in res.frames])
+    print(f"undistorted {res.camera}, k1 {res.distortion['k1']:.4f}: rotation median "
+          f"{np.median(e['rotation_deg']):.3f} deg, centre median {10 * np.median(e['centre']):.2f} mm")
     # measured: 0.35 deg, 1.7 mm (12 frames 320x240): a free k1 trades against the focal length on these frames
     # (undistorted already), which is why SIMPLE_PINHOLE is the default; the bound is for the path, not the model
     assert np.median(e["rotation_deg"]) < 1.0 and 10 * np.median(e["centre"]) < 5.0

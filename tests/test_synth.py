@@ -81,3 +81,43 @@ def test_read_maps_reports_maps_of_different_sizes(tmp_path):
     with pytest.raises(DoraError, match="different sizes"):
         read_maps(tmp_path)
     assert read_maps(tmp_path, resolution=32).normal.shape == (3, 32, 32)  # resampled on request
+
+
+def test_backdrop_leaves_the_face_pixels_masks_and_truth_unchanged(tmp_path):
+    """--backdrop --torso paints only pixels the mesh does not cover: the face's pixels (noise included), the
+    masks, mesh, cameras and lighting are those of the same seed without it; the rest is the textured room."""
+    from dora_face.core.fileio import read_image
+
+    cfg = dict(seed=5, views=3, width=96, height=72, map_resolution=32)
+    a = make_synthetic_capture(tmp_path / "bare", SynthConfig(**cfg))
+    b = make_synthetic_capture(tmp_path / "room", SynthConfig(**cfg, backdrop=True, torso=True))
+    ta, tb = (json.loads((p / "transforms.json").read_text()) for p in (a, b))
+    room = tb["dora_synthetic"].pop("backdrop")
+    assert ta == tb and room["wall"] and "torso" in room and "backdrop" not in ta["dora_synthetic"]
+    for f in ("mesh.obj", "lighting.json", "gt/lighting.json", "gt/diffuse_albedo.png"):
+        assert (a / f).read_bytes() == (b / f).read_bytes(), f
+    c = load_capture(a)
+    gbs = rasterize_views(c.mesh, [f.camera for f in c.frames])
+    for k, gb in enumerate(gbs):
+        name = f"{k:05d}.png"
+        assert (a / "mask" / name).read_bytes() == (b / "mask" / name).read_bytes()
+        ia, ib = read_image(a / "image" / name).reshape(-1, 3), read_image(b / "image" / name).reshape(-1, 3)
+        face = np.zeros(len(ia), bool)
+        face[gb.pix] = True
+        assert np.array_equal(ia[face], ib[face])
+        assert (ia[~face] == 0).all() and (ib[~face].mean(1) > 0.03).mean() > 0.95  # black -> lit wall
+        assert ib[~face].std() > 0.03  # textured, not a flat colour
+
+
+def test_backdrop_texture_is_the_same_surface_in_every_view():
+    """The wall's albedo is a function of the surface point only (one level of detail per capture), so two
+    views that see the same point see the same albedo: what SfM's matching relies on."""
+    from dora_face.core.backdrop import albedo, finest_cell
+
+    rng = np.random.default_rng(0)
+    p = rng.uniform(-50, 50, (2000, 2))
+    assert np.array_equal(albedo(p, finest_cell(1104.0), 3), albedo(p.copy(), finest_cell(1104.0), 3))
+    assert not np.allclose(albedo(p, 0.7, 3), albedo(p, 0.7, 4))  # another seed, another texture
+    a = albedo(p, 0.7, 3)
+    assert 0.03 < a.min() and a.max() < 0.9 and a.std() > 0.05
+    assert finest_cell(1104.0) == 0.7 and finest_cell(368.0) > 0.7  # coarser for a 320-wide capture

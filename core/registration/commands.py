@@ -192,7 +192,8 @@ def add_commands(sub) -> None:
                         "face; auto (default): SfM, and the landmarks when SfM registers under half the frames")
     k.add_argument("--camera-model", choices=("SIMPLE_PINHOLE", "SIMPLE_RADIAL"), default="SIMPLE_PINHOLE",
                    help="SfM's shared camera: SIMPLE_PINHOLE (default; frames already undistorted, as phone video "
-                        "is) or SIMPLE_RADIAL (fits k1, then undistorts the frames; originals kept in image_distorted/)")
+                        "is) or SIMPLE_RADIAL (fits k1, then undistorts the frames; the originals go to "
+                        "image_distorted/)")
     k.add_argument("--force", action="store_true", help="replace a transforms.json written by another tool")
     k.add_argument("--ict-dir", type=Path, default=None, help="ICT template folder (default: $DORA_ICT_DIR)")
     k.set_defaults(func=_cmd_calibrate)

@@ -119,7 +119,8 @@ def capture_from_video(cfg: CaptureConfig, progress=None, cancel=None, log=print
         timings["total_s"] = time.perf_counter() - t_start
         summary = {"video": str(cfg.video), "video_frames": ch.n_frames, "frames_kept": len(ch.kept),
                    "cameras": cal["method"], "frames_posed": cal["frames_posed"],
-                   "sfm_registered": (cal.get("sfm_run") or {}).get("registered"), "frames_registered": reg["frames_used"],
+                   "sfm_registered": (cal.get("sfm_run") or {}).get("registered"),
+                   "frames_registered": reg["frames_used"],
                    "focal_px": cal["focal_px"], "calibration_residual_px": cal["residual_px"]["median"],
                    "registration_residual_px": reg["residual_px"]["median"], "sfm": cal["sfm"],
                    "scale": reg["scale_source"],
