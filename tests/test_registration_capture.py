@@ -107,6 +107,10 @@ def test_capture_from_a_synthetic_video(tmp_path, capsys):
                 if "dora_staging" in (out / n).read_text()]  # records name OUT, not the staging folder
     rec = json.loads((out / "capture.json").read_text())
     assert rec["frames_kept"] == 24 and rec["frames_posed"] == len(cap.frames) >= 10
+    # a bare face: `--method auto` tries SfM, which registers too few frames, and the landmarks pose them
+    assert rec["cameras"] == "landmarks" and "posed from the face landmarks" in printed
+    if importlib.util.find_spec("pycolmap") is not None:
+        assert rec["sfm_registered"] < 12 and "fell back to the face landmarks" in rec["sfm"]
 
     # the video's frames are the synthetic frames in order: frames.json maps them back
     src_of = dict(zip(json.loads((out / "frames.json").read_text())["frames"],

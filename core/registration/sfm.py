@@ -125,7 +125,7 @@ def run_sfm(folder: Path, names: list[str], width: int, height: int, settings: S
         raise SettingsError(f"--camera-model {st.camera_model}: use one of {', '.join(CAMERA_MODELS)}.")
     pycolmap = import_pycolmap()
     level = pycolmap.logging.minloglevel
-    pycolmap.logging.minloglevel = int(pycolmap.logging.Level.WARNING)  # COLMAP's INFO lines would flood the console
+    pycolmap.logging.minloglevel = int(pycolmap.logging.Level.ERROR)  # COLMAP logs every step (and warns of RAM)
     try:
         return _run(pycolmap, Path(folder), names, width, height, st, progress, cancel, log)
     finally:
