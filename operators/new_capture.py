@@ -35,7 +35,8 @@ def import_result(out, ict_dir):
         s.capture_dir = str(out)
         result = importer.import_capture(bpy.context, load_capture(out, ict_dir=ict_dir))
         s.target = result.face
-        job.message = (f"{report['frames_posed']} of {report['frames_kept']} frames posed, focal "
+        how = "by SfM" if report.get("cameras") == "sfm" else "from the face landmarks"
+        job.message = (f"{report['frames_posed']} of {report['frames_kept']} frames posed {how}, focal "
                        f"{report['focal_px']:.0f} px; imported {result.face.name} from {out}")
 
     return on_done
