@@ -134,3 +134,39 @@ def test_capture_from_a_synthetic_video(tmp_path, capsys):
     # cameras), IoU min 0.86, shape 4.7 mm mean
     assert np.median(rot) < 7.0 and np.median(ctr) < 30.0 and abs(f_err) < 0.35
     assert shape.mean() < 8.0 and min(iou) > 0.7
+
+
+@needs_capture_extra
+@pytest.mark.skipif(importlib.util.find_spec("pycolmap") is None, reason="pycolmap is in the capture extra")
+def test_capture_of_a_sweep_with_a_backdrop_uses_sfm_and_the_template_scale(tmp_path, capsys):
+    """The same sweep in front of a textured wall: `--method auto` poses every frame by SfM, whose world has no
+    scale; `dora register` then fixes it from the template, so cameras and mesh come out at about true size."""
+    from dora_face.core.capture import load_capture
+    from dora_face.core.registration.calibrate import camera_errors
+    from dora_face.core.synth import SynthConfig, make_synthetic_capture
+
+    src = tmp_path / "synth"
+    make_synthetic_capture(src, SynthConfig(seed=21, views=24, width=320, height=240, map_resolution=64,
+                                            backdrop=True))
+    truth = load_capture(src)
+    encode_video([truth.load_image(i) for i in range(len(truth))], tmp_path / "sweep.mp4")
+    out = tmp_path / "cap"
+    assert dora(["capture", str(tmp_path / "sweep.mp4"), str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "24 posed by SfM" in printed and "scale from the template" in printed
+    cap = load_capture(out)
+    rec = json.loads((out / "capture.json").read_text())
+    assert rec["cameras"] == "sfm" and rec["sfm_registered"] == rec["frames_posed"] == len(cap.frames) == 24
+    src_of = dict(zip(*(json.loads((out / "frames.json").read_text())[k] for k in ("frames", "source_frames"))))
+    e = camera_errors([f.camera.c2w for f in cap.frames], [truth.frames[src_of[f.file_path]].camera.c2w
+                                                           for f in cap.frames])
+    iou = [(cap.load_mask(i) & truth.load_mask(src_of[f.file_path])).sum()
+           / (cap.load_mask(i) | truth.load_mask(src_of[f.file_path])).sum() for i, f in enumerate(cap.frames)]
+    rot, ctr = e["rotation_deg"], 10 * e["centre"]
+    print(f"rotation median {np.median(rot):.3f} deg, centre median {np.median(ctr):.2f} mm, world scale "
+          f"x{e['scale']:.4f} from the truth, mask IoU min {min(iou):.2f}; timings {rec['timings']}")
+    # measured (320x240 through H.264): 0.12 deg, 0.93 mm, scale 0.6 % off, IoU min 0.89, 23 s; at 640x480 (docs):
+    # 0.044 deg, 0.28 mm, IoU min 0.90
+    assert np.median(rot) < 0.3 and np.median(ctr) < 2.0
+    assert abs(e["scale"] - 1) < 0.06  # the identity at the template's size: a few % from this subject's
+    assert min(iou) > 0.75
