@@ -50,7 +50,8 @@ CV_TO_GL = np.diag([1.0, -1.0, -1.0])  # OpenCV camera axes (y down, looks along
 class CalibrateConfig:
     capture: Path
     landmarks: Path | None = None  # None: detect with MediaPipe (cached in <capture>/landmarks.json)
-    focal: float | None = None  # pixels, when known (EXIF, a calibration): kept fixed
+    focal: float | None = None  # pixels, when known (EXIF, a calibration): kept fixed by the landmark path (SfM
+    # fits its own: sfm.py)
     identity_weight: float = FitSettings.identity_weight
     iterations: int = 40
     max_frame_residual_px: float = 20.0  # a frame whose median residual stays above this is dropped
@@ -318,8 +319,8 @@ def calibrate(cfg: CalibrateConfig, log=print, progress=None, cancel=None) -> di
                                 "it away, or calibrate with --camera-model SIMPLE_PINHOLE.")
         need = max(MIN_FRAMES, math.ceil(cfg.min_registered * len(names)))
         try:
-            res = run_sfm(folder, names, width, height, SfmSettings(camera_model=cfg.camera_model, focal=cfg.focal,
-                                                                    min_frames=need),
+            # --focal is for the landmark path: SfM fits its own (sfm.py's docstring says why)
+            res = run_sfm(folder, names, width, height, SfmSettings(camera_model=cfg.camera_model, min_frames=need),
                           progress=progress, cancel=cancel, log=log)
         except SfmUnavailable as e:
             if cfg.method == "sfm":
@@ -445,11 +446,14 @@ def _write_sfm(folder: Path, tpath: Path, cfg: CalibrateConfig, res, sfm: str, s
     """transforms.json and calibration.json from an SfM result (sfm.py); its world has a nominal scale only."""
     for n in res.unregistered:
         log(f"  {folder / n}: not registered by SfM: frame left out")
+    if cfg.focal is not None:
+        log(f"  --focal {cfg.focal:g}: not used by SfM, which fits the focal length itself "
+            f"({float(res.camera['fl_x']):.1f} px)")
     frames = res.frames
     r = np.array([res.residual_px.get(f["file_path"], np.nan) for f in frames])
     report = {"method": "sfm", "sfm": sfm, "sfm_run": sfm_report, "frames": sfm_report["frames"],
               "frames_posed": len(frames), "dropped": [f"{n}: not registered by SfM" for n in res.unregistered],
-              "focal_px": float(res.camera["fl_x"]), "focal_fixed": cfg.focal is not None,
+              "focal_px": float(res.camera["fl_x"]), "focal_fixed": False, "focal_given_px": cfg.focal,
               "residual_px": _residual_summary(frames, r), "scale": "nominal (arm's length): `dora register` fixes it",
               "timings": {"sfm_s": sum(v for k, v in res.timings.items() if k.endswith("_s")),
                           "total_s": time.perf_counter() - t_start}}

@@ -186,7 +186,8 @@ def add_commands(sub) -> None:
     k.add_argument("capture", type=Path, help="capture folder with the frames in image/")
     k.add_argument("--landmarks", type=Path, default=None, help="landmarks.json from another run or detector")
     k.add_argument("--focal", type=float, default=None, metavar="PX",
-                   help="the focal length in pixels, when known (EXIF, a calibration): kept fixed")
+                   help="the focal length in pixels, when known (EXIF, a calibration): kept fixed by the landmark "
+                        "path (SfM fits its own, which measured closer)")
     k.add_argument("--method", choices=("auto", "landmarks", "sfm"), default="auto",
                    help="sfm: structure from motion (pycolmap; needs texture around the face); landmarks: from the "
                         "face; auto (default): SfM, and the landmarks when SfM registers under half the frames")

@@ -10,11 +10,17 @@ set from our cancel event while a call runs):
 4. conversion: the model written as a COLMAP text model and read back by importers.import_colmap (its
    conventions: world-to-camera, OpenCV axes, pixel centres at +0.5), so there is one piece of axis code.
 
-The camera: SIMPLE_PINHOLE by default (one focal length, principal point at the image centre; phone video is
-distortion-corrected by the phone, and on undistorted frames a free k1 trades against the focal length: +1.7 %
-focal, k1 0.014 on a synthetic sweep). SIMPLE_RADIAL fits k1 too; when k1 moves a corner pixel by more than
-`max_distortion_px`, pycolmap's undistorter makes the contract's pinhole frames, which replace image/ (the
-originals are moved to image_distorted/, never deleted).
+The focal length is always SfM's own: on synthetic sweeps the true one, given to COLMAP (held fixed, or as its
+start), gave worse cameras than a free one (320x240: 0.52-0.62 deg and 2.6-3.1 mm against 0.13 deg and 0.5 mm;
+640x480: 0.15 deg against 0.05), the free one settling within 0.14 % (320x240) to 0.01 % (640x480) of the
+truth. The sweep leaves focal length, distance and rotation weakly apart (the reprojection error was 0.11-0.12
+px either way), and COLMAP's own start lands nearer the truth.
+
+The camera: SIMPLE_PINHOLE by default (one focal length, principal point at the image centre): phone video is
+distortion-corrected by the phone, and on small frames a free k1 trades against the focal length (320x240, 12
+frames: k1 -0.012, focal -1.4 %; at 960x720 it found k1 4e-4 and did as well: 0.06 deg against 0.12). SIMPLE_RADIAL fits
+k1 too; when k1 moves a corner pixel by more than `max_distortion_px`, pycolmap's undistorter makes the
+contract's pinhole frames, which replace image/ (the originals are moved to image_distorted/, never deleted).
 
 SfM worlds have no scale and no orientation. The world is turned into a nominal one: the point where the
 cameras' optical axes meet (the face) at the origin, the cameras' mean up direction +Y, their mean position
@@ -51,7 +57,6 @@ class SfmUnavailable(DoraError):
 @dataclass
 class SfmSettings:
     camera_model: str = "SIMPLE_PINHOLE"
-    focal: float | None = None  # pixels, when known: kept fixed
     exhaustive_max: int = 60  # up to this many frames every pair is matched; beyond, sequential matching
     sequential_overlap: int = 10  # sequential: each frame against this many next ones
     max_distortion_px: float = 0.5  # SIMPLE_RADIAL: undistort when k1 moves a corner pixel by more than this
@@ -150,9 +155,6 @@ def _run(pycolmap, folder: Path, names, width, height, st: SfmSettings, progress
         report("SfM features", 0, len(files))
         reader = pycolmap.ImageReaderOptions()
         reader.camera_model = st.camera_model
-        if st.focal is not None:
-            reader.camera_params = ",".join(str(v) for v in [st.focal, width / 2, height / 2] +
-                                            ([0.0] if st.camera_model == "SIMPLE_RADIAL" else []))
         ext = pycolmap.FeatureExtractionOptions()
         ext.num_threads = st.threads
         ext.sift.max_num_features = st.max_features
@@ -189,9 +191,6 @@ def _run(pycolmap, folder: Path, names, width, height, st: SfmSettings, progress
         opts.random_seed = st.seed
         opts.mapper.random_seed = st.seed
         opts.extract_colors = False
-        if st.focal is not None:
-            opts.ba_refine_focal_length = False
-            opts.mapper.abs_pose_refine_focal_length = False
         if st.camera_model == "SIMPLE_PINHOLE":
             opts.ba_refine_extra_params = False
         (ws / "sparse").mkdir()
