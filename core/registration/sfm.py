@@ -225,8 +225,6 @@ def _run(pycolmap, folder: Path, names, width, height, st: SfmSettings, progress
             distortion = {"k1": k1, "corner_px": corner}
             undistorted = corner > st.max_distortion_px
         residual = _residuals(rec)
-        model_dir = ws / "model"
-        model_dir.mkdir()
         if undistorted:
             with _token(pycolmap, cancel) as tok:
                 pycolmap.undistort_images(ws / "undistorted", _write(rec, ws / "distorted"),
@@ -238,6 +236,8 @@ def _run(pycolmap, folder: Path, names, width, height, st: SfmSettings, progress
             if st.camera_model == "SIMPLE_RADIAL":  # k1 negligible: the pinhole part of the camera
                 cam.model = pycolmap.CameraModelId.SIMPLE_PINHOLE
                 cam.params = [float(cam.params[0]), float(cam.params[1]), float(cam.params[2])]
+            model_dir = ws / "model"
+            model_dir.mkdir()
             rec.write_text(model_dir)
             imp = import_colmap(model_dir, image_dir)
         timings["conversion_s"] = time.perf_counter() - t
