@@ -376,13 +376,17 @@ class Refine:
     The anchor is right for detail, wrong for level: one texel's specular barely moves its pixels, but a
     specular level shared by thousands of texels moves all their highlights together, and the frames measure
     it well. On a face unlike the prior's training data the sampler's specular is off mostly in its level
-    (ood-medium: mean 0.23 where the truth has 0.33, the same bias at well and poorly seen texels). So diffuse
-    and specular also get a free coarse field: `coarse` x `coarse` cells over the UV tile, bilinearly upsampled
-    and added to the map, not anchored (only a weak smoothness between cells, so that cells no frame sees follow
-    their neighbours). The frames set the level region by region; the texel-level detail stays anchored to the
-    prior (tau 0.02 also for diffuse: with 0.05 and no field the phase fitted the frames' noise into the demo's
-    diffuse texels, 42.3 -> 40.6 dB, while the field and 0.02 gave 42.8; docs/reconstruction.md). The normals
-    get no field: one did not help on ood-medium (2.91 vs 2.89 deg)."""
+    (ood-medium: mean 0.23 where the truth has 0.33, the same bias at well and poorly seen texels), and its
+    normals carry a low-frequency tilt the truth does not have (the same at blur radii 8 and 32 texels: the
+    prior's invention, not detail). So every channel also gets a free coarse field, bilinearly upsampled and
+    added to the map, not anchored (only a weak smoothness between cells, so that cells no frame sees follow
+    their neighbours): `coarse` x `coarse` cells over the UV tile for diffuse and normals (16 texels at 1K,
+    a few pixel footprints: the frames tell a shading level and a tilt there), `coarse_specular` for the
+    specular (128 texels at 1K: the highlight's angular profile needs many views of a region to be told from
+    diffuse; finer specular cells drifted towards diffuse). The frames set everything coarser than a cell; the
+    texel-level detail stays anchored to the prior (tau 0.02 also for diffuse: with 0.05 and no field the phase
+    fitted the frames' noise into the demo's diffuse texels, 42.3 -> 40.6 dB; docs/reconstruction.md, "The
+    coarse field")."""
 
     iters: int = 0  # 0: off
     # 0.01 overshot on the demo subject at 256^2 (chi^2 6.7 -> 2.27 at iteration 9, then back up to 2.9 while
@@ -390,13 +394,14 @@ class Refine:
     lr: float = 0.004
     tau: tuple[float, float, float] = (0.02, 0.02, 0.02)  # diffuse, specular, normal
     smooth: float = 1.0
-    coarse: int = 8  # cells per side of the free diffuse + specular field (0: none); 128 texels at 1K
-    # Adam's step on the field, in model units (0.015 specular albedo): a level moves ~0.1 in 30 iterations
+    coarse: int = 64  # cells per side of the free diffuse + normal field (0: none); 16 texels at 1K
+    coarse_specular: int = 8  # cells per side of the free specular field (0: none); 128 texels at 1K
+    # Adam's step on the fields, in model units (0.015 specular albedo): a level moves ~0.1 in 30 iterations
     coarse_lr: float = 0.03
     coarse_smooth: float = 1e-3  # weight of the squared difference between neighbouring cells
 
 
-COARSE_CHANNELS = 4  # the coarse field covers the model channels 0-3: diffuse rgb and specular
+DIFFUSE, SPECULAR, NORMAL = slice(0, 3), slice(3, 4), slice(4, 7)  # the model channels of each map
 
 
 def coarse_field(g: torch.Tensor, resolution: int) -> torch.Tensor:
@@ -422,10 +427,12 @@ def refine_maps(x_dps: torch.Tensor, px: PixelSet, lights: Lights, roughness: fl
     anchor = x_dps.detach().clone()
     x = anchor.clone().requires_grad_(True)
     groups = [{"params": [x], "lr": settings.lr}]
-    g = None
-    if settings.coarse > 0:
-        g = torch.zeros(COARSE_CHANNELS, settings.coarse, settings.coarse, device=dev, dtype=x.dtype,
-                        requires_grad=True)
+    # the free fields: (cells, the model channels they add to), a cell never finer than 4 texels
+    fields = [(min(c, n // 4), chans) for c, chans in ((settings.coarse, (DIFFUSE, NORMAL)),
+                                                       (settings.coarse_specular, (SPECULAR,)))]
+    fields = [(torch.zeros(sum(ch.stop - ch.start for ch in chans), c, c, device=dev, dtype=x.dtype,
+                           requires_grad=True), chans) for c, chans in fields if c > 0]
+    for g, _ in fields:
         groups.append({"params": [g], "lr": settings.coarse_lr})
     opt = torch.optim.Adam(groups)
     # every group's rate falls by the same cosine to 5 % of its start
@@ -435,10 +442,16 @@ def refine_maps(x_dps: torch.Tensor, px: PixelSet, lights: Lights, roughness: fl
     if confidence is not None and settings.smooth > 0:
         w_smooth = (settings.smooth * (1 - confidence.to(dev).clamp(0, 1)))[None] * inv_tau2
 
-    def full() -> torch.Tensor:  # the maps: the anchored fine part plus the free coarse diffuse + specular field
-        if g is None:
+    def full() -> torch.Tensor:  # the maps: the anchored fine part plus the free coarse fields
+        if not fields:
             return x
-        return torch.cat([x[:COARSE_CHANNELS] + coarse_field(g, n), x[COARSE_CHANNELS:]])
+        add = x.new_zeros(7, n, n)
+        for g, chans in fields:
+            up, k = coarse_field(g, n), 0
+            for ch in chans:
+                add[ch] = up[k:k + ch.stop - ch.start]
+                k += ch.stop - ch.start
+        return x + add
 
     best, best_chi2 = anchor, float("inf")
     for it in range(settings.iters):
@@ -455,7 +468,7 @@ def refine_maps(x_dps: torch.Tensor, px: PixelSet, lights: Lights, roughness: fl
             gy = (x[:, 1:, :] - x[:, :-1, :]) ** 2
             loss = loss + (gx * w_smooth[:, :, 1:]).sum() + (gy * w_smooth[:, 1:, :]).sum()
         loss = loss / n_val
-        if g is not None:
+        for g, _ in fields:
             loss = loss + settings.coarse_smooth * (((g[:, 1:] - g[:, :-1]) ** 2).sum()
                                                     + ((g[:, :, 1:] - g[:, :, :-1]) ** 2).sum())
         opt.zero_grad()

@@ -47,10 +47,11 @@ DEFAULT_REFINE = 30
 # Texels whose confidence is below this get the low-passed prior fill (no speckle, no saturated blobs where no
 # frame sees the skin); 0.2 is about a fifth of one full-on observation per texel.
 DEFAULT_FILL_BELOW = 0.2
-# Cells per side of the data-consistency phase's free coarse diffuse + specular field (core/posterior.py Refine):
-# the frames set the levels region by region, the prior keeps the texel-level pattern (docs/reconstruction.md,
-# "The coarse field").
-DEFAULT_REFINE_COARSE = 8
+# Cells per side of the data-consistency phase's free coarse fields (core/posterior.py Refine): diffuse and
+# normals, and (coarser) specular. The frames set everything coarser than a cell, the prior keeps the
+# texel-level pattern (docs/reconstruction.md, "The coarse field").
+DEFAULT_REFINE_COARSE = 64
+DEFAULT_REFINE_COARSE_SPECULAR = 8
 # The normal map low-passed below the frames' resolution: Gaussian std = this x the median pixel footprint in
 # texels (core/posterior.py band_limit_normals).
 DEFAULT_NORMAL_BAND = 0.5
@@ -192,7 +193,9 @@ class ReconstructConfig:
     posterior_samples: int = _opt(1, "posterior samples averaged into the result (1: a single sample)")
     refine: int = _opt(DEFAULT_REFINE, "Adam iterations of the final data-consistency phase (0: none)")
     refine_coarse: int = _opt(DEFAULT_REFINE_COARSE, "cells per side of the data-consistency phase's free coarse "
-                                                     "diffuse + specular field (0: none, every texel anchored)")
+                                                     "diffuse + normal field (0: none, every texel anchored)")
+    refine_coarse_specular: int = _opt(DEFAULT_REFINE_COARSE_SPECULAR, "cells per side of its free coarse "
+                                                                       "specular field (0: none)")
     normal_band: float = _opt(DEFAULT_NORMAL_BAND, "low-pass the normal map's detail finer than the frames "
                                                    "resolve: Gaussian std = this x the pixel footprint in texels "
                                                    "(0: keep the prior's detail)")
@@ -229,7 +232,7 @@ class ReconstructConfig:
             raise SettingsError(f"--device must be 'cpu' or 'cuda' (got {self.device!r}).")
         if self.posterior_samples < 1:
             raise SettingsError(f"--posterior-samples must be at least 1 (got {self.posterior_samples}).")
-        for name in ("refine", "refine_coarse", "warm_start", "zeta_taper", "fill_below", "normal_band"):
+        for name in ("refine", "refine_coarse", "refine_coarse_specular", "warm_start", "zeta_taper", "fill_below", "normal_band"):
             v = getattr(self, name)
             if v < 0 or not math.isfinite(v):
                 raise SettingsError(f"--{name.replace('_', '-')} must be a finite number >= 0 (got {v}).")

@@ -270,6 +270,9 @@ def test_zeta_taper_lowers_the_last_steps_guidance(tiny):
     assert float(step_taper) == pytest.approx(ratio * float(step_plain), rel=1e-4)
 
 
+NO_FIELDS = {"coarse": 0, "coarse_specular": 0}  # every texel anchored: the phase without its free fields
+
+
 def test_refinement_fits_the_frames_and_leaves_unseen_texels_to_the_anchor(tiny):
     c, px, lights, gt, mu = tiny
     truth = maps_to_model(gt)
@@ -279,7 +282,7 @@ def test_refinement_fits_the_frames_and_leaves_unseen_texels_to_the_anchor(tiny)
     nv = P.residual_stats(truth, px, lights, rough)["residual_ms"]
     chi_start = P.residual_stats(start, px, lights, rough)["residual_ms"] / nv
     conf = P.confidence_map(px, 64)
-    out = P.refine_maps(start, px, lights, rough, P.Refine(iters=60, lr=0.01, smooth=0.0, coarse=0), nv, conf)
+    out = P.refine_maps(start, px, lights, rough, P.Refine(iters=60, lr=0.01, smooth=0.0, **NO_FIELDS), nv, conf)
     chi_end = P.residual_stats(out, px, lights, rough)["residual_ms"] / nv
     assert chi_start > 5 and chi_end < 0.5 * chi_start
     # the diffuse channels moved towards the truth where the frames see them
@@ -290,7 +293,7 @@ def test_refinement_fits_the_frames_and_leaves_unseen_texels_to_the_anchor(tiny)
     # capture sees every texel a little, so keep only the pixels on the left 40 % of the UV tile); without the
     # coarse field, whose cells reach across the tile
     left = px.subset(torch.nonzero(px.X < 0.4).reshape(-1))
-    out_l = P.refine_maps(start, left, lights, rough, P.Refine(iters=10, lr=0.01, smooth=0.0, coarse=0), nv)
+    out_l = P.refine_maps(start, left, lights, rough, P.Refine(iters=10, lr=0.01, smooth=0.0, **NO_FIELDS), nv)
     assert float((out_l[:, :, :20] - start[:, :, :20]).abs().max()) > 1e-3  # the seen part moved
     torch.testing.assert_close(out_l[:, :, 36:], start[:, :, 36:], rtol=0, atol=0)
 
@@ -308,14 +311,38 @@ def test_coarse_field_recovers_a_specular_level_the_texel_anchor_holds(tiny):
     conf = P.confidence_map(px, 64)
     seen = conf > 0.5
     level = lambda t: float((t[3] - truth[3])[seen].mean())
-    anchored = P.refine_maps(start, px, lights, rough, P.Refine(iters=30, coarse=0), nv, conf)
-    free = P.refine_maps(start, px, lights, rough, P.Refine(iters=30, coarse=4), nv, conf)
+    anchored = P.refine_maps(start, px, lights, rough, P.Refine(iters=30, **NO_FIELDS), nv, conf)
+    free = P.refine_maps(start, px, lights, rough, P.Refine(iters=30, coarse=0, coarse_specular=4), nv, conf)
     assert level(anchored) < -0.25  # the anchor (tau 0.02) keeps the wrong level (measured -0.29, free -0.08)
     assert abs(level(free)) < 0.5 * abs(level(anchored))
     chi2 = lambda t: P.residual_stats(t, px, lights, rough)["residual_ms"] / nv
     assert chi2(free) < chi2(anchored)
     # the diffuse, right from the start, stays right (its own field has nothing to correct)
     assert float((free[:3] - start[:3]).abs().mean()) < 0.05
+
+
+def test_coarse_field_removes_a_low_frequency_normal_tilt_the_texel_anchor_holds(tiny):
+    """The prior's normals tilted by a smooth 4-deg ramp that the truth does not have (what the sampler left on
+    faces unlike its training data): the texel anchor alone keeps most of the tilt; the free diffuse + normal
+    field removes most of it, without a specular field."""
+    c, px, lights, gt, mu = tiny
+    truth = maps_to_model(gt)
+    start = truth.clone()
+    ramp = torch.linspace(-1, 1, 64).view(1, 64).expand(64, 64)
+    start[4] += math.radians(4.0) * ramp  # model normals are the unit vector's components
+    rough = float(gt.roughness.mean())
+    nv = P.residual_stats(truth, px, lights, rough)["residual_ms"]
+    conf = P.confidence_map(px, 64)
+    seen = conf > 0.5
+    unit = lambda t: t[4:7] / t[4:7].norm(dim=0, keepdim=True)
+    tilt = lambda t: float(torch.rad2deg(torch.acos((unit(t) * unit(truth)).sum(0).clamp(-1, 1)))[seen].mean())
+    anchored = P.refine_maps(start, px, lights, rough, P.Refine(iters=30, **NO_FIELDS), nv, conf)
+    free = P.refine_maps(start, px, lights, rough, P.Refine(iters=30, coarse=8, coarse_specular=0), nv, conf)
+    assert tilt(start) > 1.5
+    assert tilt(anchored) > 0.5 * tilt(start)  # measured 2.00 -> 1.24; with the field 0.44
+    assert tilt(free) < 0.5 * tilt(anchored)
+    chi2 = lambda t: P.residual_stats(t, px, lights, rough)["residual_ms"] / nv
+    assert chi2(free) < chi2(anchored)
 
 
 def test_coarse_field_is_bilinear_and_flat_for_a_constant():

@@ -198,7 +198,7 @@ def test_dps_steps_and_refinement_are_the_same_fused_and_eager(tiny, monkeypatch
         nv = P.residual_stats(truth, px, lt, rough)["residual_ms"]
         conf = P.confidence_map(px, 64)
         # texel by texel (no coarse field): the maps themselves must agree
-        ref = P.refine_maps(x, px, lt, rough, P.Refine(iters=8, lr=0.01, coarse=0), nv, conf)
+        ref = P.refine_maps(x, px, lt, rough, P.Refine(iters=8, lr=0.01, coarse=0, coarse_specular=0), nv, conf)
         # with the coarse field (the default): Adam turns a cell's near-zero gradient into a full step of either
         # sign, so float rounding moves such cells by up to the field's step; the fit must still agree
         ref_c = P.refine_maps(x, px, lt, rough, P.Refine(iters=8, lr=0.01), nv, conf)
