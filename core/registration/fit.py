@@ -60,6 +60,10 @@ class FitResult:
     used: int = 0  # observations with weight > 0
     per_view: list = field(default_factory=list)  # used landmarks per view
     history: list = field(default_factory=list)
+    # the noise model at the end, for a later fit that keeps the landmarks as one of its terms (refine.py):
+    landmark_ids: np.ndarray | None = None  # int [Lu] the landmarks used (indices into the detector's order)
+    obs_weight: np.ndarray | None = None  # [F, Lu] visibility x Huber weight of each observation
+    obs_sigma_px: np.ndarray | None = None  # [F, Lu] its expected error in pixels
 
 
 def _rodrigues(w: torch.Tensor) -> torch.Tensor:
@@ -251,8 +255,9 @@ def fit_identity(template, table, cams, obs: np.ndarray, mask: np.ndarray, setti
 
     with torch.no_grad():
         X = world(theta)
-        uv, _ = project(X)
+        uv, z = project(X)
         err = torch.linalg.norm(uv - y, dim=-1)
+        sig_end = torch.sqrt(st.sigma_px ** 2 + (fx * sig_l[None] * view_gain / z.clamp_min(1e-6)) ** 2)
         used = (wts > 0) & (m > 0)
         e = err[used].numpy()
     R = (_rodrigues(theta[:3]) @ R0t).numpy()
@@ -262,7 +267,8 @@ def fit_identity(template, table, cams, obs: np.ndarray, mask: np.ndarray, setti
     res = FitResult(weights=w, rotation=R, translation=t0 + theta[3:6].numpy(), scale=s, vertices=verts,
                     residual_px={"median": float(np.median(e)) if len(e) else float("nan"),
                                  "p90": float(np.percentile(e, 90)) if len(e) else float("nan")},
-                    used=int(used.sum()), per_view=used.sum(1).tolist(), history=hist)
+                    used=int(used.sum()), per_view=used.sum(1).tolist(), history=hist, landmark_ids=ids,
+                    obs_weight=wts.numpy(), obs_sigma_px=sig_end.numpy())
     if not len(e) or res.residual_px["median"] > st.max_residual_px:
         raise RegistrationError(f"the landmark fit diverged: median reprojection error "
                                 f"{res.residual_px['median']:.1f} px is above the bound {st.max_residual_px} px. "
