@@ -47,8 +47,7 @@ from .fit import RegistrationError, _rodrigues
 
 @dataclass
 class RefineSettings:
-    rounds: int = 8  # contour matches found again on the current mesh, then L-BFGS
-    inner_iterations: int = 25  # L-BFGS iterations per round
+    rounds: int = 8  # contour matches found again on the current mesh, then Gauss-Newton steps
     foreground_threshold: float = 0.05  # code value (brightest channel) above which a pixel is the subject
     raster_scale: float = 0.5  # the coverage test rasterizes at this fraction of the frame size
     search_px: float = 20.0  # an outline point looks this far (full-resolution pixels) for the frame's edge
@@ -60,6 +59,9 @@ class RefineSettings:
     offset_sigma_cm: float = 0.25  # prior spread of a control point's offset
     max_offset_cm: float = 0.6  # offsets beyond this are penalised steeply
     smooth_sigma_cm: float = 0.05  # spread of the offset difference along a mesh edge
+    tangent_sigma_cm: float = 0.05  # prior spread of a control offset along the surface (sliding is invisible)
+    steps_per_round: int = 2  # Levenberg-Marquardt steps with the matches of a round
+    fit_pose: bool = True  # refine the similarity too
     border_rings: int = 3  # contour edges this close (in edges) to an open boundary are not used
     min_points: int = 200  # fewer outline points than this in all views: the images show no usable outline
 
@@ -110,20 +112,50 @@ def interior_edges(tris: np.ndarray, n_vertices: int, border_rings: int) -> tupl
     return edges[ok], faces[ok]
 
 
-def offset_basis(vertices: np.ndarray, spacing: float) -> np.ndarray:
-    """float32 [V, C]: normalised Gaussian weights of C farthest-point control points about `spacing` apart."""
-    V = len(vertices)
+def surface_distances(vertices: np.ndarray, tris: np.ndarray, sources: np.ndarray, radius: float) -> np.ndarray:
+    """float64 [S, V]: shortest path lengths along mesh edges from each source vertex (inf beyond `radius`).
+
+    Along the surface, not through space: the back of an ear is far from the head behind it, and the inside of
+    an eye socket is reached over the eyelid. Dijkstra per source, cut at the radius."""
+    import heapq
+
+    e = np.unique(np.sort(np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]]), 1), axis=0)
+    src = np.concatenate([e[:, 0], e[:, 1]])
+    dst = np.concatenate([e[:, 1], e[:, 0]])
+    order = np.argsort(src, kind="stable")
+    src, dst = src[order], dst[order]
+    length = np.linalg.norm(vertices[src] - vertices[dst], axis=1)
+    starts = np.searchsorted(src, np.arange(len(vertices) + 1))
+    nbr, ln, st_ = dst.tolist(), length.tolist(), starts.tolist()
+    out = np.full((len(sources), len(vertices)), np.inf)
+    for i, s0 in enumerate(np.asarray(sources).tolist()):
+        best = {s0: 0.0}
+        heap = [(0.0, s0)]
+        while heap:
+            dv, v = heapq.heappop(heap)
+            if dv > best[v]:
+                continue
+            for j in range(st_[v], st_[v + 1]):
+                u, du = nbr[j], dv + ln[j]
+                if du <= radius and du < best.get(u, np.inf):
+                    best[u] = du
+                    heapq.heappush(heap, (du, u))
+        out[i, list(best)] = list(best.values())
+    return out
+
+
+def offset_basis(vertices: np.ndarray, tris: np.ndarray, spacing: float) -> np.ndarray:
+    """float64 [V, C]: normalised Gaussian weights (of the surface distance) of C farthest-point control points
+    about `spacing` apart."""
     chosen = [int(np.argmin(vertices[:, 1]))]
     d = np.linalg.norm(vertices - vertices[chosen[0]], axis=1)
-    while d.max() > spacing and len(chosen) < V:
+    while d.max() > spacing and len(chosen) < len(vertices):
         k = int(np.argmax(d))
         chosen.append(k)
         d = np.minimum(d, np.linalg.norm(vertices - vertices[k], axis=1))
-    C = vertices[chosen]
-    d2 = ((vertices[:, None, :] - C[None]) ** 2).sum(-1)
-    w = np.exp(-0.5 * d2 / spacing ** 2)
-    w[d2 > (3 * spacing) ** 2] = 0.0
-    return (w / w.sum(1, keepdims=True)).astype(np.float32)
+    g = surface_distances(vertices, tris, np.asarray(chosen), 3 * spacing)
+    w = np.exp(-0.5 * (g.T / spacing) ** 2)
+    return w / np.maximum(w.sum(1, keepdims=True), 1e-300)
 
 
 def flipped_faces(tris: np.ndarray, before: np.ndarray, after: np.ndarray) -> int:
@@ -211,13 +243,45 @@ def outline_matches(verts: np.ndarray, tris: np.ndarray, edges: np.ndarray, face
 # ------------------------------------------------------------------------------------------- the refinement
 
 
+def _skew_columns(Y: np.ndarray) -> np.ndarray:
+    """[V*3, 3]: d(exp([r]x) Y) / dr at r = 0, i.e. column m is e_m x Y, flattened per vertex."""
+    out = np.zeros((len(Y), 3, 3))
+    for m in range(3):
+        e = np.zeros(3)
+        e[m] = 1.0
+        out[:, :, m] = np.cross(e, Y)
+    return out.reshape(-1, 3)
+
+
+def _point_residuals(cam_w2c: torch.Tensor, intr: torch.Tensor, sil: dict, lm: dict | None, sigma: float):
+    """The residual function of world points: silhouette points (one signed distance each), then landmarks (two)."""
+    def f(P):
+        n_s = len(sil["view"])
+
+        def proj(X, view):
+            pc = torch.einsum("nij,nj->ni", cam_w2c[view, :, :3], X) + cam_w2c[view, :, 3]
+            z = -pc[:, 2]
+            k = intr[view]
+            return torch.stack([k[:, 2] + k[:, 0] * pc[:, 0] / z, k[:, 3] - k[:, 1] * pc[:, 1] / z], 1)
+
+        r = [((proj(P[:n_s], sil["view"]) - sil["y"]) * sil["n"]).sum(1) * sil["w"] / sigma]
+        if lm is not None:
+            r.append(((proj(P[n_s:], lm["view"]) - lm["y"]) * lm["w"][:, None]).reshape(-1))
+        return torch.cat(r)
+    return f
+
+
 def refine_mesh(template, cams, images, fit, obs: np.ndarray | None = None, settings: RefineSettings | None = None,
                 fix_scale: bool = True, table=None, progress=None, cancel=None, log=None) -> RefineResult:
     """Refine an identity fit (fit.py's FitResult) against the frames' outlines and, weakly, the landmarks.
 
     images: per camera float [H, W, 3] code values (or [H, W], the brightest channel); obs float [F, L, 2] the
     landmarks the fit used (with `table`), or None to leave that term out. progress(i, n) after each round;
-    cancel: a threading.Event checked between rounds."""
+    cancel: a threading.Event checked between rounds.
+
+    Each round linearises all residuals (Gauss-Newton: the points' residual Jacobians, a sparse [N, 3V] matrix,
+    times the vertices' dense Jacobian in the unknowns) and takes Levenberg-Marquardt steps with the matches
+    fixed."""
     st = settings or RefineSettings()
     t_start = time.perf_counter()
     if len(images) != len(cams):
@@ -229,129 +293,182 @@ def refine_mesh(template, cams, images, fit, obs: np.ndarray | None = None, sett
             raise ValueError(f"refine: frame {i} is {b.shape[1]}x{b.shape[0]}, its camera {c.w}x{c.h}.")
     tris = _triangles(template)
     V0 = template.mesh.vertices
-    edges, faces = interior_edges(tris, len(V0), st.border_rings)
-    Wb = torch.tensor(offset_basis(V0, st.offset_spacing_cm), dtype=torch.float64)
-    und = np.unique(np.sort(np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]]), 1), axis=0)
-    e_i, e_j = torch.tensor(und[:, 0]), torch.tensor(und[:, 1])
+    nV = len(V0)
+    edges, faces = interior_edges(tris, nV, st.border_rings)
+    Wb = offset_basis(V0, tris, st.offset_spacing_cm)  # [V, C]
+    C = Wb.shape[1]
+    D = template.identities.astype(np.float64)  # [K, V, 3]
+    K = len(D)
 
-    dt = torch.float64
-    D = torch.tensor(template.identities, dtype=torch.float32).reshape(len(template.identities), -1).to(dt)
-    V0t = torch.tensor(V0, dtype=dt)
-    R0 = torch.tensor(fit.rotation, dtype=dt)
-    t0 = torch.tensor(fit.translation, dtype=dt)
-    w0 = torch.tensor(fit.weights, dtype=dt)
-    s0 = float(fit.scale)
-    K, C = D.shape[0], Wb.shape[1]
-    x = {"rot": torch.zeros(3, dtype=dt), "trans": torch.zeros(3, dtype=dt), "logs": torch.zeros(1, dtype=dt),
-         "w": w0.clone(), "c": torch.zeros(C, 3, dtype=dt)}
-    free = [x[k] for k in ("rot", "trans", "w", "c")] + ([] if fix_scale else [x["logs"]])
-    for p in free:
-        p.requires_grad_(True)
+    # unknowns: pose (3 rotation, 3 translation, 1 log scale), K identity weights, C x 3 control offsets
+    R, t, s, w = fit.rotation.copy(), fit.translation.copy(), float(fit.scale), fit.weights.astype(np.float64).copy()
+    c = np.zeros((C, 3))
+    start_local = V0 + np.tensordot(w, D, axes=1)
+    vn = np.zeros_like(start_local)
+    vn[template.mesh.corner_v] = template.mesh.with_vertices(start_local).corner_normals
+    vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
+    n_pose = 7
+    P = n_pose + K + 3 * C
+    free = np.ones(P, bool)
+    if not st.fit_pose:
+        free[:n_pose] = False
+    if fix_scale:
+        free[6] = False
+
+    # the quadratic priors (constant Hessian): identity, control offsets (normal and tangential spread),
+    # differences of the vertex offsets along mesh edges
+    Hp = np.zeros((P, P))
+    Hp[n_pose:n_pose + K, n_pose:n_pose + K] = st.identity_weight * np.eye(K)
+    ctrl_n = Wb.T @ vn
+    ctrl_n /= np.maximum(np.linalg.norm(ctrl_n, axis=1, keepdims=True), 1e-12)
+    blk = (np.einsum("ci,cj->cij", ctrl_n, ctrl_n) / st.offset_sigma_cm ** 2
+           + (np.eye(3)[None] - np.einsum("ci,cj->cij", ctrl_n, ctrl_n)) / st.tangent_sigma_cm ** 2)
+    und = np.unique(np.sort(np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]]), 1), axis=0)
+    IW = Wb[und[:, 0]] - Wb[und[:, 1]]
+    Hs = IW.T @ IW / st.smooth_sigma_cm ** 2  # [C, C], the same for each coordinate
+    oc = n_pose + K
+    Hc = np.kron(Hs, np.eye(3))
+    for i in range(C):
+        Hc[3 * i:3 * i + 3, 3 * i:3 * i + 3] += blk[i]
+    Hp[oc:, oc:] = Hc
+
+    def prior_cost(w, c):
+        cf = c.reshape(-1)
+        return float(st.identity_weight * w @ w + cf @ Hc @ cf)
 
     def local(w, c):
-        return V0t + (w @ D).reshape(-1, 3) + Wb @ c
+        return V0 + np.tensordot(w, D, axes=1) + Wb @ c
 
-    def world(x):
-        R = _rodrigues(x["rot"]) @ R0
-        return s0 * torch.exp(x["logs"]) * local(x["w"], x["c"]) @ R.T + t0 + x["trans"]
-
-    w2c = torch.tensor(np.stack([c.w2c[:3] for c in cams]), dtype=dt)
-    intr = torch.tensor([[c.fl_x, c.fl_y, c.cx, c.cy] for c in cams], dtype=dt)
-
-    def project(X, view):
-        pc = torch.einsum("nij,nj->ni", w2c[view, :, :3], X) + w2c[view, :, 3]
-        z = -pc[:, 2]
-        k = intr[view]
-        return torch.stack([k[:, 2] + k[:, 0] * pc[:, 0] / z, k[:, 3] - k[:, 1] * pc[:, 1] / z], 1)
+    w2c = torch.tensor(np.stack([cm.w2c[:3] for cm in cams]), dtype=torch.float64)
+    intr = torch.tensor([[cm.fl_x, cm.fl_y, cm.cx, cm.cy] for cm in cams], dtype=torch.float64)
 
     lm = None
+    lm_v = lm_a = np.zeros((0, 3))
     if obs is not None and table is not None and fit.landmark_ids is not None and st.landmark_weight > 0:
         ids = fit.landmark_ids
         wts = fit.obs_weight * st.landmark_weight
         fv, lv = np.nonzero(wts > 0)
-        lm = {"view": torch.tensor(fv), "vtx": torch.tensor(table.vertex[ids][lv]),
-              "bary": torch.tensor(table.bary[ids][lv], dtype=dt), "y": torch.tensor(obs[fv, ids[lv]], dtype=dt),
-              "w": torch.tensor(np.sqrt(wts[fv, lv]) / fit.obs_sigma_px[fv, lv], dtype=dt)}
+        lm_v, lm_a = table.vertex[ids][lv], table.bary[ids][lv]
+        lm = {"view": torch.tensor(fv), "y": torch.tensor(obs[fv, ids[lv]], dtype=torch.float64),
+              "w": torch.tensor(np.sqrt(wts[fv, lv]) / fit.obs_sigma_px[fv, lv], dtype=torch.float64)}
 
-    def round_matches(verts):
+    def matches(X):
         out = []
         for i, cam in enumerate(cams):
-            e, t, nrm, target = outline_matches(verts, tris, edges, faces, cam, bright[i], st)
-            out.append((np.full(len(e), i), e, t, nrm, target))
-        v, e, t, nrm, target = (np.concatenate(a) for a in zip(*out))
-        return {"view": torch.tensor(v), "e0": torch.tensor(e[:, 0]), "e1": torch.tensor(e[:, 1]),
-                "t": torch.tensor(t, dtype=dt), "n": torch.tensor(nrm, dtype=dt), "y": torch.tensor(target, dtype=dt)}
+            e, tt, nrm, target = outline_matches(X, tris, edges, faces, cam, bright[i], st)
+            out.append((np.full(len(e), i), e, tt, nrm, target))
+        v, e, tt, nrm, target = (np.concatenate(a) for a in zip(*out))
+        verts = np.concatenate([e, e[:, :1]], 1)
+        alpha = np.stack([1 - tt, tt, np.zeros_like(tt)], 1)
+        return {"view": torch.tensor(v), "n": torch.tensor(nrm), "y": torch.tensor(target)}, verts, alpha
 
-    def sil_residual(X, m):
-        P = (1 - m["t"])[:, None] * X[m["e0"]] + m["t"][:, None] * X[m["e1"]]
-        return ((project(P, m["view"]) - m["y"]) * m["n"]).sum(1) / st.silhouette_sigma_px
-
-    def energy(x, m, hub):
-        X = world(x)
-        r = sil_residual(X, m) * hub
-        E = (r * r).sum()
-        if lm is not None:
-            P = (lm["bary"][:, :, None] * X[lm["vtx"]]).sum(1)
-            rl = (project(P, lm["view"]) - lm["y"]) * lm["w"][:, None]
-            E = E + (rl * rl).sum()
-        E = E + st.identity_weight * (x["w"] * x["w"]).sum()
-        d = Wb @ x["c"]
-        E = E + ((x["c"] / st.offset_sigma_cm) ** 2).sum()
-        E = E + (((d[e_i] - d[e_j]) / st.smooth_sigma_cm) ** 2).sum()
-        over = torch.relu(torch.linalg.norm(d, dim=1) - st.max_offset_cm)
-        return E + 1e4 * (over * over).sum()
+    def points(X, verts, alpha):
+        return (alpha[:, :, None] * X[verts]).sum(1)
 
     timings = {"match_s": 0.0, "solve_s": 0.0}
-    hist, first = [], None
+    hist, first, lam = [], None, 1e-3
     for rnd in range(st.rounds):
         check_cancel(cancel)
-        t = time.perf_counter()
-        with torch.no_grad():
-            verts = world(x).numpy()
-        m = round_matches(verts)
-        timings["match_s"] += time.perf_counter() - t
-        n_pts = len(m["t"])
-        if n_pts < st.min_points:
-            raise RegistrationError(f"the frames show only {n_pts} points of the face's outline (need "
+        tm = time.perf_counter()
+        Y = s * local(w, c) @ R.T
+        X = Y + t
+        sil, sv, sa = matches(X)
+        timings["match_s"] += time.perf_counter() - tm
+        n_s = len(sv)
+        if n_s < st.min_points:
+            raise RegistrationError(f"the frames show only {n_s} points of the face's outline (need "
                                     f"{st.min_points}): the refinement needs the face against a dark background. "
                                     "Fix: film in a dim room with the flash on, or run with --no-refine.")
-        t = time.perf_counter()
+        tm = time.perf_counter()
+        pv, pa = np.concatenate([sv, lm_v]), np.concatenate([sa, lm_a])
+        # Huber weights of the outline residuals for this round (IRLS)
+        sil["w"] = torch.ones(n_s, dtype=torch.float64)
+        f = _point_residuals(w2c, intr, sil, lm, st.silhouette_sigma_px)
+        Pt = torch.tensor(points(X, pv, pa))
         with torch.no_grad():
-            r0 = sil_residual(world(x), m).abs()
-            hub = torch.sqrt(torch.where(r0 <= st.huber, torch.ones_like(r0), st.huber / r0.clamp_min(1e-12)))
+            r_abs = f(Pt)[:n_s].abs()
+            sil["w"] = torch.sqrt(torch.where(r_abs <= st.huber, torch.ones_like(r_abs), st.huber / r_abs))
         if first is None:
-            first = r0.numpy() * st.silhouette_sigma_px
-        opt = torch.optim.LBFGS(free, lr=1.0, max_iter=st.inner_iterations, history_size=20,
-                                line_search_fn="strong_wolfe")
+            first = r_abs.numpy() * st.silhouette_sigma_px
+        # dense Jacobian of the vertices in the unknowns, [3V, P]
+        M = np.zeros((nV * 3, P))
+        M[:, 0:3] = _skew_columns(Y)
+        M[:, 3:6] = np.tile(np.eye(3), (nV, 1))
+        M[:, 6] = Y.reshape(-1)
+        M[:, n_pose:oc] = np.einsum("ij,kvj->vik", s * R, D).reshape(nV * 3, K)
+        M[:, oc:] = np.einsum("ij,vc->vicj", s * R, Wb).reshape(nV * 3, 3 * C)
+        Mt = torch.tensor(M)
 
-        def closure():
-            opt.zero_grad()
-            E = energy(x, m, hub)
-            E.backward()
-            return E
+        def cost_at(R_, t_, s_, w_, c_):
+            X_ = s_ * local(w_, c_) @ R_.T + t_
+            with torch.no_grad():
+                r_ = f(torch.tensor(points(X_, pv, pa)))
+            return float(r_ @ r_) + prior_cost(w_, c_)
 
-        E = float(opt.step(closure))
-        timings["solve_s"] += time.perf_counter() - t
-        med = float(np.median(r0.numpy())) * st.silhouette_sigma_px
-        hist.append({"points": n_pts, "median_px": med, "energy": E})
+        for _ in range(st.steps_per_round):
+            with torch.no_grad():
+                r = f(Pt)
+            # per point, the residuals' gradients in its world position (3 forward-mode passes)
+            g = torch.stack([torch.func.jvp(f, (Pt,), (torch.zeros_like(Pt).index_fill_(1, torch.tensor([k]), 1.0),))[1]
+                             for k in range(3)], 1)  # [R, 3]
+            row_pt = np.concatenate([np.arange(n_s), n_s + np.repeat(np.arange(len(lm_v)), 2)])
+            rows = np.repeat(np.arange(len(r)), 9)
+            cols = (3 * pv[row_pt][:, :, None] + np.arange(3)[None, None]).reshape(-1)
+            vals = (torch.tensor(pa[row_pt])[:, :, None] * g[:, None, :]).reshape(-1)
+            G = torch.sparse_coo_tensor(torch.tensor(np.stack([rows, cols])), vals, (len(r), nV * 3))
+            J = torch.sparse.mm(G, Mt).numpy()
+            rn = r.numpy()
+            H = J.T @ J + Hp
+            theta = np.concatenate([np.zeros(n_pose), w, c.reshape(-1)])
+            grad = J.T @ rn + Hp @ theta
+            cost = float(rn @ rn) + prior_cost(w, c)
+            Hf, gf = H[np.ix_(free, free)], grad[free]
+            accepted = False
+            for _ in range(6):
+                delta = np.zeros(P)
+                delta[free] = np.linalg.solve(Hf + lam * np.diag(np.diag(Hf) + 1e-9), -gf)
+                R_n = _rotation(delta[0:3]) @ R
+                t_n = t + delta[3:6] + (np.zeros(3))
+                s_n = s * float(np.exp(delta[6]))
+                w_n = w + delta[n_pose:oc]
+                c_n = np.clip(c + delta[oc:].reshape(C, 3), -st.max_offset_cm, st.max_offset_cm)
+                # the rotation turns the mesh about the world origin (Y = X - t), so t stays as it is
+                if cost_at(R_n, t_n, s_n, w_n, c_n) < cost:
+                    R, t, s, w, c = R_n, t_n, s_n, w_n, c_n
+                    lam = max(lam / 3, 1e-7)
+                    accepted = True
+                    break
+                lam *= 4
+            if not accepted:
+                break
+            Y = s * local(w, c) @ R.T
+            Pt = torch.tensor(points(Y + t, pv, pa))
+            M[:, 0:3] = _skew_columns(Y)
+            M[:, 6] = Y.reshape(-1)
+            M[:, n_pose:oc] = np.einsum("ij,kvj->vik", s * R, D).reshape(nV * 3, K)
+            M[:, oc:] = np.einsum("ij,vc->vicj", s * R, Wb).reshape(nV * 3, 3 * C)
+            Mt = torch.tensor(M)
+        timings["solve_s"] += time.perf_counter() - tm
+        med = float(np.median(r_abs.numpy())) * st.silhouette_sigma_px
+        hist.append({"points": n_s, "median_px": med})
         if log:
-            log(f"  refine round {rnd + 1}/{st.rounds}: {n_pts} outline points, median {med:.2f} px")
+            log(f"  refine round {rnd + 1}/{st.rounds}: {n_s} outline points, median {med:.2f} px")
         if progress is not None:
             progress(rnd + 1, st.rounds)
 
+    X = s * local(w, c) @ R.T + t
+    sil, sv, sa = matches(X)
+    sil["w"] = torch.ones(len(sv), dtype=torch.float64)
     with torch.no_grad():
-        X = world(x)
-        m = round_matches(X.numpy())
-        last = sil_residual(X, m).abs().numpy() * st.silhouette_sigma_px
-        R = (_rodrigues(x["rot"]) @ R0).numpy()
-        s = s0 * float(torch.exp(x["logs"]))
-        res = RefineResult(vertices=X.numpy().copy(), weights=x["w"].detach().numpy().copy(),
-                           offsets_cm=(Wb @ x["c"]).detach().numpy().copy(), rotation=R,
-                           translation=(t0 + x["trans"]).detach().numpy().copy(), scale=s, points=hist,
-                           silhouette_px={"before_median": float(np.median(first)),
-                                          "before_p90": float(np.percentile(first, 90)),
-                                          "after_median": float(np.median(last)),
-                                          "after_p90": float(np.percentile(last, 90))})
+        last = _point_residuals(w2c, intr, sil, None, 1.0)(torch.tensor(points(X, sv, sa))).abs().numpy()
+    res = RefineResult(vertices=X, weights=w, offsets_cm=Wb @ c, rotation=R, translation=t, scale=s, points=hist,
+                       silhouette_px={"before_median": float(np.median(first)),
+                                      "before_p90": float(np.percentile(first, 90)),
+                                      "after_median": float(np.median(last)), "after_p90": float(np.percentile(last, 90))})
     timings["total_s"] = time.perf_counter() - t_start
     res.timings = timings
     return res
+
+
+def _rotation(r: np.ndarray) -> np.ndarray:
+    return _rodrigues(torch.tensor(r, dtype=torch.float64)).numpy()
