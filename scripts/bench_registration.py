@@ -7,6 +7,7 @@ within 2 cm of a landmark, where the reconstruction's pixels mostly are).
 
     python scripts/bench_registration.py --mode detector   # MediaPipe on the renders (needs the capture extra)
     python scripts/bench_registration.py --mode projected  # table points of the true mesh + noise + outliers
+    python scripts/bench_registration.py --mode detector --refine   # then the refinement (refine.py), before/after
 """
 
 from __future__ import annotations
@@ -43,6 +44,8 @@ def main() -> None:
     ap.add_argument("--identity-weight", type=float, nargs="+", default=None,
                     help="default: 1 for projected (the Bayesian weight there), the shipped default for detector")
     ap.add_argument("--free-scale", action="store_true", help="also fit the scale (as for SfM cameras)")
+    ap.add_argument("--refine", action="store_true", help="also refine each fit against the frames (refine.py)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=None, help="identity seeds (default: 0..identities-1)")
     a = ap.parse_args()
     a.identity_weight = a.identity_weight or [1.0 if a.mode == "projected" else FitSettings.identity_weight]
     template, table = load_template(), load_table()
@@ -51,14 +54,19 @@ def main() -> None:
         from dora_face.core.registration.landmarks import Detector
 
         det = Detector()
+    from dora_face.core.registration.refine import flipped_faces, refine_mesh
+
     rows = {lam: [] for lam in a.identity_weight}
-    for seed in range(a.identities):
+    refined = {lam: [] for lam in a.identity_weight}
+    tris = template.mesh.corner_v[template.mesh.triangle_corners]
+    for seed in (a.seeds if a.seeds is not None else range(a.identities)):
         rng = np.random.default_rng(seed)
         mesh = template.random_identity(rng)
         cams = phone_sweep(a.views, face_centre(template, mesh), rng, a.width, a.height)
         t0 = time.perf_counter()
-        if det is not None:
+        if det is not None or a.refine:
             images, _ = render_capture_images(mesh, cams, ground_truth_maps(template, 256, seed), random_lighting(rng))
+        if det is not None:
             lms = [det(img) for img in images]
             mask = np.array([[lm is not None] * 478 for lm in lms])
             obs = np.stack([lm if lm is not None else np.zeros((478, 2)) for lm in lms])
@@ -90,9 +98,20 @@ def main() -> None:
                   f"p95 {fp95:.2f} | scale {res.scale:.4f} | residual median {res.residual_px['median']:.2f} px | "
                   f"frames with a face {int(mask.any(1).sum())}/{a.views} | landmarks {t_lm:.1f} s, fit "
                   f"{time.perf_counter() - t0:.1f} s", flush=True)
-    for lam, r in rows.items():
+            if a.refine:
+                t0 = time.perf_counter()
+                ref = refine_mesh(template, cams, images, res, obs, fix_scale=not a.free_scale, table=tab)
+                verts = ref.vertices / ref.scale if a.free_scale else ref.vertices
+                m, p95, fm, fp95 = errors(template, table, verts, mesh.vertices)
+                refined[lam].append((m, p95, fm, fp95, e0.mean()))
+                print(f"seed {seed} lambda {lam} refined: face region mean {m:.2f} mm p95 {p95:.2f} mm | front mean "
+                      f"{fm:.2f} p95 {fp95:.2f} | outline median {ref.silhouette_px['before_median']:.2f} -> "
+                      f"{ref.silhouette_px['after_median']:.2f} px | flipped triangles "
+                      f"{flipped_faces(tris, res.vertices, ref.vertices)} | refine {time.perf_counter() - t0:.1f} s",
+                      flush=True)
+    for lam, r in list(rows.items()) + [(f"{k} refined", v) for k, v in refined.items() if v]:
         r = np.asarray(r)
-        print(f"== {a.mode}, lambda {lam}, {a.identities} identities, {a.views} views {a.width}x{a.height}: face region "
+        print(f"== {a.mode}, lambda {lam}, {len(r)} identities, {a.views} views {a.width}x{a.height}: face region "
               f"mean {r[:, 0].mean():.2f} mm, p95 {r[:, 1].mean():.2f} mm; front mean {r[:, 2].mean():.2f}, "
               f"p95 {r[:, 3].mean():.2f} (the mean template in the true pose: {r[:, 4].mean():.2f} mm mean)")
 

@@ -115,16 +115,23 @@ def _cmd_register(args: argparse.Namespace) -> int:
 
     check_capture_frames(args.capture)
     cfg = RegisterConfig(capture=args.capture, landmarks=args.landmarks, ipd_mm=args.ipd, keep_scale=args.keep_scale,
-                         masks=not args.no_masks, identity_weight=args.identity_weight, ict_dir=args.ict_dir)
-    rep = register(cfg)
+                         masks=not args.no_masks, refine=not args.no_refine, identity_weight=args.identity_weight,
+                         ict_dir=args.ict_dir)
+    with _StageBars() as bars:
+        rep = register(cfg, log=bars.write, progress=bars.update)
     t = rep["timings"]
     print(f"registered {args.capture / 'mesh.obj'}: {rep['frames'] - len(rep['frames_without_face'])}/{rep['frames']} "
           f"frames with a face, {rep['frames_used']} used (face within 45 deg), {rep['observations_used']} landmark "
           "observations, reprojection error median "
           f"{rep['residual_px']['median']:.2f} px (p90 {rep['residual_px']['p90']:.2f}); scale x{rep['scale_applied']:.4g} "
           f"{rep['scale_source']}; eye distance {rep['eye_distance_mm']:.1f} mm")
-    print(f"timings: landmarks {t['landmarks_s']:.1f} s, fit {t['fit_s']:.1f} s, masks {t['masks_s']:.1f} s, "
-          f"total {t['total_s']:.1f} s")
+    if rep["refine"] is not None:
+        o = rep["refine"]["outline_px"]
+        print(f"refined beyond the identity model: outline error median {o['before_median']:.2f} -> "
+              f"{o['after_median']:.2f} px (p90 {o['before_p90']:.2f} -> {o['after_p90']:.2f}), largest offset "
+              f"{rep['refine']['max_offset_mm']:.1f} mm")
+    print(f"timings: landmarks {t['landmarks_s']:.1f} s, fit {t['fit_s']:.1f} s, refine {t.get('refine_s', 0):.1f} s, "
+          f"masks {t['masks_s']:.1f} s, total {t['total_s']:.1f} s")
     return 0
 
 
@@ -141,6 +148,8 @@ def add_commands(sub) -> None:
     r.add_argument("--keep-scale", action="store_true", help="the cameras are metric (cm): fit no scale")
     r.add_argument("--no-masks", action="store_true", help="write no mask/ (the reconstruction then uses every "
                                                           "pixel the mesh covers)")
+    r.add_argument("--no-refine", action="store_true", help="keep the identity fit: no refinement against the "
+                                                           "frames' outlines (which assumes a dark background)")
     r.add_argument("--identity-weight", type=float, default=FitSettings.identity_weight,
                    help="regularisation of the identity coefficients (1: their Gaussian prior)")
     r.add_argument("--ict-dir", type=Path, default=None, help="ICT template folder (default: $DORA_ICT_DIR)")

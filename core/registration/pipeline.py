@@ -106,7 +106,8 @@ def capture_from_video(cfg: CaptureConfig, progress=None, cancel=None, log=print
         t = time.perf_counter()
         report("register", 0, 1, "fitting the face")
         reg = register(RegisterConfig(capture=stage_dir, ipd_mm=cfg.ipd_mm, keep_scale=cfg.ipd_mm is None,
-                                      ict_dir=cfg.ict_dir), log=lambda m: report("register", 0, 1, m.strip()))
+                                      ict_dir=cfg.ict_dir), log=lambda m: report("register", 0, 1, m.strip()),
+                       progress=lambda st, i, n: report("register", i, n, st), cancel=cancel)
         timings["register_s"] = time.perf_counter() - t
 
         report("lighting", 0, 1)

@@ -54,7 +54,7 @@ class RefineSettings:
     silhouette_sigma_px: float = 1.0
     huber: float = 2.0  # in units of sigma
     landmark_weight: float = 0.05  # multiplies the identity fit's landmark terms
-    identity_weight: float = 1.0  # the Gaussian prior on the identity coefficients
+    identity_weight: float = 10.0  # the Gaussian prior on the identity coefficients (fit.py's weight)
     offset_spacing_cm: float = 1.2  # control points of the offset field, about this far apart
     offset_sigma_cm: float = 0.25  # prior spread of a control point's offset
     max_offset_cm: float = 0.6  # offsets beyond this are penalised steeply
@@ -243,14 +243,27 @@ def outline_matches(verts: np.ndarray, tris: np.ndarray, edges: np.ndarray, face
 # ------------------------------------------------------------------------------------------- the refinement
 
 
-def _skew_columns(Y: np.ndarray) -> np.ndarray:
-    """[V*3, 3]: d(exp([r]x) Y) / dr at r = 0, i.e. column m is e_m x Y, flattened per vertex."""
-    out = np.zeros((len(Y), 3, 3))
-    for m in range(3):
-        e = np.zeros(3)
-        e[m] = 1.0
-        out[:, :, m] = np.cross(e, Y)
-    return out.reshape(-1, 3)
+def _jacobian(f, Pt: torch.Tensor, t: np.ndarray, sR: np.ndarray, verts: np.ndarray, alpha: np.ndarray,
+              row_pt: np.ndarray, Dflat: torch.Tensor, Wb: torch.Tensor, nV: int) -> np.ndarray:
+    """d residuals / d unknowns, [R, 7 + K + 3C], for residuals f of world points Pt [N, 3].
+
+    A point is sum_j alpha_j X[v_j] with X = s R (V0 + D w + Wb c) + t, so with g = d r / d P (three
+    forward-mode passes) the columns are: rotation (P - t) x g, translation g, log scale g . (P - t), identity
+    (sparse rows of g s R at the point's vertices) @ D, offsets (alpha-weighted rows of Wb) outer (g s R)."""
+    eye = torch.eye(3, dtype=Pt.dtype)
+    g = torch.stack([torch.func.jvp(f, (Pt,), (eye[k].expand_as(Pt),))[1] for k in range(3)], 1)  # [R, 3]
+    Q = Pt[row_pt] - torch.tensor(t)
+    gl = g @ torch.tensor(sR)  # gradients in the template frame
+    n_r = len(g)
+    rows = torch.tensor(np.repeat(np.arange(n_r), 9))
+    cols = torch.tensor((3 * verts[:, :, None] + np.arange(3)[None, None]).reshape(-1))
+    vals = (torch.tensor(alpha)[:, :, None] * gl[:, None, :]).reshape(-1)
+    J_w = torch.sparse.mm(torch.sparse_coo_tensor(torch.stack([rows, cols]), vals, (n_r, nV * 3)), Dflat)
+    A = torch.sparse_coo_tensor(torch.stack([torch.tensor(np.repeat(np.arange(n_r), 3)), torch.tensor(verts.reshape(-1))]),
+                                torch.tensor(alpha.reshape(-1)), (n_r, nV))
+    J_c = (torch.sparse.mm(A, Wb)[:, :, None] * gl[:, None, :]).reshape(n_r, -1)
+    J = torch.cat([torch.linalg.cross(Q, g), g, (g * Q).sum(1, keepdim=True), J_w, J_c], 1)
+    return J.numpy()
 
 
 def _point_residuals(cam_w2c: torch.Tensor, intr: torch.Tensor, sil: dict, lm: dict | None, sigma: float):
@@ -339,6 +352,8 @@ def refine_mesh(template, cams, images, fit, obs: np.ndarray | None = None, sett
     def local(w, c):
         return V0 + np.tensordot(w, D, axes=1) + Wb @ c
 
+    Dflat = torch.tensor(D.transpose(1, 2, 0).reshape(nV * 3, K))  # [3V, K]
+    Wbt = torch.tensor(Wb)
     w2c = torch.tensor(np.stack([cm.w2c[:3] for cm in cams]), dtype=torch.float64)
     intr = torch.tensor([[cm.fl_x, cm.fl_y, cm.cx, cm.cy] for cm in cams], dtype=torch.float64)
 
@@ -390,14 +405,7 @@ def refine_mesh(template, cams, images, fit, obs: np.ndarray | None = None, sett
             sil["w"] = torch.sqrt(torch.where(r_abs <= st.huber, torch.ones_like(r_abs), st.huber / r_abs))
         if first is None:
             first = r_abs.numpy() * st.silhouette_sigma_px
-        # dense Jacobian of the vertices in the unknowns, [3V, P]
-        M = np.zeros((nV * 3, P))
-        M[:, 0:3] = _skew_columns(Y)
-        M[:, 3:6] = np.tile(np.eye(3), (nV, 1))
-        M[:, 6] = Y.reshape(-1)
-        M[:, n_pose:oc] = np.einsum("ij,kvj->vik", s * R, D).reshape(nV * 3, K)
-        M[:, oc:] = np.einsum("ij,vc->vicj", s * R, Wb).reshape(nV * 3, 3 * C)
-        Mt = torch.tensor(M)
+        row_pt = np.concatenate([np.arange(n_s), n_s + np.repeat(np.arange(len(lm_v)), 2)])
 
         def cost_at(R_, t_, s_, w_, c_):
             X_ = s_ * local(w_, c_) @ R_.T + t_
@@ -408,15 +416,7 @@ def refine_mesh(template, cams, images, fit, obs: np.ndarray | None = None, sett
         for _ in range(st.steps_per_round):
             with torch.no_grad():
                 r = f(Pt)
-            # per point, the residuals' gradients in its world position (3 forward-mode passes)
-            g = torch.stack([torch.func.jvp(f, (Pt,), (torch.zeros_like(Pt).index_fill_(1, torch.tensor([k]), 1.0),))[1]
-                             for k in range(3)], 1)  # [R, 3]
-            row_pt = np.concatenate([np.arange(n_s), n_s + np.repeat(np.arange(len(lm_v)), 2)])
-            rows = np.repeat(np.arange(len(r)), 9)
-            cols = (3 * pv[row_pt][:, :, None] + np.arange(3)[None, None]).reshape(-1)
-            vals = (torch.tensor(pa[row_pt])[:, :, None] * g[:, None, :]).reshape(-1)
-            G = torch.sparse_coo_tensor(torch.tensor(np.stack([rows, cols])), vals, (len(r), nV * 3))
-            J = torch.sparse.mm(G, Mt).numpy()
+            J = _jacobian(f, Pt, t, s * R, pv[row_pt], pa[row_pt], row_pt, Dflat, Wbt, nV)
             rn = r.numpy()
             H = J.T @ J + Hp
             theta = np.concatenate([np.zeros(n_pose), w, c.reshape(-1)])
@@ -441,13 +441,7 @@ def refine_mesh(template, cams, images, fit, obs: np.ndarray | None = None, sett
                 lam *= 4
             if not accepted:
                 break
-            Y = s * local(w, c) @ R.T
-            Pt = torch.tensor(points(Y + t, pv, pa))
-            M[:, 0:3] = _skew_columns(Y)
-            M[:, 6] = Y.reshape(-1)
-            M[:, n_pose:oc] = np.einsum("ij,kvj->vik", s * R, D).reshape(nV * 3, K)
-            M[:, oc:] = np.einsum("ij,vc->vicj", s * R, Wb).reshape(nV * 3, 3 * C)
-            Mt = torch.tensor(M)
+            Pt = torch.tensor(points(s * local(w, c) @ R.T + t, pv, pa))
         timings["solve_s"] += time.perf_counter() - tm
         med = float(np.median(r_abs.numpy())) * st.silhouette_sigma_px
         hist.append({"points": n_s, "median_px": med})

@@ -1,4 +1,4 @@
-"""`dora register CAPTURE`: landmarks -> robust identity fit -> metric scale -> mesh.obj + mask/.
+"""`dora register CAPTURE`: landmarks -> robust identity fit -> refinement (refine.py) -> metric scale -> mesh.obj + mask/.
 
 Writes into the capture folder: mesh.obj (ICT topology and UVs), mask/<frame> per frame,
 landmarks.json (the detector's output, reused by later runs) and registration.json (settings, residuals,
@@ -8,6 +8,7 @@ to scale), transforms.json is rewritten with the camera positions scaled, so cam
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -15,8 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from ..capture import load_capture
-from ..errors import CaptureError, SettingsError
-from ..fileio import read_json, write_json
+from ..errors import CaptureError, SettingsError, check_cancel
+from ..fileio import read_image, read_json, write_json
 from ..mesh import load_template, write_obj
 from .correspondence import load_table
 from .fit import FitSettings, RegistrationError, fit_identity
@@ -32,6 +33,7 @@ class RegisterConfig:
     ipd_mm: float | None = None  # measured inter-pupillary distance; sets the metric scale
     keep_scale: bool = False  # the cameras are metric (centimetres): no scale is fitted
     masks: bool = True
+    refine: bool = True  # refine the identity fit against the frames' outlines (refine.py); --no-refine skips it
     identity_weight: float = FitSettings.identity_weight
     ict_dir: Path | None = None
 
@@ -58,7 +60,8 @@ def _landmark_arrays(capture, lms: dict, source: Path | str) -> tuple[np.ndarray
     return obs, mask, missing
 
 
-def register(cfg: RegisterConfig, log=print) -> dict:
+def register(cfg: RegisterConfig, log=print, progress=None, cancel=None) -> dict:
+    """progress(stage, i, n) during the refinement and the masks; cancel: a threading.Event checked between steps."""
     t_start = time.perf_counter()
     timings = {}
     folder = Path(cfg.capture)
@@ -91,6 +94,22 @@ def register(cfg: RegisterConfig, log=print) -> dict:
     st = FitSettings(fix_scale=cfg.keep_scale, identity_weight=cfg.identity_weight)
     res = fit_identity(template, table, [f.camera for f in cap.frames], obs, mask, st)
     timings["fit_s"] = time.perf_counter() - t
+    check_cancel(cancel)
+
+    refined = None
+    if cfg.refine:
+        from .refine import RefineSettings, refine_mesh
+
+        t = time.perf_counter()
+        images = [read_image(f.image_path) for f in cap.frames]
+        rst = RefineSettings()
+        refined = refine_mesh(template, [f.camera for f in cap.frames], images, res, obs, rst, fix_scale=cfg.keep_scale,
+                              table=table, cancel=cancel, log=log,
+                              progress=None if progress is None else lambda i, n: progress("refine", i, n))
+        del images
+        res = dataclasses.replace(res, vertices=refined.vertices, scale=refined.scale, weights=refined.weights,
+                                  rotation=refined.rotation, translation=refined.translation)
+        timings["refine_s"] = time.perf_counter() - t
 
     # metric scale: world units become centimetres (the template's)
     if cfg.keep_scale:
@@ -119,7 +138,9 @@ def register(cfg: RegisterConfig, log=print) -> dict:
     if cfg.masks:
         from .masks import skin_masks, write_masks
 
-        write_masks(folder, cap.frames, skin_masks(template, mesh, [f.camera for f in cap.frames]))
+        write_masks(folder, cap.frames, skin_masks(template, mesh, [f.camera for f in cap.frames],
+                                                   progress=None if progress is None else
+                                                   lambda i, n: (check_cancel(cancel), progress("masks", i, n))))
     timings["masks_s"] = time.perf_counter() - t
     timings["total_s"] = time.perf_counter() - t_start
     a, b = eye_centres(template, verts)
@@ -130,6 +151,10 @@ def register(cfg: RegisterConfig, log=print) -> dict:
         "eye_distance_mm": float(10 * np.linalg.norm(a - b)), "identity_weights": res.weights.round(4).tolist(),
         "settings": {k2: (str(v) if isinstance(v, Path) else v) for k2, v in asdict(cfg).items()},
         "fit_settings": asdict(st), "timings": timings,
+        "refine": None if refined is None else {
+            "outline_px": refined.silhouette_px, "rounds": refined.points,
+            "max_offset_mm": float(10 * np.linalg.norm(refined.offsets_cm, axis=1).max()),
+            "settings": asdict(rst)},
     }
     write_json(folder / "registration.json", report)
     return report
