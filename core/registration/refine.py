@@ -47,7 +47,8 @@ from .fit import RegistrationError, _rodrigues
 
 @dataclass
 class RefineSettings:
-    rounds: int = 8  # contour matches found again on the current mesh, then Gauss-Newton steps
+    rounds: int = 2  # contour matches found again on the current mesh, then Gauss-Newton steps (more rounds fit
+    # the outline closer but not the shape: 4 rounds gave 1.47 mm mean on the bench, 2 rounds 1.41)
     foreground_threshold: float = 0.05  # code value (brightest channel) above which a pixel is the subject
     raster_scale: float = 0.5  # the coverage test rasterizes at this fraction of the frame size
     search_px: float = 20.0  # an outline point looks this far (full-resolution pixels) for the frame's edge
@@ -258,9 +259,9 @@ def _jacobian(f, Pt: torch.Tensor, t: np.ndarray, sR: np.ndarray, verts: np.ndar
     rows = torch.tensor(np.repeat(np.arange(n_r), 9))
     cols = torch.tensor((3 * verts[:, :, None] + np.arange(3)[None, None]).reshape(-1))
     vals = (torch.tensor(alpha)[:, :, None] * gl[:, None, :]).reshape(-1)
-    J_w = torch.sparse.mm(torch.sparse_coo_tensor(torch.stack([rows, cols]), vals, (n_r, nV * 3)), Dflat)
+    J_w = torch.sparse.mm(torch.sparse_coo_tensor(torch.stack([rows, cols]), vals, (n_r, nV * 3), check_invariants=False), Dflat)
     A = torch.sparse_coo_tensor(torch.stack([torch.tensor(np.repeat(np.arange(n_r), 3)), torch.tensor(verts.reshape(-1))]),
-                                torch.tensor(alpha.reshape(-1)), (n_r, nV))
+                                torch.tensor(alpha.reshape(-1)), (n_r, nV), check_invariants=False)
     J_c = (torch.sparse.mm(A, Wb)[:, :, None] * gl[:, None, :]).reshape(n_r, -1)
     J = torch.cat([torch.linalg.cross(Q, g), g, (g * Q).sum(1, keepdim=True), J_w, J_c], 1)
     return J.numpy()
@@ -358,7 +359,7 @@ def refine_mesh(template, cams, images, fit, obs: np.ndarray | None = None, sett
     intr = torch.tensor([[cm.fl_x, cm.fl_y, cm.cx, cm.cy] for cm in cams], dtype=torch.float64)
 
     lm = None
-    lm_v = lm_a = np.zeros((0, 3))
+    lm_v, lm_a = np.zeros((0, 3), np.int64), np.zeros((0, 3))
     if obs is not None and table is not None and fit.landmark_ids is not None and st.landmark_weight > 0:
         ids = fit.landmark_ids
         wts = fit.obs_weight * st.landmark_weight

@@ -1,0 +1,134 @@
+"""The refinement beyond the identity model (core/registration/refine.py) on a small synthetic sweep with the
+true cameras: frames rendered by the project's renderer (a flash-lit face on black), landmarks biased as a
+whole (those of a different face), so the identity fit starts millimetres off, as with MediaPipe."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+import torch
+
+from dora_face.core.errors import Cancelled
+from dora_face.core.mesh import load_template
+from dora_face.core.registration.correspondence import load_table
+from dora_face.core.registration.fit import FitResult, FitSettings, RegistrationError, _rodrigues, fit_identity
+from dora_face.core.registration.refine import (RefineSettings, flipped_faces, interior_edges, offset_basis,
+                                                refine_mesh, surface_distances)
+from dora_face.core.synth import face_centre, ground_truth_maps, phone_sweep, random_lighting, render_capture_images
+
+FAST = RefineSettings()
+
+
+@pytest.fixture(scope="module")
+def template():
+    return load_template()
+
+
+@pytest.fixture(scope="module")
+def table():
+    return load_table()
+
+
+@pytest.fixture(scope="module")
+def tris(template):
+    return template.mesh.corner_v[template.mesh.triangle_corners]
+
+
+@pytest.fixture(scope="module")
+def sweep(template, table):
+    """10 views 400x300 of a random identity, and the identity fit to landmarks biased as a whole, as
+    MediaPipe's are: the true surface points turned by 3 deg, shrunk by 4 % and moved 2.5 mm back, about the
+    face's centre, then projected with 1 px noise."""
+    rng = np.random.default_rng(7)
+    D = template.identities
+    w_true = rng.standard_normal(len(D))
+    truth = template.mesh.vertices + np.tensordot(w_true, D, axes=1)
+    mesh = template.mesh.with_vertices(truth)
+    cams = phone_sweep(10, face_centre(template, mesh), rng, 400, 300)
+    images, _ = render_capture_images(mesh, cams, ground_truth_maps(template, 64, 7), random_lighting(rng))
+    P = table.points(truth)
+    c = P[table.valid].mean(0)
+    Rb = _rodrigues(torch.tensor([0.05, 0.0, 0.0], dtype=torch.float64)).numpy()
+    P = 0.96 * (P - c) @ Rb.T + c + np.array([0.0, 0.1, -0.25])
+    obs = np.zeros((len(cams), 478, 2))
+    obs[:, :468] = np.stack([c.project(P)[0] for c in cams]) + rng.normal(0, 1.0, (len(cams), 468, 2))
+    mask = np.zeros((len(cams), 478), bool)
+    mask[:, :468] = True
+    fit = fit_identity(template, table, cams, obs, mask, FitSettings(fix_scale=True))
+    return truth, cams, images, obs, fit
+
+
+def _err_mm(a, b):
+    e = 10 * np.linalg.norm(a - b, axis=1)
+    return e.mean(), np.percentile(e, 95)
+
+
+def test_refinement_recovers_the_shape_that_biased_landmarks_miss(template, table, tris, sweep):
+    truth, cams, images, obs, fit = sweep
+    m0, p0 = _err_mm(fit.vertices, truth)
+    res = refine_mesh(template, cams, images, fit, obs, FAST, table=table)
+    m1, p1 = _err_mm(res.vertices, truth)
+    print(f"identity fit {m0:.2f} mm mean (p95 {p0:.2f}) -> refined {m1:.2f} (p95 {p1:.2f}); outline "
+          f"{res.silhouette_px}; {res.timings}")
+    # measured: 4.47 mm mean (p95 8.32) -> 2.64 (p95 6.82), a factor 1.7; the outline 4.6 -> 0.28 px median
+    assert m1 < 0.7 * m0 and m1 < 3.0 and p1 < 0.9 * p0
+    assert res.silhouette_px["after_median"] < 0.5 and res.silhouette_px["before_median"] > 3.0
+    # smooth and valid: no triangle turned over, offsets within their bound
+    assert flipped_faces(tris, fit.vertices, res.vertices) == 0
+    assert np.linalg.norm(res.offsets_cm, axis=1).max() <= FAST.max_offset_cm * np.sqrt(3) + 1e-9
+
+
+def test_without_landmarks_the_outline_alone_still_helps(template, tris, sweep):
+    """From the mean template in a pose 1.7 deg and 2.7 mm off, the frames' outlines alone."""
+    truth, cams, images, _, _ = sweep
+    R = _rodrigues(torch.tensor([0.02, -0.02, 0.01], dtype=torch.float64)).numpy()
+    start = FitResult(weights=np.zeros(len(template.identities)), rotation=R, translation=np.array([0.2, -0.15, 0.1]),
+                      scale=1.0, vertices=template.mesh.vertices @ R.T + np.array([0.2, -0.15, 0.1]))
+    m0, _ = _err_mm(start.vertices, truth)
+    res = refine_mesh(template, cams, images, start, None, FAST)
+    m1, _ = _err_mm(res.vertices, truth)
+    print(f"mean template {m0:.2f} mm -> refined {m1:.2f}")
+    assert m1 < 0.75 * m0  # measured: 4.23 -> 2.66 mm mean, a factor 1.6
+    assert flipped_faces(tris, start.vertices, res.vertices) <= 10
+
+
+def test_offset_field_follows_the_surface(template, tris):
+    V = template.mesh.vertices
+    d = surface_distances(V, tris, np.array([0]), 1e9)[0]
+    # along edges: never shorter than the straight line, exact on a neighbour
+    assert np.all(d >= np.linalg.norm(V - V[0], axis=1) - 1e-9)
+    nb = tris[np.any(tris == 0, axis=1)].reshape(-1)
+    nb = nb[nb != 0]
+    np.testing.assert_allclose(d[nb], np.linalg.norm(V[nb] - V[0], axis=1), rtol=1e-12)
+    W = offset_basis(V, tris, 1.5)
+    np.testing.assert_allclose(W.sum(1), 1.0, rtol=1e-9)  # a constant offset is representable
+    e, f = interior_edges(tris, len(V), 2)
+    assert len(e) == len(f) and np.all(f[:, 0] != f[:, 1])
+
+
+def test_bad_input_gets_one_line_messages(template, table, sweep):
+    truth, cams, images, obs, fit = sweep
+    with pytest.raises(ValueError, match="9 images for 10 cameras"):
+        refine_mesh(template, cams, images[:9], fit, obs, FAST, table=table)
+    with pytest.raises(ValueError, match="frame 0 is 200x150, its camera 400x300"):
+        refine_mesh(template, cams, [im[::2, ::2] for im in images], fit, obs, FAST, table=table)
+    bright = [np.full_like(im, 0.8) for im in images]  # a bright background: no outline to see
+    with pytest.raises(RegistrationError, match="dark background.*--no-refine") as e:
+        refine_mesh(template, cams, bright, fit, obs, FAST, table=table)
+    assert "\n" not in str(e.value)
+
+
+def test_refinement_is_cancellable_and_reports_progress(template, table, sweep):
+    truth, cams, images, obs, fit = sweep
+    ev = threading.Event()
+    seen = []
+
+    def progress(i, n):
+        seen.append((i, n))
+        ev.set()
+
+    with pytest.raises(Cancelled):
+        refine_mesh(template, cams, images, fit, obs, FAST, table=table, progress=progress, cancel=ev)
+    assert seen == [(1, FAST.rounds)]
