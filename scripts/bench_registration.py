@@ -100,7 +100,7 @@ def main() -> None:
                   f"{time.perf_counter() - t0:.1f} s", flush=True)
             if a.refine:
                 t0 = time.perf_counter()
-                ref = refine_mesh(template, cams, images, res, obs, fix_scale=not a.free_scale, table=tab)
+                ref = refine_mesh(template, cams, images, res, obs, table=tab)
                 verts = ref.vertices / ref.scale if a.free_scale else ref.vertices
                 m, p95, fm, fp95 = errors(template, table, verts, mesh.vertices)
                 refined[lam].append((m, p95, fm, fp95, e0.mean()))

@@ -286,7 +286,7 @@ def _point_residuals(cam_w2c: torch.Tensor, intr: torch.Tensor, sil: dict, lm: d
 
 
 def refine_mesh(template, cams, images, fit, obs: np.ndarray | None = None, settings: RefineSettings | None = None,
-                fix_scale: bool = True, table=None, progress=None, cancel=None, log=None) -> RefineResult:
+                table=None, progress=None, cancel=None, log=None) -> RefineResult:
     """Refine an identity fit (fit.py's FitResult) against the frames' outlines and, weakly, the landmarks.
 
     images: per camera float [H, W, 3] code values (or [H, W], the brightest channel); obs float [F, L, 2] the
@@ -326,8 +326,9 @@ def refine_mesh(template, cams, images, fit, obs: np.ndarray | None = None, sett
     free = np.ones(P, bool)
     if not st.fit_pose:
         free[:n_pose] = False
-    if fix_scale:
-        free[6] = False
+    # the similarity's scale stays the fit's: an outline fixes only the product of scale and size, and with
+    # cameras up to scale the metric scale is decided from the fitted identity (register.py)
+    free[6] = False
 
     # the quadratic priors (constant Hessian): identity, control offsets (normal and tangential spread),
     # differences of the vertex offsets along mesh edges

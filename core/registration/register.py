@@ -103,8 +103,8 @@ def register(cfg: RegisterConfig, log=print, progress=None, cancel=None) -> dict
         t = time.perf_counter()
         images = [read_image(f.image_path) for f in cap.frames]
         rst = RefineSettings()
-        refined = refine_mesh(template, [f.camera for f in cap.frames], images, res, obs, rst, fix_scale=cfg.keep_scale,
-                              table=table, cancel=cancel, log=log,
+        refined = refine_mesh(template, [f.camera for f in cap.frames], images, res, obs, rst, table=table,
+                              cancel=cancel, log=log,
                               progress=None if progress is None else lambda i, n: progress("refine", i, n))
         del images
         res = dataclasses.replace(res, vertices=refined.vertices, scale=refined.scale, weights=refined.weights,
