@@ -11,7 +11,6 @@ import pytest
 import torch
 
 from dora_face.core.errors import Cancelled
-from dora_face.core.mesh import load_template
 from dora_face.core.registration.correspondence import load_table
 from dora_face.core.registration.fit import FitResult, FitSettings, RegistrationError, _rodrigues, fit_identity
 from dora_face.core.registration.refine import (RefineSettings, flipped_faces, interior_edges, offset_basis,
@@ -19,11 +18,6 @@ from dora_face.core.registration.refine import (RefineSettings, flipped_faces, i
 from dora_face.core.synth import face_centre, ground_truth_maps, phone_sweep, random_lighting, render_capture_images
 
 FAST = RefineSettings()
-
-
-@pytest.fixture(scope="module")
-def template():
-    return load_template()
 
 
 @pytest.fixture(scope="module")

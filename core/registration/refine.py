@@ -14,13 +14,17 @@ evidence from the given cameras:
 - **Landmarks**, as a weak term, with the identity fit's own noise model and weights (they are biased by
   millimetres, so they mostly keep the eyes, nose and mouth where the detector put them).
 
-Unknowns: a similarity increment (rotation, translation; the scale too unless the cameras are metric), the
-100 identity coefficients, and a smooth offset field in the template frame: offsets on a few hundred
-control points (farthest-point samples of the template, about `offset_spacing_cm` apart), spread to the
-vertices by normalised Gaussian weights, so the field is smooth by construction and the eye and mouth
-interiors move with their rims. A Gaussian prior on the control offsets, an edge-difference (uniform
-Laplacian) penalty on the vertex offsets and a steep penalty beyond `max_offset_cm` keep it small and
-smooth. Each round minimises the sum of squared, Huber-weighted residuals by L-BFGS (torch autograd).
+Unknowns: a rigid increment (rotation, translation; the scale stays the fit's, since an outline fixes only
+the product of scale and size), the 100 identity coefficients, and a smooth offset field in the template
+frame: 3D offsets on a few hundred control points (farthest-point samples about `offset_spacing_cm` apart),
+spread to the vertices by normalised Gaussian weights of the distance along the surface (so an ear does not
+move with the head behind it, and the eye and mouth interiors follow their rims). The priors: the identity's
+Gaussian prior, a spread of `offset_sigma_cm` along the control point's normal and a much smaller one along
+the surface (sliding over the surface is invisible in the images and would only move the texture), an
+edge-difference penalty on the vertex offsets (a uniform Laplacian), and each control offset clipped to
+`max_offset_cm`. Each round finds the outline matches on the current mesh, re-weights them (Huber) and
+takes Levenberg-Marquardt steps on the sum of squares, with a Jacobian assembled from its structure (the
+points' residual gradients, three forward-mode passes, times the identity basis and offset weights).
 
 What is assumed: the background behind the face's outline is darker than `foreground_threshold` (code
 value of the brightest channel). That holds for the synthetic sweeps (a face on black) and for a flash-lit
@@ -56,6 +60,9 @@ class RefineSettings:
     huber: float = 2.0  # in units of sigma
     landmark_weight: float = 0.05  # multiplies the identity fit's landmark terms
     identity_weight: float = 10.0  # the Gaussian prior on the identity coefficients (fit.py's weight)
+    # the offset field beyond the identity model: off by default, since against outlines it did not help (3 held-out
+    # identities, docs/capture.md: 1.41 mm mean vertex error with it, 1.33 without; surface distance 0.70 / 0.66)
+    offsets: bool = False
     offset_spacing_cm: float = 1.2  # control points of the offset field, about this far apart
     offset_sigma_cm: float = 0.25  # prior spread of a control point's offset
     max_offset_cm: float = 0.6  # offsets beyond this are penalised steeply
@@ -309,7 +316,7 @@ def refine_mesh(template, cams, images, fit, obs: np.ndarray | None = None, sett
     V0 = template.mesh.vertices
     nV = len(V0)
     edges, faces = interior_edges(tris, nV, st.border_rings)
-    Wb = offset_basis(V0, tris, st.offset_spacing_cm)  # [V, C]
+    Wb = offset_basis(V0, tris, st.offset_spacing_cm) if st.offsets else np.zeros((nV, 0))  # [V, C]
     C = Wb.shape[1]
     D = template.identities.astype(np.float64)  # [K, V, 3]
     K = len(D)
