@@ -18,6 +18,7 @@ from dora_face.core.registration.refine import (RefineSettings, flipped_faces, i
 from dora_face.core.synth import face_centre, ground_truth_maps, phone_sweep, random_lighting, render_capture_images
 
 FAST = RefineSettings()
+MAX_STRAIN = 0.15  # |offset difference| / edge length along any edge; measured 0.06
 
 
 @pytest.fixture(scope="module")
@@ -66,12 +67,36 @@ def test_refinement_recovers_the_shape_that_biased_landmarks_miss(template, tabl
     m1, p1 = _err_mm(res.vertices, truth)
     print(f"identity fit {m0:.2f} mm mean (p95 {p0:.2f}) -> refined {m1:.2f} (p95 {p1:.2f}); outline "
           f"{res.silhouette_px}; {res.timings}")
-    # measured: 4.47 mm mean (p95 8.32) -> 2.64 (p95 6.82), a factor 1.7; the outline 4.6 -> 0.28 px median
+    # measured: 4.47 mm mean (p95 8.32) -> 2.62 (p95 6.62), a factor 1.7; the outline 4.6 -> 0.30 px median
     assert m1 < 0.7 * m0 and m1 < 3.0 and p1 < 0.9 * p0
     assert res.silhouette_px["after_median"] < 0.5 and res.silhouette_px["before_median"] > 3.0
-    # smooth and valid: no triangle turned over, offsets within their bound
-    assert flipped_faces(tris, fit.vertices, res.vertices) == 0
-    assert np.linalg.norm(res.offsets_cm, axis=1).max() <= FAST.max_offset_cm * np.sqrt(3) + 1e-9
+    # valid: the identity model itself turns a few of its tiniest triangles over (a random identity turns 2
+    # against the mean template); measured: 6 of 18460 against the truth, 2 for the identity fit
+    assert flipped_faces(tris, truth, res.vertices) <= 12
+    assert not res.offsets_cm.any()  # the default: no offset field
+
+
+def test_offset_field_stays_smooth_bounded_and_valid(template, table, tris, sweep):
+    """With the offset field beyond the identity model (RefineSettings.offsets): it still improves on the fit,
+    turns no triangle over, and stays within its bound."""
+    truth, cams, images, obs, fit = sweep
+    st = RefineSettings(offsets=True)
+    res = refine_mesh(template, cams, images, fit, obs, st, table=table)
+    m0, _ = _err_mm(fit.vertices, truth)
+    m1, _ = _err_mm(res.vertices, truth)
+    d = np.linalg.norm(res.offsets_cm, axis=1)
+    # the same pose and identity without the offsets: what the field alone changes
+    bare = res.scale * (template.mesh.vertices + np.tensordot(res.weights, template.identities, axes=1)) \
+        @ res.rotation.T + res.translation
+    e = np.unique(np.sort(np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]]), 1), axis=0)
+    strain = (np.linalg.norm(res.offsets_cm[e[:, 0]] - res.offsets_cm[e[:, 1]], axis=1)
+              / np.linalg.norm(template.mesh.vertices[e[:, 0]] - template.mesh.vertices[e[:, 1]], axis=1))
+    print(f"with offsets: {m0:.2f} -> {m1:.2f} mm mean; largest offset {10 * d.max():.2f} mm, largest strain "
+          f"{strain.max():.3f}; flipped by the field {flipped_faces(tris, bare, res.vertices)}")
+    assert m1 < 0.7 * m0
+    assert flipped_faces(tris, bare, res.vertices) == 0
+    assert 0 < d.max() <= st.max_offset_cm * np.sqrt(3) + 1e-9
+    assert strain.max() < MAX_STRAIN
 
 
 def test_without_landmarks_the_outline_alone_still_helps(template, tris, sweep):
@@ -84,7 +109,7 @@ def test_without_landmarks_the_outline_alone_still_helps(template, tris, sweep):
     res = refine_mesh(template, cams, images, start, None, FAST)
     m1, _ = _err_mm(res.vertices, truth)
     print(f"mean template {m0:.2f} mm -> refined {m1:.2f}")
-    assert m1 < 0.75 * m0  # measured: 4.23 -> 2.66 mm mean, a factor 1.6
+    assert m1 < 0.75 * m0  # measured: 4.23 -> 2.65 mm mean, a factor 1.6
     assert flipped_faces(tris, start.vertices, res.vertices) <= 10
 
 
