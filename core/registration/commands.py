@@ -127,9 +127,10 @@ def _cmd_register(args: argparse.Namespace) -> int:
           f"{rep['scale_source']}; eye distance {rep['eye_distance_mm']:.1f} mm")
     if rep["refine"] is not None:
         o = rep["refine"]["outline_px"]
-        print(f"refined beyond the identity model: outline error median {o['before_median']:.2f} -> "
-              f"{o['after_median']:.2f} px (p90 {o['before_p90']:.2f} -> {o['after_p90']:.2f}), largest offset "
-              f"{rep['refine']['max_offset_mm']:.1f} mm")
+        print(f"refined against the frames' outlines: outline error median {o['before_median']:.2f} -> "
+              f"{o['after_median']:.2f} px (p90 {o['before_p90']:.2f} -> {o['after_p90']:.2f})"
+              + (f", largest offset {rep['refine']['max_offset_mm']:.1f} mm" if rep["refine"]["settings"]["offsets"]
+                 else ""))
     print(f"timings: landmarks {t['landmarks_s']:.1f} s, fit {t['fit_s']:.1f} s, refine {t.get('refine_s', 0):.1f} s, "
           f"masks {t['masks_s']:.1f} s, total {t['total_s']:.1f} s")
     return 0

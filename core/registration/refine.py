@@ -70,6 +70,12 @@ class RefineSettings:
     tangent_sigma_cm: float = 0.05  # prior spread of a control offset along the surface (sliding is invisible)
     steps_per_round: int = 2  # Levenberg-Marquardt steps with the matches of a round
     fit_pose: bool = True  # refine the similarity too
+    # photo-consistency (experimental, off): each visible vertex is swept along its normal and placed where
+    # normalised patches of nearby views agree best (a plane sweep); its residual is the distance to that place
+    photo: bool = False
+    photo_range_cm: float = 0.3  # the sweep, +- along the normal
+    photo_sigma_cm: float = 0.05
+    photo_min_ncc: float = 0.6  # the best mean NCC must reach this, and stand out of the sweep's mean by 0.1
     border_rings: int = 3  # contour edges this close (in edges) to an open boundary are not used
     min_points: int = 200  # fewer outline points than this in all views: the images show no usable outline
 
@@ -248,6 +254,112 @@ def outline_matches(verts: np.ndarray, tris: np.ndarray, edges: np.ndarray, face
     return e[i], t[i], nrm[i], target
 
 
+def _depth_image(verts: np.ndarray, tris: np.ndarray, cam, scale: float) -> np.ndarray:
+    """float [h, w] depth (-Z) of the nearest surface at `scale` of the frame size; inf where nothing is."""
+    xy, z = cam.project(verts)
+    H, W = max(int(round(cam.h * scale)), 1), max(int(round(cam.w * scale)), 1)
+    pix, t, bary = rasterize_2d(xy * scale, tris, H, W, 1.0 / z)
+    d = np.full(H * W, np.inf)
+    d[pix] = 1.0 / (bary * (1.0 / z[tris[t]])).sum(1)
+    return d.reshape(H, W)
+
+
+def _sample(gray: np.ndarray, view: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Bilinear samples of a stack of images gray [F, H, W] at (view [...], xy [..., 2]); NaN outside."""
+    F, H, W = gray.shape
+    x, y = xy[..., 0] - 0.5, xy[..., 1] - 0.5
+    inside = (x >= 0) & (y >= 0) & (x <= W - 1) & (y <= H - 1)
+    x0 = np.clip(np.floor(np.nan_to_num(x)).astype(np.int64), 0, W - 2)
+    y0 = np.clip(np.floor(np.nan_to_num(y)).astype(np.int64), 0, H - 2)
+    ax, ay = np.clip(x - x0, 0, 1), np.clip(y - y0, 0, 1)
+    flat = gray.reshape(-1)
+    base = view * H * W + y0 * W + x0
+    v = ((1 - ax) * (1 - ay) * flat[base] + ax * (1 - ay) * flat[base + 1] + (1 - ax) * ay * flat[base + W]
+         + ax * ay * flat[base + W + 1])
+    return np.where(inside, v, np.nan)
+
+
+def photo_matches(verts: np.ndarray, normals: np.ndarray, tris: np.ndarray, cams, gray: np.ndarray, st):
+    """Plane sweep along each visible vertex's normal: where 5x5 patches on its tangent plane, seen by pairs of
+    nearby views, agree best (mean normalised cross-correlation). The flash moves with the camera, so the
+    shading differs between views; over a patch of a few pixels and views a few degrees apart that is close to
+    an affine change of brightness, which NCC ignores.
+
+    Returns (vertex ids [N], unit normals [N, 3], target points [N, 3])."""
+    F = len(cams)
+    pos = np.stack([c.position for c in cams])
+    centre = verts.mean(0)
+    dirs = pos - centre
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    ang = np.degrees(np.arccos(np.clip(dirs @ dirs.T, -1, 1)))
+    pairs = [(i, j) for i in range(F) for j in range(i + 1, F) if 3.0 <= ang[i, j] <= 20.0]
+    if not pairs:
+        return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3))
+    sc = st.raster_scale
+    seen = np.zeros((F, len(verts)), bool)
+    for i, c in enumerate(cams):
+        dimg = _depth_image(verts, tris, c, sc)
+        xy, z = c.project(verts)
+        d = _bilinear(np.where(np.isfinite(dimg), dimg, 1e9), xy * sc)
+        v = pos[i] - verts
+        facing = (v * normals).sum(1) / np.linalg.norm(v, axis=1)
+        seen[i] = (facing > 0.5) & (np.nan_to_num(d, nan=-1) > 0) & (z <= np.nan_to_num(d, nan=-1) + 0.2)
+    tv, ti, tj = [], [], []
+    for i, j in pairs:
+        k = np.nonzero(seen[i] & seen[j])[0]
+        tv.append(k)
+        ti.append(np.full(len(k), i))
+        tj.append(np.full(len(k), j))
+    tv, ti, tj = np.concatenate(tv), np.concatenate(ti), np.concatenate(tj)
+    if not len(tv):
+        return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3))
+    n = normals[tv]
+    a = np.cross(n, np.where(np.abs(n[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]]))
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    b = np.cross(n, a)
+    # one pixel of the first view per patch step
+    h = np.linalg.norm(pos[ti] - verts[tv], axis=1) / np.array([c.fl_x for c in cams])[ti]
+    g = np.arange(-2, 3, dtype=np.float64)
+    ga, gb = np.meshgrid(g, g)
+    off = (ga.reshape(-1)[None, :, None] * a[:, None] + gb.reshape(-1)[None, :, None] * b[:, None]) * h[:, None, None]
+    deltas = np.linspace(-st.photo_range_cm, st.photo_range_cm, 13)
+    w2c = np.stack([c.w2c[:3] for c in cams])
+    intr = np.array([[c.fl_x, c.fl_y, c.cx, c.cy] for c in cams])
+
+    def proj(P, view):
+        pc = np.einsum("nij,nkj->nki", w2c[view, :, :3], P) + w2c[view, None, :, 3]
+        z = -pc[..., 2]
+        k = intr[view][:, None]
+        return np.stack([k[..., 2] + k[..., 0] * pc[..., 0] / z, k[..., 3] - k[..., 1] * pc[..., 1] / z], -1)
+
+    score = np.zeros((len(tv), len(deltas)))
+    for k, dlt in enumerate(deltas):
+        P = verts[tv][:, None] + dlt * n[:, None] + off  # [T, 25, 3]
+        A = _sample(gray, ti[:, None], proj(P, ti))
+        B = _sample(gray, tj[:, None], proj(P, tj))
+        A = A - A.mean(1, keepdims=True)
+        B = B - B.mean(1, keepdims=True)
+        score[:, k] = (A * B).sum(1) / np.sqrt((A * A).sum(1) * (B * B).sum(1) + 1e-12)
+    score = np.nan_to_num(score, nan=-1.0)
+    # per vertex: the mean over its pairs
+    V = len(verts)
+    cnt = np.bincount(tv, minlength=V)
+    tot = np.zeros((V, len(deltas)))
+    np.add.at(tot, tv, score)
+    ids = np.nonzero(cnt > 0)[0]
+    mean = tot[ids] / cnt[ids, None]
+    k = np.argmax(mean, 1)
+    best = mean[np.arange(len(ids)), k]
+    ok = (best >= st.photo_min_ncc) & (best - mean.mean(1) >= 0.1) & (k > 0) & (k < len(deltas) - 1)
+    ids, k, mean = ids[ok], k[ok], mean[ok]
+    y0, y1, y2 = mean[np.arange(len(k)), k - 1], mean[np.arange(len(k)), k], mean[np.arange(len(k)), k + 1]
+    den = y0 - 2 * y1 + y2
+    sub = np.where(den < -1e-9, 0.5 * (y0 - y2) / np.where(den < -1e-9, den, -1.0), 0.0)
+    step = deltas[1] - deltas[0]
+    dstar = deltas[k] + np.clip(sub, -0.5, 0.5) * step
+    return ids, normals[ids], verts[ids] + dstar[:, None] * normals[ids]
+
+
 # ------------------------------------------------------------------------------------------- the refinement
 
 
@@ -274,10 +386,13 @@ def _jacobian(f, Pt: torch.Tensor, t: np.ndarray, sR: np.ndarray, verts: np.ndar
     return J.numpy()
 
 
-def _point_residuals(cam_w2c: torch.Tensor, intr: torch.Tensor, sil: dict, lm: dict | None, sigma: float):
-    """The residual function of world points: silhouette points (one signed distance each), then landmarks (two)."""
+def _point_residuals(cam_w2c: torch.Tensor, intr: torch.Tensor, sil: dict, lm: dict | None, sigma: float,
+                     pc: dict | None = None):
+    """The residual function of world points: silhouette points (one signed distance each), photo-consistency
+    points (one distance to their plane-sweep place), then landmarks (two)."""
     def f(P):
         n_s = len(sil["view"])
+        n_p = 0 if pc is None else len(pc["y"])
 
         def proj(X, view):
             pc = torch.einsum("nij,nj->ni", cam_w2c[view, :, :3], X) + cam_w2c[view, :, 3]
@@ -286,8 +401,10 @@ def _point_residuals(cam_w2c: torch.Tensor, intr: torch.Tensor, sil: dict, lm: d
             return torch.stack([k[:, 2] + k[:, 0] * pc[:, 0] / z, k[:, 3] - k[:, 1] * pc[:, 1] / z], 1)
 
         r = [((proj(P[:n_s], sil["view"]) - sil["y"]) * sil["n"]).sum(1) * sil["w"] / sigma]
+        if n_p:
+            r.append(((P[n_s:n_s + n_p] - pc["y"]) * pc["n"]).sum(1) * pc["w"])
         if lm is not None:
-            r.append(((proj(P[n_s:], lm["view"]) - lm["y"]) * lm["w"][:, None]).reshape(-1))
+            r.append(((proj(P[n_s + n_p:], lm["view"]) - lm["y"]) * lm["w"][:, None]).reshape(-1))
         return torch.cat(r)
     return f
 
@@ -390,6 +507,9 @@ def refine_mesh(template, cams, images, fit, obs: np.ndarray | None = None, sett
         return (alpha[:, :, None] * X[verts]).sum(1)
 
     timings = {"match_s": 0.0, "solve_s": 0.0}
+    photo_n = []
+    gray = np.stack([np.asarray(im, np.float32).mean(-1) if np.ndim(im) == 3 else np.asarray(im, np.float32)
+                     for im in images]) if st.photo else None
     hist, first, lam = [], None, 1e-3
     for rnd in range(st.rounds):
         check_cancel(cancel)
@@ -397,24 +517,39 @@ def refine_mesh(template, cams, images, fit, obs: np.ndarray | None = None, sett
         Y = s * local(w, c) @ R.T
         X = Y + t
         sil, sv, sa = matches(X)
-        timings["match_s"] += time.perf_counter() - tm
         n_s = len(sv)
         if n_s < st.min_points:
             raise RegistrationError(f"the frames show only {n_s} points of the face's outline (need "
                                     f"{st.min_points}): the refinement needs the face against a dark background. "
                                     "Fix: film in a dim room with the flash on, or run with --no-refine.")
+        pc, pc_v = None, np.zeros((0, 3), np.int64)
+        if st.photo:
+            nrm = np.zeros_like(X)
+            nrm[template.mesh.corner_v] = template.mesh.with_vertices(X).corner_normals
+            ids, pn, targets = photo_matches(X, nrm, tris, cams, gray, st)
+            pc = {"n": torch.tensor(pn), "y": torch.tensor(targets),
+                  "w": torch.full((len(ids),), 1.0 / st.photo_sigma_cm, dtype=torch.float64)}
+            pc_v = np.stack([ids, ids, ids], 1)
+            photo_n.append(len(ids))
+        timings["match_s"] += time.perf_counter() - tm
         tm = time.perf_counter()
-        pv, pa = np.concatenate([sv, lm_v]), np.concatenate([sa, lm_a])
+        n_p = len(pc_v)
+        pc_a = np.tile([1.0, 0.0, 0.0], (n_p, 1))
+        pv, pa = np.concatenate([sv, pc_v, lm_v]), np.concatenate([sa, pc_a, lm_a])
         # Huber weights of the outline residuals for this round (IRLS)
         sil["w"] = torch.ones(n_s, dtype=torch.float64)
-        f = _point_residuals(w2c, intr, sil, lm, st.silhouette_sigma_px)
+        f = _point_residuals(w2c, intr, sil, lm, st.silhouette_sigma_px, pc)
         Pt = torch.tensor(points(X, pv, pa))
         with torch.no_grad():
-            r_abs = f(Pt)[:n_s].abs()
+            r_all = f(Pt)
+            r_abs = r_all[:n_s].abs()
             sil["w"] = torch.sqrt(torch.where(r_abs <= st.huber, torch.ones_like(r_abs), st.huber / r_abs))
+            if pc is not None:
+                rp = r_all[n_s:n_s + n_p].abs()
+                pc["w"] = pc["w"] * torch.sqrt(torch.where(rp <= st.huber, torch.ones_like(rp), st.huber / rp))
         if first is None:
             first = r_abs.numpy() * st.silhouette_sigma_px
-        row_pt = np.concatenate([np.arange(n_s), n_s + np.repeat(np.arange(len(lm_v)), 2)])
+        row_pt = np.concatenate([np.arange(n_s + n_p), n_s + n_p + np.repeat(np.arange(len(lm_v)), 2)])
 
         def cost_at(R_, t_, s_, w_, c_):
             X_ = s_ * local(w_, c_) @ R_.T + t_
@@ -453,7 +588,7 @@ def refine_mesh(template, cams, images, fit, obs: np.ndarray | None = None, sett
             Pt = torch.tensor(points(s * local(w, c) @ R.T + t, pv, pa))
         timings["solve_s"] += time.perf_counter() - tm
         med = float(np.median(r_abs.numpy())) * st.silhouette_sigma_px
-        hist.append({"points": n_s, "median_px": med})
+        hist.append({"points": n_s, "median_px": med, "photo_points": n_p})
         if log:
             log(f"  refine round {rnd + 1}/{st.rounds}: {n_s} outline points, median {med:.2f} px")
         if progress is not None:
