@@ -151,3 +151,22 @@ def test_refinement_is_cancellable_and_reports_progress(template, table, sweep):
     with pytest.raises(Cancelled):
         refine_mesh(template, cams, images, fit, obs, FAST, table=table, progress=progress, cancel=ev)
     assert seen == [(1, FAST.rounds)]
+
+
+def test_photo_sweep_finds_the_surface_along_the_normal(template, tris, sweep):
+    """The plane sweep (RefineSettings.photo, off by default): vertices of a mesh pushed 1.2 mm out along its
+    normals are placed back near the true surface by where nearby views' patches agree."""
+    from dora_face.core.registration.refine import photo_matches
+
+    truth, cams, images, _, _ = sweep
+    nrm = np.zeros_like(truth)
+    nrm[template.mesh.corner_v] = template.mesh.with_vertices(truth).corner_normals
+    out = truth + 0.12 * nrm
+    gray = np.stack([im.mean(-1) for im in images])
+    ids, n, target = photo_matches(out, nrm, tris, cams, gray, RefineSettings(photo=True, photo_stride=1))
+    moved = ((target - out[ids]) * n).sum(1)
+    print(f"{len(ids)} vertices placed; their move along the normal: median {10 * np.median(moved):.2f} mm, "
+          f"within 0.6 mm of -1.2 mm: {np.mean(np.abs(moved + 0.12) < 0.06):.2f}")
+    # measured: 844 vertices, median move -1.09 mm, half of them within 0.6 mm of -1.2 mm
+    assert len(ids) > 500
+    assert abs(np.median(moved) + 0.12) < 0.04

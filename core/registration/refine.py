@@ -71,9 +71,12 @@ class RefineSettings:
     steps_per_round: int = 2  # Levenberg-Marquardt steps with the matches of a round
     fit_pose: bool = True  # refine the similarity too
     # photo-consistency (experimental, off): each visible vertex is swept along its normal and placed where
-    # normalised patches of nearby views agree best (a plane sweep); its residual is the distance to that place
+    # normalised patches of nearby views agree best (a plane sweep); its residual is the distance to that place.
+    # Off: on the 3 held-out identities it gave 1.71 / 1.36 / 0.96 mm mean against 1.84 / 1.02 / 1.09 without
+    # (front 0.80 against 0.89 mm, but seed 1 worse), at 6-7 s more; with the offset field 1.49 mm mean
     photo: bool = False
-    photo_range_cm: float = 0.3  # the sweep, +- along the normal
+    photo_range_cm: float = 0.24  # the sweep, +- along the normal (9 steps)
+    photo_stride: int = 2  # every n-th vertex is swept
     photo_sigma_cm: float = 0.05
     photo_min_ncc: float = 0.6  # the best mean NCC must reach this, and stand out of the sweep's mean by 0.1
     border_rings: int = 3  # contour edges this close (in edges) to an open boundary are not used
@@ -292,7 +295,12 @@ def photo_matches(verts: np.ndarray, normals: np.ndarray, tris: np.ndarray, cams
     dirs = pos - centre
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     ang = np.degrees(np.arccos(np.clip(dirs @ dirs.T, -1, 1)))
-    pairs = [(i, j) for i in range(F) for j in range(i + 1, F) if 3.0 <= ang[i, j] <= 20.0]
+    # each view with its two nearest (2-20 deg apart): small changes of shading, enough baseline for depth
+    pairs = set()
+    for i in range(F):
+        near = [j for j in np.argsort(ang[i]) if j != i and 2.0 <= ang[i, j] <= 20.0][:2]
+        pairs.update((min(i, j), max(i, j)) for j in near)
+    pairs = sorted(pairs)
     if not pairs:
         return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3))
     sc = st.raster_scale
@@ -305,8 +313,10 @@ def photo_matches(verts: np.ndarray, normals: np.ndarray, tris: np.ndarray, cams
         facing = (v * normals).sum(1) / np.linalg.norm(v, axis=1)
         seen[i] = (facing > 0.5) & (np.nan_to_num(d, nan=-1) > 0) & (z <= np.nan_to_num(d, nan=-1) + 0.2)
     tv, ti, tj = [], [], []
+    every = np.zeros(len(verts), bool)
+    every[::st.photo_stride] = True
     for i, j in pairs:
-        k = np.nonzero(seen[i] & seen[j])[0]
+        k = np.nonzero(seen[i] & seen[j] & every)[0]
         tv.append(k)
         ti.append(np.full(len(k), i))
         tj.append(np.full(len(k), j))
@@ -322,7 +332,7 @@ def photo_matches(verts: np.ndarray, normals: np.ndarray, tris: np.ndarray, cams
     g = np.arange(-2, 3, dtype=np.float64)
     ga, gb = np.meshgrid(g, g)
     off = (ga.reshape(-1)[None, :, None] * a[:, None] + gb.reshape(-1)[None, :, None] * b[:, None]) * h[:, None, None]
-    deltas = np.linspace(-st.photo_range_cm, st.photo_range_cm, 13)
+    deltas = np.linspace(-st.photo_range_cm, st.photo_range_cm, 9)
     w2c = np.stack([c.w2c[:3] for c in cams])
     intr = np.array([[c.fl_x, c.fl_y, c.cx, c.cy] for c in cams])
 
