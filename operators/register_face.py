@@ -20,12 +20,17 @@ def register_work(capture_dir, ict_dir, ipd_mm: float | None, keep_scale: bool):
 
         check_capture_frames(capture_dir)
 
+        from ..core.results import Progress
+
         def log(msg):
             if cancel.is_set():  # between stages and frames; the fit itself (seconds) is not interrupted
                 raise Cancelled("Register Face")
 
+        def show(stage, i, n):  # the refinement's rounds and the masks' frames
+            progress(Progress(stage="register face", step=i, total=n, message=stage))
+
         return register(RegisterConfig(capture=capture_dir, ict_dir=ict_dir, ipd_mm=ipd_mm, keep_scale=keep_scale),
-                        log=log)
+                        log=log, progress=show, cancel=cancel)
 
     return work
 
@@ -43,7 +48,8 @@ def import_result(capture_dir, ict_dir):
 
 
 class DORA_OT_register_face(bpy.types.Operator):
-    """Fit the ICT face template to the capture's frames (MediaPipe landmarks, identity fit, metric scale) and write
+    """Fit the ICT face template to the capture's frames (MediaPipe landmarks, identity fit, refinement against the
+    frames' outlines, metric scale) and write
     mesh.obj and mask/ into the capture folder, then import it"""
 
     bl_idname = "dora.register_face"
