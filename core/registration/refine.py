@@ -54,7 +54,8 @@ class RefineSettings:
     rounds: int = 2  # contour matches found again on the current mesh, then Gauss-Newton steps (more rounds fit
     # the outline closer but not the shape: 4 rounds gave 1.47 mm mean on the bench, 2 rounds 1.41)
     foreground_threshold: float = 0.05  # code value (brightest channel) above which a pixel is the subject
-    raster_scale: float = 0.5  # the coverage test rasterizes at this fraction of the frame size
+    raster_width: int = 480  # the coverage test rasterizes at this width (or the frame's, when smaller): coarser
+    # than about 1/2 of a 320 px frame it lets inner contours pass as outline (p90 1.6 px at the truth, 0.6 at 1/1)
     search_px: float = 20.0  # an outline point looks this far (full-resolution pixels) for the frame's edge
     silhouette_sigma_px: float = 1.0
     huber: float = 2.0  # in units of sigma
@@ -229,7 +230,7 @@ def outline_matches(verts: np.ndarray, tris: np.ndarray, edges: np.ndarray, face
     inward = xy[tris[front]].mean(1) - p2
     nrm *= np.where((nrm * inward).sum(1) > 0, -1.0, 1.0)[:, None]
     # on the outer silhouette: coverage empty just outside, full just inside
-    s = st.raster_scale
+    s = min(1.0, st.raster_width / cam.w)
     H, W = max(int(round(cam.h * s)), 1), max(int(round(cam.w * s)), 1)
     pix, _, _ = rasterize_2d(xy * s, tris, H, W, 1.0 / z)
     cov = np.zeros(H * W, np.float64)
@@ -249,10 +250,23 @@ def outline_matches(verts: np.ndarray, tris: np.ndarray, edges: np.ndarray, face
     found = np.isfinite(dist[np.arange(len(k)), k])
     # a profile that leaves the frame before its crossing is not trusted (the face is cut by the frame there)
     found &= ~np.isnan(prof).any(1)
+    # the edge itself: where the profile crosses half-way between the brightness 2 px inside and 2 px outside
+    # (the threshold only finds it: a fixed threshold sits near the dark side of an edge, up to a pixel out)
+    w = int(round(2.0 / step))
+    found &= (k >= w) & (k + 1 + w < len(sgrid))
     i = np.nonzero(found)[0]
     k = k[i]
-    f0, f1 = prof[i, k], prof[i, k + 1]
-    s_star = sgrid[k] + step * f0 / (f0 - f1)
+    raw = prof[i] + st.foreground_threshold
+    level = 0.5 * (raw[np.arange(len(k)), k - w] + raw[np.arange(len(k)), k + 1 + w])
+    win = k[:, None] + np.arange(-w, w + 1)[None]  # samples k-w .. k+w and their next ones
+    a, b = np.take_along_axis(raw, win, 1) - level[:, None], np.take_along_axis(raw, win + 1, 1) - level[:, None]
+    c = (a >= 0) & (b < 0)
+    j = np.argmin(np.where(c, np.abs(np.arange(-w, w + 1))[None], 99), 1)
+    ok = c[np.arange(len(j)), j]
+    kk = k + j - w
+    f0, f1 = a[np.arange(len(j)), j], b[np.arange(len(j)), j]
+    s_star = sgrid[kk] + step * f0 / np.where(f0 - f1 > 0, f0 - f1, 1.0)
+    i, s_star = i[ok], s_star[ok]
     target = p2[i] + s_star[:, None] * nrm[i]
     return e[i], t[i], nrm[i], target
 
@@ -303,7 +317,7 @@ def photo_matches(verts: np.ndarray, normals: np.ndarray, tris: np.ndarray, cams
     pairs = sorted(pairs)
     if not pairs:
         return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3))
-    sc = st.raster_scale
+    sc = min(1.0, st.raster_width / cams[0].w)
     seen = np.zeros((F, len(verts)), bool)
     for i, c in enumerate(cams):
         dimg = _depth_image(verts, tris, c, sc)
