@@ -18,7 +18,7 @@ from dora_face.core.registration.refine import (RefineSettings, flipped_faces, i
 from dora_face.core.synth import face_centre, ground_truth_maps, phone_sweep, random_lighting, render_capture_images
 
 FAST = RefineSettings()
-MAX_STRAIN = 0.15  # |offset difference| / edge length along any edge; measured 0.06
+MAX_STRAIN = 0.1  # |offset difference| / edge length along any edge; measured 0.033
 
 
 @pytest.fixture(scope="module")
@@ -67,9 +67,9 @@ def test_refinement_recovers_the_shape_that_biased_landmarks_miss(template, tabl
     m1, p1 = _err_mm(res.vertices, truth)
     print(f"identity fit {m0:.2f} mm mean (p95 {p0:.2f}) -> refined {m1:.2f} (p95 {p1:.2f}); outline "
           f"{res.silhouette_px}; {res.timings}")
-    # measured: 4.47 mm mean (p95 8.32) -> 2.62 (p95 6.62), a factor 1.7; the outline 4.6 -> 0.30 px median
-    assert m1 < 0.7 * m0 and m1 < 3.0 and p1 < 0.9 * p0
-    assert res.silhouette_px["after_median"] < 0.5 and res.silhouette_px["before_median"] > 3.0
+    # measured: 4.47 mm mean (p95 8.32) -> 1.49 (p95 4.21), a factor 3.0; the outline 3.7 -> 0.23 px median
+    assert m1 < 0.5 * m0 and m1 < 2.0 and p1 < 0.65 * p0
+    assert res.silhouette_px["after_median"] < 0.4 and res.silhouette_px["before_median"] > 2.5
     # valid: the identity model itself turns a few of its tiniest triangles over (a random identity turns 2
     # against the mean template); measured: 6 of 18460 against the truth, 2 for the identity fit
     assert flipped_faces(tris, truth, res.vertices) <= 12
@@ -93,7 +93,8 @@ def test_offset_field_stays_smooth_bounded_and_valid(template, table, tris, swee
               / np.linalg.norm(template.mesh.vertices[e[:, 0]] - template.mesh.vertices[e[:, 1]], axis=1))
     print(f"with offsets: {m0:.2f} -> {m1:.2f} mm mean; largest offset {10 * d.max():.2f} mm, largest strain "
           f"{strain.max():.3f}; flipped by the field {flipped_faces(tris, bare, res.vertices)}")
-    assert m1 < 0.7 * m0
+    # measured: 4.47 -> 1.51 mm mean, largest offset 0.42 mm, strain 0.033
+    assert m1 < 0.5 * m0
     assert flipped_faces(tris, bare, res.vertices) == 0
     assert 0 < d.max() <= st.max_offset_cm * np.sqrt(3) + 1e-9
     assert strain.max() < MAX_STRAIN
@@ -109,7 +110,7 @@ def test_without_landmarks_the_outline_alone_still_helps(template, tris, sweep):
     res = refine_mesh(template, cams, images, start, None, FAST)
     m1, _ = _err_mm(res.vertices, truth)
     print(f"mean template {m0:.2f} mm -> refined {m1:.2f}")
-    assert m1 < 0.75 * m0  # measured: 4.23 -> 2.65 mm mean, a factor 1.6
+    assert m1 < 0.6 * m0  # measured: 4.23 -> 1.91 mm mean, a factor 2.2
     assert flipped_faces(tris, start.vertices, res.vertices) <= 10
 
 
@@ -167,6 +168,6 @@ def test_photo_sweep_finds_the_surface_along_the_normal(template, tris, sweep):
     moved = ((target - out[ids]) * n).sum(1)
     print(f"{len(ids)} vertices placed; their move along the normal: median {10 * np.median(moved):.2f} mm, "
           f"within 0.6 mm of -1.2 mm: {np.mean(np.abs(moved + 0.12) < 0.06):.2f}")
-    # measured: 844 vertices, median move -1.09 mm, half of them within 0.6 mm of -1.2 mm
+    # measured: 855 vertices, median move -1.06 mm, half of them within 0.6 mm of -1.2 mm
     assert len(ids) > 500
     assert abs(np.median(moved) + 0.12) < 0.04
