@@ -66,7 +66,8 @@ def test_refinement_recovers_the_shape_that_biased_landmarks_miss(template, tabl
     res = refine_mesh(template, cams, images, fit, obs, FAST, table=table)
     m1, p1 = _err_mm(res.vertices, truth)
     print(f"identity fit {m0:.2f} mm mean (p95 {p0:.2f}) -> refined {m1:.2f} (p95 {p1:.2f}); outline "
-          f"{res.silhouette_px}; {res.timings}")
+          f"{res.silhouette_px}; {res.timings}; flipped against the truth {flipped_faces(tris, truth, res.vertices)} "
+          f"(the fit: {flipped_faces(tris, truth, fit.vertices)})")
     # measured: 4.47 mm mean (p95 8.32) -> 1.49 (p95 4.21), a factor 3.0; the outline 3.7 -> 0.23 px median
     assert m1 < 0.5 * m0 and m1 < 2.0 and p1 < 0.65 * p0
     assert res.silhouette_px["after_median"] < 0.4 and res.silhouette_px["before_median"] > 2.5
