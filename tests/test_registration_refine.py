@@ -72,8 +72,8 @@ def test_refinement_recovers_the_shape_that_biased_landmarks_miss(template, tabl
     assert m1 < 0.5 * m0 and m1 < 2.0 and p1 < 0.65 * p0
     assert res.silhouette_px["after_median"] < 0.4 and res.silhouette_px["before_median"] > 2.5
     # valid: the identity model itself turns a few of its tiniest triangles over (a random identity turns 2
-    # against the mean template); measured: 6 of 18460 against the truth, 2 for the identity fit
-    assert flipped_faces(tris, truth, res.vertices) <= 12
+    # against the mean template); measured: 2 of 18460 against the truth, as many as the identity fit
+    assert flipped_faces(tris, truth, res.vertices) <= flipped_faces(tris, truth, fit.vertices) + 4
     assert not res.offsets_cm.any()  # the default: no offset field
 
 
