@@ -52,7 +52,7 @@ from .fit import RegistrationError, _rodrigues
 @dataclass
 class RefineSettings:
     rounds: int = 2  # contour matches found again on the current mesh, then Gauss-Newton steps (more rounds fit
-    # the outline closer but not the shape: 4 rounds gave 1.47 mm mean on the bench, 2 rounds 1.41)
+    # the outline closer but not the shape: 4 rounds gave 1.47 mm mean on the bench, 2 rounds 1.41, with offsets)
     foreground_threshold: float = 0.05  # code value (brightest channel) above which a pixel is the subject
     raster_width: int = 480  # the coverage test rasterizes at this width (or the frame's, when smaller): coarser
     # than about 1/2 of a 320 px frame it lets inner contours pass as outline (p90 1.6 px at the truth, 0.6 at 1/1)
@@ -62,7 +62,7 @@ class RefineSettings:
     landmark_weight: float = 0.05  # multiplies the identity fit's landmark terms
     identity_weight: float = 10.0  # the Gaussian prior on the identity coefficients (fit.py's weight)
     # the offset field beyond the identity model: off by default, since against outlines it did not help (3 held-out
-    # identities, docs/capture.md: 1.41 mm mean vertex error with it, 1.33 without; surface distance 0.70 / 0.66)
+    # identities, docs/capture.md: 1.37 mm mean vertex error with it, 1.26 without; the same held-out PSNR)
     offsets: bool = False
     offset_spacing_cm: float = 1.2  # control points of the offset field, about this far apart
     offset_sigma_cm: float = 0.25  # prior spread of a control point's offset
@@ -73,8 +73,8 @@ class RefineSettings:
     fit_pose: bool = True  # refine the similarity too
     # photo-consistency (experimental, off): each visible vertex is swept along its normal and placed where
     # normalised patches of nearby views agree best (a plane sweep); its residual is the distance to that place.
-    # Off: on the 3 held-out identities it gave 1.71 / 1.36 / 0.96 mm mean against 1.84 / 1.02 / 1.09 without
-    # (front 0.80 against 0.89 mm, but seed 1 worse), at 6-7 s more; with the offset field 1.49 mm mean
+    # Off: on the 3 held-out identities it gave 1.66 / 1.31 / 0.88 mm mean against 1.87 / 0.94 / 0.99 without
+    # (front 0.76 against 0.80 mm, but seed 1 worse), at 8-9 s more
     photo: bool = False
     photo_range_cm: float = 0.24  # the sweep, +- along the normal (9 steps)
     photo_stride: int = 2  # every n-th vertex is swept
