@@ -441,9 +441,9 @@ def refine_mesh(template, cams, images, fit, obs: np.ndarray | None = None, sett
     landmarks the fit used (with `table`), or None to leave that term out. progress(i, n) after each round;
     cancel: a threading.Event checked between rounds.
 
-    Each round linearises all residuals (Gauss-Newton: the points' residual Jacobians, a sparse [N, 3V] matrix,
-    times the vertices' dense Jacobian in the unknowns) and takes Levenberg-Marquardt steps with the matches
-    fixed."""
+    Each round linearises all residuals (Gauss-Newton: the points' residual gradients, sparse over the
+    vertices, times the identity basis and the offset weights; see _jacobian) and takes Levenberg-Marquardt
+    steps with the matches fixed."""
     st = settings or RefineSettings()
     t_start = time.perf_counter()
     if len(images) != len(cams):
@@ -596,11 +596,11 @@ def refine_mesh(template, cams, images, fit, obs: np.ndarray | None = None, sett
                 delta = np.zeros(P)
                 delta[free] = np.linalg.solve(Hf + lam * np.diag(np.diag(Hf) + 1e-9), -gf)
                 R_n = _rotation(delta[0:3]) @ R
-                t_n = t + delta[3:6] + (np.zeros(3))
+                t_n = t + delta[3:6]
                 s_n = s * float(np.exp(delta[6]))
                 w_n = w + delta[n_pose:oc]
                 c_n = np.clip(c + delta[oc:].reshape(C, 3), -st.max_offset_cm, st.max_offset_cm)
-                # the rotation turns the mesh about the world origin (Y = X - t), so t stays as it is
+                # the rotation turns the mesh about its own origin (Y = X - t), so t stays as it is
                 if cost_at(R_n, t_n, s_n, w_n, c_n) < cost:
                     R, t, s, w, c = R_n, t_n, s_n, w_n, c_n
                     lam = max(lam / 3, 1e-7)
