@@ -54,7 +54,7 @@ def main() -> None:
         from dora_face.core.registration.landmarks import Detector
 
         det = Detector()
-    from dora_face.core.registration.refine import flipped_faces, refine_mesh
+    from dora_face.core.registration.refine import RefineSettings, flipped_faces, refine_mesh
 
     rows = {lam: [] for lam in a.identity_weight}
     refined = {lam: [] for lam in a.identity_weight}
@@ -100,7 +100,10 @@ def main() -> None:
                   f"{time.perf_counter() - t0:.1f} s", flush=True)
             if a.refine:
                 t0 = time.perf_counter()
-                ref = refine_mesh(template, cams, images, res, obs, table=tab)
+                # the fit's identity prior; with projected (unbiased) landmarks, their full weight
+                rst = RefineSettings(identity_weight=lam, landmark_weight=1.0 if a.mode == "projected" else
+                                     RefineSettings.landmark_weight)
+                ref = refine_mesh(template, cams, images, res, obs, rst, table=tab)
                 verts = ref.vertices / ref.scale if a.free_scale else ref.vertices
                 m, p95, fm, fp95 = errors(template, table, verts, mesh.vertices)
                 refined[lam].append((m, p95, fm, fp95, e0.mean()))

@@ -102,7 +102,7 @@ def register(cfg: RegisterConfig, log=print, progress=None, cancel=None) -> dict
 
         t = time.perf_counter()
         images = [read_image(f.image_path) for f in cap.frames]
-        rst = RefineSettings()
+        rst = RefineSettings(identity_weight=cfg.identity_weight)  # the fit's prior on the identity
         refined = refine_mesh(template, [f.camera for f in cap.frames], images, res, obs, rst, table=table,
                               cancel=cancel, log=log,
                               progress=None if progress is None else lambda i, n: progress("refine", i, n))
