@@ -1,4 +1,4 @@
-"""New Capture from Video: `dora capture VIDEO OUT` (frames, landmark cameras, registered face, lighting.json) on the
+"""New Capture from Video: `dora capture VIDEO OUT` (frames, cameras, registered face, lighting.json) on the
 worker thread, then the new capture becomes the panel's Capture and is imported on the main thread."""
 
 from __future__ import annotations
@@ -35,15 +35,16 @@ def import_result(out, ict_dir):
         s.capture_dir = str(out)
         result = importer.import_capture(bpy.context, load_capture(out, ict_dir=ict_dir))
         s.target = result.face
-        job.message = (f"{report['frames_posed']} of {report['frames_kept']} frames posed, focal "
+        how = "by SfM" if report.get("cameras") == "sfm" else "from the face landmarks"
+        job.message = (f"{report['frames_posed']} of {report['frames_kept']} frames posed {how}, focal "
                        f"{report['focal_px']:.0f} px; imported {result.face.name} from {out}")
 
     return on_done
 
 
 class DORA_OT_new_capture(bpy.types.Operator):
-    """Make a capture folder from a phone video (sharp frames, cameras from the face landmarks, the registered ICT
-    face and its masks), then import it"""
+    """Make a capture folder from a phone video (sharp frames, cameras by SfM or from the face landmarks, the
+    registered ICT face and its masks), then import it"""
 
     bl_idname = "dora.new_capture"
     bl_label = "New Capture from Video"

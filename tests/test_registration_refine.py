@@ -12,9 +12,9 @@ import torch
 
 from dora_face.core.errors import Cancelled
 from dora_face.core.registration.correspondence import load_table
-from dora_face.core.registration.fit import FitResult, FitSettings, RegistrationError, _rodrigues, fit_identity
-from dora_face.core.registration.refine import (RefineSettings, flipped_faces, interior_edges, offset_basis,
-                                                refine_mesh, surface_distances)
+from dora_face.core.registration.fit import FitResult, FitSettings, _rodrigues, fit_identity
+from dora_face.core.registration.refine import (BrightBackground, RefineSettings, flipped_faces, interior_edges,
+                                                offset_basis, refine_mesh, surface_distances)
 from dora_face.core.synth import face_centre, ground_truth_maps, phone_sweep, random_lighting, render_capture_images
 
 FAST = RefineSettings()
@@ -136,7 +136,7 @@ def test_bad_input_gets_one_line_messages(template, table, sweep):
     with pytest.raises(ValueError, match="frame 0 is 200x150, its camera 400x300"):
         refine_mesh(template, cams, [im[::2, ::2] for im in images], fit, obs, FAST, table=table)
     bright = [np.full_like(im, 0.8) for im in images]  # a bright background: no outline to see
-    with pytest.raises(RegistrationError, match="dark background.*--no-refine") as e:
+    with pytest.raises(BrightBackground, match="not dark.*--no-refine") as e:
         refine_mesh(template, cams, bright, fit, obs, FAST, table=table)
     assert "\n" not in str(e.value)
 

@@ -84,6 +84,10 @@ class RefineSettings:
     min_points: int = 200  # fewer outline points than this in all views: the images show no usable outline
 
 
+class BrightBackground(RegistrationError):
+    """The frames show no dark background around the face: the outline cannot be found (register.py skips)."""
+
+
 @dataclass
 class RefineResult:
     vertices: np.ndarray  # [V, 3] world
@@ -384,6 +388,31 @@ def photo_matches(verts: np.ndarray, normals: np.ndarray, tris: np.ndarray, cams
     return ids, normals[ids], verts[ids] + dstar[:, None] * normals[ids]
 
 
+def background_brightness(verts: np.ndarray, tris: np.ndarray, cams, bright, st) -> float:
+    """Median brightness of a ring 4-12 px (at raster resolution) outside the mesh's coverage, over all views:
+    about 0 for a face on black, the room's brightness for a backdrop."""
+    vals = []
+    for cam, b in zip(cams, bright):
+        sc = min(1.0, st.raster_width / cam.w)
+        dimg = _depth_image(verts, tris, cam, sc)
+        cov = np.isfinite(dimg)
+        near, far = cov.copy(), cov.copy()
+        for r in range(1, 13):  # dilation by one pixel per step (4-neighbours)
+            grown = far.copy()
+            grown[1:] |= far[:-1]
+            grown[:-1] |= far[1:]
+            grown[:, 1:] |= far[:, :-1]
+            grown[:, :-1] |= far[:, 1:]
+            far = grown
+            if r == 4:
+                near = far.copy()
+        ys, xs = np.nonzero(far & ~near)
+        if len(ys):
+            vals.append(b[np.clip(((ys + 0.5) / sc).astype(int), 0, cam.h - 1),
+                          np.clip(((xs + 0.5) / sc).astype(int), 0, cam.w - 1)])
+    return float(np.median(np.concatenate(vals))) if vals else 0.0
+
+
 # ------------------------------------------------------------------------------------------- the refinement
 
 
@@ -456,6 +485,11 @@ def refine_mesh(template, cams, images, fit, obs: np.ndarray | None = None, sett
     tris = _triangles(template)
     V0 = template.mesh.vertices
     nV = len(V0)
+    bg = background_brightness(fit.vertices, tris, cams, bright, st)
+    if bg > st.foreground_threshold:
+        raise BrightBackground(f"the background around the face is not dark (median brightness {bg:.2f} just "
+                               f"outside the face, above {st.foreground_threshold}): the outline refinement needs a "
+                               "face in a dim room. Fix: film with the flash in a dim room, or run with --no-refine.")
     edges, faces = interior_edges(tris, nV, st.border_rings)
     Wb = offset_basis(V0, tris, st.offset_spacing_cm) if st.offsets else np.zeros((nV, 0))  # [V, C]
     C = Wb.shape[1]

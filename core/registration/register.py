@@ -96,19 +96,24 @@ def register(cfg: RegisterConfig, log=print, progress=None, cancel=None) -> dict
     timings["fit_s"] = time.perf_counter() - t
     check_cancel(cancel)
 
-    refined = None
+    refined, skipped = None, None
     if cfg.refine:
-        from .refine import RefineSettings, refine_mesh
+        from .refine import BrightBackground, RefineSettings, refine_mesh
 
         t = time.perf_counter()
         images = [read_image(f.image_path) for f in cap.frames]
         rst = RefineSettings(identity_weight=cfg.identity_weight)  # the fit's prior on the identity
-        refined = refine_mesh(template, [f.camera for f in cap.frames], images, res, obs, rst, table=table,
-                              cancel=cancel, log=log,
-                              progress=None if progress is None else lambda i, n: progress("refine", i, n))
+        try:
+            refined = refine_mesh(template, [f.camera for f in cap.frames], images, res, obs, rst, table=table,
+                                  cancel=cancel, log=log,
+                                  progress=None if progress is None else lambda i, n: progress("refine", i, n))
+        except BrightBackground as e:  # a backdrop or a lit room: keep the identity fit
+            skipped = str(e).split(": the outline")[0]
+            log(f"  refinement skipped: {skipped}")
         del images
-        res = dataclasses.replace(res, vertices=refined.vertices, scale=refined.scale, weights=refined.weights,
-                                  rotation=refined.rotation, translation=refined.translation)
+        if refined is not None:
+            res = dataclasses.replace(res, vertices=refined.vertices, scale=refined.scale, weights=refined.weights,
+                                      rotation=refined.rotation, translation=refined.translation)
         timings["refine_s"] = time.perf_counter() - t
 
     # metric scale: world units become centimetres (the template's)
@@ -151,6 +156,7 @@ def register(cfg: RegisterConfig, log=print, progress=None, cancel=None) -> dict
         "eye_distance_mm": float(10 * np.linalg.norm(a - b)), "identity_weights": res.weights.round(4).tolist(),
         "settings": {k2: (str(v) if isinstance(v, Path) else v) for k2, v in asdict(cfg).items()},
         "fit_settings": asdict(st), "timings": timings,
+        "refine_skipped": skipped,
         "refine": None if refined is None else {
             "outline_px": refined.silhouette_px, "rounds": refined.points,
             "max_offset_mm": float(10 * np.linalg.norm(refined.offsets_cm, axis=1).max()),
