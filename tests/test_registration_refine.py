@@ -172,3 +172,28 @@ def test_photo_sweep_finds_the_surface_along_the_normal(template, tris, sweep):
     # measured: 855 vertices, median move -1.06 mm, half of them within 0.6 mm of -1.2 mm
     assert len(ids) > 500
     assert abs(np.median(moved) + 0.12) < 0.04
+
+
+def test_register_keeps_the_identity_fit_in_front_of_a_backdrop(tmp_path, table):
+    """`dora register` on a sweep in front of a textured wall (`dora synth --backdrop`): no dark background, so
+    the refinement is skipped with one line and the identity fit is written."""
+    from pathlib import Path
+
+    from dora_face.core.capture import load_capture
+    from dora_face.core.registration.landmarks import write_landmarks
+    from dora_face.core.registration.register import RegisterConfig, register
+    from dora_face.core.synth import SynthConfig, make_synthetic_capture
+
+    d = Path(tmp_path) / "cap"
+    make_synthetic_capture(d, SynthConfig(seed=3, views=8, width=320, height=240, map_resolution=32, backdrop=True))
+    cap = load_capture(d)
+    P = table.points(cap.mesh.vertices)
+    write_landmarks(d / "lm.json", {f.file_path: f.camera.project(P)[0] for f in cap.frames})
+    lines = []
+    rep = register(RegisterConfig(capture=d, landmarks=d / "lm.json", keep_scale=True, masks=False), log=lines.append)
+    assert rep["refine"] is None and "not dark" in rep["refine_skipped"]
+    assert sum("refinement skipped" in m for m in lines) == 1
+    skipped = load_capture(d).mesh.vertices
+    register(RegisterConfig(capture=d, landmarks=d / "lm.json", keep_scale=True, masks=False, refine=False),
+             log=lines.append)
+    np.testing.assert_allclose(skipped, load_capture(d).mesh.vertices, atol=1e-6)  # what --no-refine writes
