@@ -192,16 +192,7 @@ def flipped_faces(tris: np.ndarray, before: np.ndarray, after: np.ndarray) -> in
 
 def _bilinear(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """img [H, W] sampled at pixel coordinates xy [..., 2] (centres at +0.5); NaN outside the frame."""
-    H, W = img.shape
-    x = xy[..., 0] - 0.5
-    y = xy[..., 1] - 0.5
-    inside = (x >= 0) & (y >= 0) & (x <= W - 1) & (y <= H - 1)
-    x0 = np.clip(np.floor(x).astype(np.int64), 0, W - 2)
-    y0 = np.clip(np.floor(y).astype(np.int64), 0, H - 2)
-    ax, ay = np.clip(x - x0, 0, 1), np.clip(y - y0, 0, 1)
-    v = ((1 - ax) * (1 - ay) * img[y0, x0] + ax * (1 - ay) * img[y0, x0 + 1] + (1 - ax) * ay * img[y0 + 1, x0]
-         + ax * ay * img[y0 + 1, x0 + 1])
-    return np.where(inside, v, np.nan)
+    return _sample(img[None], np.zeros(xy.shape[:-1], np.int64), xy)
 
 
 def outline_matches(verts: np.ndarray, tris: np.ndarray, edges: np.ndarray, faces: np.ndarray, cam,
