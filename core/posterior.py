@@ -386,7 +386,14 @@ class Refine:
     diffuse; finer specular cells drifted towards diffuse). The frames set everything coarser than a cell; the
     texel-level detail stays anchored to the prior (tau 0.02 also for diffuse: with 0.05 and no field the phase
     fitted the frames' noise into the demo's diffuse texels, 42.3 -> 40.6 dB; docs/reconstruction.md, "The
-    coarse field")."""
+    coarse field").
+
+    A free normal field also lets the frames buy highlights with tilts: where the specular level is off and the
+    diffuse shading weak (dark skin), tilting the normals fits the frames better than the truth does. Skin's
+    tangent-space normals carry little low-frequency tilt (the mesh has the shape), so `tilt` puts a Gaussian
+    prior on each field cell's mean tangent (x, y), around flat: sum |cell mean|^2 / tilt^2, in the data term's
+    units. The frames still move a cell as far as they can tell (tested); 0.005 (0.29 deg) was chosen on dev
+    subjects (docs/reconstruction.md, "A prior on the normals' tilt")."""
 
     iters: int = 0  # 0: off
     # 0.01 overshot on the demo subject at 256^2 (chi^2 6.7 -> 2.27 at iteration 9, then back up to 2.9 while
@@ -399,6 +406,9 @@ class Refine:
     # Adam's step on the fields, in model units (0.015 specular albedo): a level moves ~0.1 in 30 iterations
     coarse_lr: float = 0.03
     coarse_smooth: float = 1e-3  # weight of the squared difference between neighbouring cells
+    # a prior on the normals' low-frequency tilt: each diffuse/normal cell's mean tangent-space (x, y) is
+    # Gaussian around flat (the mesh carries the shape) with this std, tangent units (0.005 ~ 0.3 deg); 0: none
+    tilt: float = 0.005
 
 
 DIFFUSE, SPECULAR, NORMAL = slice(0, 3), slice(3, 4), slice(4, 7)  # the model channels of each map
@@ -453,6 +463,7 @@ def refine_maps(x_dps: torch.Tensor, px: PixelSet, lights: Lights, roughness: fl
                 k += ch.stop - ch.start
         return x + add
 
+    tilt_cell = n // min(settings.coarse or 64, n // 4)  # the diffuse + normal field's cell
     best, best_chi2 = anchor, float("inf")
     for it in range(settings.iters):
         check_cancel(cancel)
@@ -467,6 +478,9 @@ def refine_maps(x_dps: torch.Tensor, px: PixelSet, lights: Lights, roughness: fl
             gx = (x[:, :, 1:] - x[:, :, :-1]) ** 2
             gy = (x[:, 1:, :] - x[:, :-1, :]) ** 2
             loss = loss + (gx * w_smooth[:, :, 1:]).sum() + (gy * w_smooth[:, 1:, :]).sum()
+        if settings.tilt > 0:  # the tilt prior: each cell's mean tangent (x, y) ~ N(0, tilt^2)
+            t = F.normalize(xf[NORMAL], dim=0, eps=1e-6)[:2]
+            loss = loss + (F.avg_pool2d(t[None], tilt_cell)[0] ** 2).sum() / settings.tilt**2
         loss = loss / n_val
         for g, _ in fields:
             loss = loss + settings.coarse_smooth * (((g[:, 1:] - g[:, :-1]) ** 2).sum()

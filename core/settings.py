@@ -52,6 +52,9 @@ DEFAULT_FILL_BELOW = 0.2
 # texel-level pattern (docs/reconstruction.md, "The coarse field").
 DEFAULT_REFINE_COARSE = 64
 DEFAULT_REFINE_COARSE_SPECULAR = 8
+# The data-consistency phase's prior on the normals' low-frequency tilt: std of each coarse cell's mean tangent
+# (x, y) around flat (core/posterior.py Refine.tilt; docs/reconstruction.md, "A prior on the normals' tilt").
+DEFAULT_REFINE_TILT = 0.005
 # The normal map low-passed below the frames' resolution: Gaussian std = this x the median pixel footprint in
 # texels (core/posterior.py band_limit_normals).
 DEFAULT_NORMAL_BAND = 0.5
@@ -196,6 +199,8 @@ class ReconstructConfig:
                                                      "diffuse + normal field (0: none, every texel anchored)")
     refine_coarse_specular: int = _opt(DEFAULT_REFINE_COARSE_SPECULAR, "cells per side of its free coarse "
                                                                        "specular field (0: none)")
+    refine_tilt: float = _opt(DEFAULT_REFINE_TILT, "std of the normal map's mean tangent tilt per coarse cell, "
+                                                   "around flat (0.005 ~ 0.3 deg; 0: no tilt prior)")
     normal_band: float = _opt(DEFAULT_NORMAL_BAND, "low-pass the normal map's detail finer than the frames "
                                                    "resolve: Gaussian std = this x the pixel footprint in texels "
                                                    "(0: keep the prior's detail)")
@@ -232,7 +237,7 @@ class ReconstructConfig:
             raise SettingsError(f"--device must be 'cpu' or 'cuda' (got {self.device!r}).")
         if self.posterior_samples < 1:
             raise SettingsError(f"--posterior-samples must be at least 1 (got {self.posterior_samples}).")
-        for name in ("refine", "refine_coarse", "refine_coarse_specular", "warm_start", "zeta_taper", "fill_below", "normal_band"):
+        for name in ("refine", "refine_coarse", "refine_coarse_specular", "refine_tilt", "warm_start", "zeta_taper", "fill_below", "normal_band"):
             v = getattr(self, name)
             if v < 0 or not math.isfinite(v):
                 raise SettingsError(f"--{name.replace('_', '-')} must be a finite number >= 0 (got {v}).")

@@ -1,3 +1,4 @@
+import dataclasses
 import math
 import threading
 
@@ -10,7 +11,7 @@ from dora_face.core.capture import load_capture
 from dora_face.core.errors import Cancelled, SettingsError
 from dora_face.core.maps import maps_to_model, read_maps
 from dora_face.core.raster import rasterize_views
-from dora_face.core.render import Lights, PixelSet
+from dora_face.core.render import Lights, MapRenderer, PixelSet
 from dora_face.core.sampling import RHO, SIGMA_MIN, initial_noise, karras_sigmas, sample_ddim
 
 
@@ -270,7 +271,7 @@ def test_zeta_taper_lowers_the_last_steps_guidance(tiny):
     assert float(step_taper) == pytest.approx(ratio * float(step_plain), rel=1e-4)
 
 
-NO_FIELDS = {"coarse": 0, "coarse_specular": 0}  # every texel anchored: the phase without its free fields
+NO_FIELDS = {"coarse": 0, "coarse_specular": 0, "tilt": 0.0}  # every texel anchored: no free fields, no tilt prior
 
 
 def test_refinement_fits_the_frames_and_leaves_unseen_texels_to_the_anchor(tiny):
@@ -343,6 +344,67 @@ def test_coarse_field_removes_a_low_frequency_normal_tilt_the_texel_anchor_holds
     assert tilt(free) < 0.5 * tilt(anchored)
     chi2 = lambda t: P.residual_stats(t, px, lights, rough)["residual_ms"] / nv
     assert chi2(free) < chi2(anchored)
+
+
+def _cell_tilt(t: torch.Tensor, cell: int) -> torch.Tensor:
+    """[2, N/cell, N/cell]: each cell's mean tangent (x, y) of model maps t (what Refine.tilt holds near flat)."""
+    return torch.nn.functional.avg_pool2d(torch.nn.functional.normalize(t[4:7], dim=0)[None, :2], cell)[0]
+
+
+def test_tilt_prior_flattens_a_tilt_no_frame_tells_and_keeps_the_detail(tiny):
+    """Where no frame constrains the normals (here: only the pixels on the left 40 % of the UV tile are kept),
+    the sampler's low-frequency tilt stays, under the texel anchor and the free field alike; the tilt prior takes
+    each cell's mean back towards flat and leaves the texel-level detail within a cell as it was."""
+    c, px, lights, gt, mu = tiny
+    truth = maps_to_model(gt)
+    start = truth.clone()
+    ramp = torch.linspace(-1, 1, 64).view(1, 64).expand(64, 64)
+    start[4] += math.radians(4.0) * ramp
+    rough = float(gt.roughness.mean())
+    nv = P.residual_stats(truth, px, lights, rough)["residual_ms"]
+    left = px.subset(torch.nonzero(px.X < 0.4).reshape(-1))
+    cell = 64 // 8
+    unseen = (slice(None), slice(None), slice(5, None))  # cells from texel 40 on: no pixel's lookup reaches them
+    size = lambda t: float(_cell_tilt(t, cell)[unseen].norm(dim=0).mean())
+    off = P.refine_maps(start, left, lights, rough, P.Refine(iters=30, coarse=8, coarse_specular=0, tilt=0.0), nv)
+    on = P.refine_maps(start, left, lights, rough, P.Refine(iters=30, coarse=8, coarse_specular=0, tilt=0.005), nv)
+    assert size(start) > math.radians(2.0)
+    assert size(off) > 0.9 * size(start)  # nothing else removes it
+    assert size(on) < 0.3 * size(start)
+    # the texel-level detail: each texel against its 3 x 3 neighbourhood (a ramp's part cancels)
+    nrm = lambda t: torch.nn.functional.normalize(t[4:7], dim=0)[:2]
+    detail = lambda t: (nrm(t) - torch.nn.functional.avg_pool2d(nrm(t)[None], 3, 1, 1)[0])[:, 1:-1, 40:-1]
+    kept = float(torch.nn.functional.cosine_similarity(detail(on).flatten(), detail(start).flatten(), dim=0))
+    assert kept > 0.9
+
+
+def test_tilt_prior_gives_way_to_a_tilt_the_frames_show(tiny):
+    """Frames rendered (noise-free) from maps with a 3-deg ramp, the phase started from maps without it: the free
+    field recovers the ramp; with the tilt prior the frames still move each cell's tilt part of the way, less
+    the tighter the prior (a Gaussian prior against the data term, not a clamp)."""
+    c, px, lights, gt, mu = tiny
+    truth = maps_to_model(gt)
+    tilted = truth.clone()
+    ramp = torch.linspace(-1, 1, 64).view(1, 64).expand(64, 64)
+    tilted[4] += math.radians(3.0) * ramp
+    rough = float(gt.roughness.mean())
+    sub = px.subset(torch.nonzero(px.mask).reshape(-1))
+    with torch.no_grad():
+        shown = MapRenderer(sub, 64).render(P.material_from_model(tilted, rough), lights)
+    sub = dataclasses.replace(sub, target=shown.reshape(sub.target.shape))
+    conf = P.confidence_map(px, 64)
+    cell = 64 // 8
+    want = (_cell_tilt(tilted, cell) - _cell_tilt(truth, cell))[0]
+
+    def gain(tilt: float) -> float:  # the fraction of the ramp's cell tilts the phase recovers
+        out = P.refine_maps(truth, sub, lights, rough, P.Refine(iters=30, coarse=8, coarse_specular=0, tilt=tilt),
+                            0.01**2, conf)
+        return float(((_cell_tilt(out, cell) - _cell_tilt(truth, cell))[0] * want).sum() / (want**2).sum())
+
+    free, prior, tight = gain(0.0), gain(0.005), gain(0.001)
+    assert free > 0.8
+    assert prior > 0.35  # measured 0.49 on this 8-view 96 x 72 capture
+    assert tight < 0.5 * prior
 
 
 def test_coarse_field_is_bilinear_and_flat_for_a_constant():

@@ -278,7 +278,8 @@ def _run_dps(cfg, prior, px, lights, resolution, roughness, noise, *, emit, cloc
     noise_var = noise["sigma"] ** 2
     confidence = P.confidence_map(px, resolution).to(device)
     samples = max(1, cfg.posterior_samples)
-    refine = P.Refine(iters=cfg.refine, coarse=cfg.refine_coarse, coarse_specular=cfg.refine_coarse_specular)
+    refine = P.Refine(iters=cfg.refine, coarse=cfg.refine_coarse, coarse_specular=cfg.refine_coarse_specular,
+                      tilt=cfg.refine_tilt)
     total = samples * steps
     losses: list[float] = []
     step_times: list[dict] = []
@@ -344,6 +345,7 @@ def _run_dps(cfg, prior, px, lights, resolution, roughness, noise, *, emit, cloc
             "refine": refine.iters, "refine_lr": refine.lr, "refine_tau": list(refine.tau),
             "refine_coarse": refine.coarse,
             "refine_coarse_specular": refine.coarse_specular, "refine_coarse_lr": refine.coarse_lr,
+            "refine_tilt": refine.tilt,
             "fill_below": cfg.fill_below, "normal_band": cfg.normal_band, "pixel_footprint_texels": footprint}
     return SampleRun(x, used, losses, step_times, confidence, fit)
 
