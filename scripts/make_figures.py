@@ -5,6 +5,10 @@
 
     python scripts/make_figures.py seams OUT.png DIR_A DIR_B --labels A B [--crop ROW COL SIZE]
         crops around a patch corner (diffuse, specular, normal), side by side, patch-window borders marked
+
+    python scripts/make_figures.py normal-error OUT.png CAPTURE DIR[:LABEL] ... [--max-deg 3]
+        one row per folder (a flat map first): the normal's angle error to the truth, as is and both blurred at
+        16 texels (the low-frequency tilt), black 0 to white --max-deg, unobserved texels blue
 """
 
 from __future__ import annotations
@@ -84,6 +88,36 @@ def seams_figure(out: Path, dirs: list[Path], labels: list[str], crop, tile: int
     Image.fromarray(np.concatenate(cols, 1)).save(out)
 
 
+def normal_error_figure(out: Path, capture: Path, dirs: list[str], max_deg: float = 3.0, tile: int = 384) -> None:
+    import torch
+
+    from dora_face.core.posterior import gaussian_blur
+
+    gt = read_maps(capture / "gt")
+    entries = [(None, "flat map")] + [(Path(d.split(":")[0]), d.split(":")[1] if ":" in d else Path(d).name)
+                                      for d in dirs]
+    unit = lambda v: v / v.norm(dim=0, keepdim=True).clamp_min(1e-8)
+    angle = lambda a, b: torch.rad2deg(torch.acos((unit(a) * unit(b)).sum(0).clamp(-1, 1))).numpy()
+    rows = []
+    for folder, label in entries:
+        m = read_maps(folder, resolution=gt.resolution) if folder else None
+        n = m.normal if m else torch.zeros_like(gt.normal).index_fill_(0, torch.tensor([2]), 1.0)
+        seen = None
+        if folder and (folder / "confidence.png").is_file():
+            seen = np.asarray(Image.open(folder / "confidence.png").resize(
+                (gt.resolution, gt.resolution))).astype(np.float32) > 0
+        tiles = []
+        for e in (angle(n, gt.normal), angle(gaussian_blur(n, 16), gaussian_blur(gt.normal, 16))):
+            rgb = np.repeat(np.clip(e / max_deg, 0, 1)[..., None], 3, 2)
+            if seen is not None:
+                rgb[~seen] = (0.1, 0.2, 0.5)
+            tiles.append(_fit(rgb, tile))
+        tiles[0] = _label(tiles[0], f"{label}: as is")
+        tiles[1] = _label(tiles[1], "blurred 16 texels")
+        rows.append(np.concatenate(tiles, 1))
+    Image.fromarray(np.concatenate(rows, 0)).save(out)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     sub = ap.add_subparsers(dest="what", required=True)
@@ -97,8 +131,15 @@ def main() -> None:
     b.add_argument("dirs", type=Path, nargs="+")
     b.add_argument("--labels", nargs="+", required=True)
     b.add_argument("--crop", type=int, nargs=3, default=(160, 160, 192))
+    c = sub.add_parser("normal-error")
+    c.add_argument("out", type=Path)
+    c.add_argument("capture", type=Path)
+    c.add_argument("dirs", nargs="+")
+    c.add_argument("--max-deg", type=float, default=3.0)
     args = ap.parse_args()
-    if args.what == "maps":
+    if args.what == "normal-error":
+        normal_error_figure(args.out, args.capture, args.dirs, args.max_deg)
+    elif args.what == "maps":
         maps_figure(args.out, args.capture, args.dirs, tuple(args.crop))
     else:
         seams_figure(args.out, args.dirs, args.labels, tuple(args.crop))
