@@ -322,15 +322,20 @@ def test_coarse_field_recovers_a_specular_level_the_texel_anchor_holds(tiny):
     assert float((free[:3] - start[:3]).abs().mean()) < 0.05
 
 
+def _with_ramp(t: torch.Tensor, deg: float) -> torch.Tensor:
+    """Model maps t with a smooth tilt added: the normal's x component ramps by +-deg across the 64^2 tile."""
+    out = t.clone()
+    out[4] += math.radians(deg) * torch.linspace(-1, 1, 64).view(1, 64).expand(64, 64)
+    return out
+
+
 def test_coarse_field_removes_a_low_frequency_normal_tilt_the_texel_anchor_holds(tiny):
     """The prior's normals tilted by a smooth 4-deg ramp that the truth does not have (what the sampler left on
     faces unlike its training data): the texel anchor alone keeps most of the tilt; the free diffuse + normal
     field removes most of it, without a specular field."""
     c, px, lights, gt, mu = tiny
     truth = maps_to_model(gt)
-    start = truth.clone()
-    ramp = torch.linspace(-1, 1, 64).view(1, 64).expand(64, 64)
-    start[4] += math.radians(4.0) * ramp  # model normals are the unit vector's components
+    start = _with_ramp(truth, 4.0)  # model normals are the unit vector's components
     rough = float(gt.roughness.mean())
     nv = P.residual_stats(truth, px, lights, rough)["residual_ms"]
     conf = P.confidence_map(px, 64)
@@ -357,9 +362,7 @@ def test_tilt_prior_flattens_a_tilt_no_frame_tells_and_keeps_the_detail(tiny):
     each cell's mean back towards flat and leaves the texel-level detail within a cell as it was."""
     c, px, lights, gt, mu = tiny
     truth = maps_to_model(gt)
-    start = truth.clone()
-    ramp = torch.linspace(-1, 1, 64).view(1, 64).expand(64, 64)
-    start[4] += math.radians(4.0) * ramp
+    start = _with_ramp(truth, 4.0)
     rough = float(gt.roughness.mean())
     nv = P.residual_stats(truth, px, lights, rough)["residual_ms"]
     left = px.subset(torch.nonzero(px.X < 0.4).reshape(-1))
@@ -384,9 +387,7 @@ def test_tilt_prior_gives_way_to_a_tilt_the_frames_show(tiny):
     the tighter the prior (a Gaussian prior against the data term, not a clamp)."""
     c, px, lights, gt, mu = tiny
     truth = maps_to_model(gt)
-    tilted = truth.clone()
-    ramp = torch.linspace(-1, 1, 64).view(1, 64).expand(64, 64)
-    tilted[4] += math.radians(3.0) * ramp
+    tilted = _with_ramp(truth, 3.0)
     rough = float(gt.roughness.mean())
     sub = px.subset(torch.nonzero(px.mask).reshape(-1))
     with torch.no_grad():
