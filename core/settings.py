@@ -36,7 +36,10 @@ DEFAULT_ZETA = 3.0
 # The roughness the maps carry when nothing estimates it (docs/capture_format.md: lighting.json's default).
 DEFAULT_ROUGHNESS = 0.4
 
-DEFAULT_DPS_STEPS = 50
+DEFAULT_DPS_STEPS = 25  # per posterior sample
+# Posterior samples averaged before the data-consistency phase: two samples of 25 steps cost what one of 50 does
+# and gave better maps on every dev subject (docs/reconstruction.md, "The posterior mean").
+DEFAULT_POSTERIOR_SAMPLES = 2
 DEFAULT_OPTIMIZE_STEPS = 300
 
 # The data-consistency phase after sampling (core/posterior.py refine_maps). On the demo subject at 256^2 (12 steps)
@@ -172,7 +175,7 @@ class ReconstructConfig:
     method: str = _opt("dps", "dps: posterior sampling with the prior; optimize: the prior-free baseline",
                        choices=METHODS)
     guidance: str = _opt("dps", "dps: gradient through the denoiser; x0: w.r.t. x0_hat only", choices=GUIDANCES)
-    steps: int | None = _opt(None, f"sampling steps (dps, default {DEFAULT_DPS_STEPS}) or iterations "
+    steps: int | None = _opt(None, f"sampling steps (dps, default {DEFAULT_DPS_STEPS} per posterior sample) or iterations "
                                    f"(optimize, default {DEFAULT_OPTIMIZE_STEPS})")
     patch: int | None = _opt(None, "tile size p (default on CPU: 256, N/4 for smaller maps; CUDA: 448)")
     pad: int | None = _opt(None, "overlap padding p_pad (default on CPU: p/8; CUDA: 64)")
@@ -193,7 +196,8 @@ class ReconstructConfig:
     # the fidelity levers (docs/reconstruction.md, "Data consistency")
     zeta_taper: float = _opt(0.0, "sigma below which the guidance step tapers linearly to 0 (0: off)")
     warm_start: float = _opt(0.0, "start sampling at this sigma from a quick prior-free fit (0: from noise)")
-    posterior_samples: int = _opt(1, "posterior samples averaged into the result (1: a single sample)")
+    posterior_samples: int = _opt(DEFAULT_POSTERIOR_SAMPLES, "posterior samples averaged into the result, each "
+                                                             "of --steps steps (1: a single sample)")
     refine: int = _opt(DEFAULT_REFINE, "Adam iterations of the final data-consistency phase (0: none)")
     refine_coarse: int = _opt(DEFAULT_REFINE_COARSE, "cells per side of the data-consistency phase's free coarse "
                                                      "diffuse + normal field (0: none, every texel anchored)")

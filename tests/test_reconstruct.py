@@ -27,7 +27,9 @@ def tiny_prior(tmp_path_factory):
 
 
 def cfg(capture, out, prior, **kw):
-    base = dict(capture=capture, out=out, prior=prior, views=5, holdout=2, steps=3, patch=32, pad=8)
+    # one posterior sample unless a test asks for more (the default, 2, doubles every loss curve)
+    base = dict(capture=capture, out=out, prior=prior, views=5, holdout=2, steps=3, patch=32, pad=8,
+                posterior_samples=1)
     base.update(kw)
     return api.ReconstructConfig(**base)
 
