@@ -13,6 +13,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import blender_support as bs  # noqa: E402
 from test_blender_scene import make_capture  # noqa: E402
 
+from dora_face.core.settings import DEFAULT_POSTERIOR_SAMPLES  # noqa: E402
+
 pytestmark = pytest.mark.skipif(bs.ict_dir() is None, reason="the ICT template is needed for synthetic captures")
 BATCH = bs.REPO / "batch.py"
 
@@ -51,7 +53,8 @@ def test_batch_reconstructs_builds_saves_and_renders(capture, prior, tmp_path):
                   "--render", out / "render.png", "--turntable", out / "turntable.png", "--percentage", 50,
                   "--samples", 4, "--hdri", "city")
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    assert "dora batch: done" in r.stdout and "sample 2/2" in r.stdout
+    k = 2 * DEFAULT_POSTERIOR_SAMPLES  # 2 steps for each of the default posterior samples
+    assert "dora batch: done" in r.stdout and f"sample {k}/{k}" in r.stdout
     for f in ("diffuse_albedo.png", "specular_albedo.png", "normal.png", "roughness.png", "face.blend",
               "render.png", "turntable.png"):
         assert (out / f).is_file(), f

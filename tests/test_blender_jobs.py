@@ -12,6 +12,8 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import blender_support as bs  # noqa: E402
+
+from dora_face.core.settings import DEFAULT_POSTERIOR_SAMPLES  # noqa: E402
 from test_blender_scene import make_capture  # noqa: E402
 
 pytestmark = pytest.mark.skipif(bs.ict_dir() is None, reason="the ICT template is needed for synthetic captures")
@@ -124,7 +126,8 @@ def test_reconstruct_operator_runs_the_core_on_a_worker_thread_and_builds_the_ma
     r = bs.run_child(__file__, "child_full_run", tmp_path, capture=str(capture), out=str(out), prior=str(prior),
                      clean_exit=True)
     assert r["ret"] == ["FINISHED"] and r["state"] == "done" and r["wm_state"] == "DONE", r["message"]
-    assert r["factor"] == 1.0 and r["step_total"] == [4, 4]
+    k = 4 * DEFAULT_POSTERIOR_SAMPLES  # the panel's 4 steps for each of the default posterior samples
+    assert r["factor"] == 1.0 and r["step_total"] == [k, k]
     assert not r["worker_is_main"]
     assert r["torch_calls_worker"] > 100, "the reconstruction's torch work ran on the worker"
     assert r["torch_calls_main"] == 0, "no torch call on the main (UI) thread"

@@ -338,7 +338,7 @@ def test_dps_runs_end_to_end_with_the_converted_prior(K, tiny_capture_dir, tmp_p
     src = write_wildcap_folder(tmp_path / "m", config, ref)
     prior = import_prior(src, tmp_path / "wildcap.safetensors", map_resolution=64)
     cfg = api.ReconstructConfig(capture=tiny_capture_dir, out=tmp_path / "out", prior=prior, views=4, steps=2,
-                                patch=patch, pad=8 if patch else None, preview_every=1)
+                                patch=patch, pad=8 if patch else None, preview_every=1, posterior_samples=1)
     res = api.reconstruct(cfg)
     rep = res.report
     assert rep["prior"]["config"]["model_type"] == "kdiffusion-image_v1"
