@@ -1,0 +1,88 @@
+"""Replay the data-consistency phase on saved DPS stages, to choose its settings on dev subjects without
+re-sampling (docs/reconstruction.md, "A prior on the normals' tilt", "The posterior mean").
+
+    dora reconstruct SUBJECT --out RUN --resolution 1024 --views 20 --holdout 4 --refine 0 --fill-below 0 \
+        --posterior-samples 1 [--steps S] [--seed K]          # the DPS stage alone, once per seed
+    python scripts/replay_refine.py SUBJECT RUN[,RUN2,...] --tilt 0,0.005,0.002 [--out PREFIX]
+
+Several RUNs are averaged first (the posterior mean). Each value of --tilt runs the shipped phase
+(`posterior.refine_maps`), the fill and the band limit, then prints chi^2 and the maps against SUBJECT/gt over
+the observed texels (normal: mean angle; low 8 / 32: both blurred at 8 / 32 texels); --out also writes the maps
+and the held-out PSNR. The saved DPS maps went through the band limit once already, so the normals here are
+band-limited twice (the same for every variant). Use dev subjects (benchmarks/subjects.py DEV_SEEDS), never the
+benchmark's."""
+from __future__ import annotations
+
+import argparse
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dora_face.core.capture import load_capture, Lighting
+from dora_face.core.raster import rasterize_views, default_cache_dir
+from dora_face.core.render import PixelSet, Lights, MapRenderer, observed_texels
+from dora_face.core.maps import read_maps, maps_to_model, model_to_maps, write_maps
+from dora_face.core.fileio import read_json, linear_to_srgb
+from dora_face.core import posterior as P
+from dora_face.core.evaluate import evaluate
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("cap"); ap.add_argument("recs")
+    ap.add_argument("--tilt", default="0"); ap.add_argument("--coarse", type=int, default=64)
+    ap.add_argument("--coarse-spec", type=int, default=8); ap.add_argument("--iters", type=int, default=30)
+    ap.add_argument("--out", default=None); ap.add_argument("--label", default="")
+    ap.add_argument("--threads", type=int, default=2)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    cap_dir = Path(a.cap); recs = [Path(r) for r in a.recs.split(",")]
+    rep = read_json(recs[0] / "report.json")
+    cap = load_capture(cap_dir, require_ict=False)
+    train = rep["views"]["train"]; n = rep["resolution"]
+    images = [cap.load_image(i) for i in train]; masks = [cap.load_mask(i) for i in train]
+    gbs = rasterize_views(cap.mesh, [cap.frames[i].camera for i in train], default_cache_dir())
+    px = PixelSet.from_gbuffers(gbs, images, masks)
+    sub = px.subset(torch.nonzero(px.mask).reshape(-1))
+    lt = Lighting.from_json(read_json(recs[0] / "lighting.json"), recs[0] / "lighting.json")
+    lights = Lights.from_lighting(lt); r = lt.roughness
+    sig = rep["fit"]["noise_sigma"]
+    gt = read_maps(cap.gt_dir, resolution=n)
+    mr = MapRenderer(sub, n)
+    o = torch.as_tensor(observed_texels(sub, n)).bool()
+    nval = sub.target.numel()
+    flat = torch.rad2deg(torch.acos(gt.normal[2].clamp(-1, 1)))[o].mean()
+    def metrics(x):
+        m = model_to_maps(x.detach(), r)
+        with torch.no_grad():
+            chi = float(mr.sse(P.material_from_model(x, r), lights)) / (nval * sig**2)
+        ps = lambda a, b: -10 * np.log10(float(((a - b) ** 2)[..., o].mean()))
+        ang = torch.rad2deg(torch.acos((m.normal * gt.normal).sum(0).clamp(-1, 1)))[o].mean()
+        bl = lambda v, s: (lambda b: b / b.norm(dim=0, keepdim=True).clamp_min(1e-8))(P.gaussian_blur(v, s))
+        lo = lambda s: torch.rad2deg(torch.acos((bl(m.normal, s) * bl(gt.normal, s)).sum(0).clamp(-1, 1)))[o].mean()
+        return (f"chi2 {chi:.3f} diff {ps(linear_to_srgb(m.diffuse), linear_to_srgb(gt.diffuse)):.2f} spec {ps(m.specular, gt.specular):.2f} "
+                f"(mean {m.specular[0][o].mean():.3f} vs {gt.specular[0][o].mean():.3f}) normal {ang:.3f} (flat {flat:.3f}) low8 {lo(8):.3f} low32 {lo(32):.3f}")
+    xs = [maps_to_model(read_maps(d)) for d in recs]
+    anchor = torch.stack(xs).mean(0)
+    print(f"== {a.label} {cap_dir.name} samples {len(recs)}", flush=True)
+    print("dps  :", metrics(anchor), flush=True)
+    conf = P.confidence_map(sub, n)
+    for tilt in [float(t) for t in a.tilt.split(",")]:
+        t0 = time.time()
+        R = P.Refine(iters=a.iters, coarse=a.coarse, coarse_specular=a.coarse_spec, tilt=tilt)
+        x = P.refine_maps(anchor, px, lights, r, R, sig**2, conf, renderer=mr)
+        x = P.smooth_unobserved(x, conf, c0=0.2)
+        x = P.band_limit_normals(x, P.pixel_footprint(px, n), 0.5)
+        print(f"tilt {tilt:g}:", metrics(x), f"{time.time()-t0:.0f}s", flush=True)
+        if a.out:
+            out = Path(f"{a.out}_t{tilt:g}"); out.mkdir(parents=True, exist_ok=True)
+            write_maps(out, model_to_maps(x, r))
+            shutil.copy(recs[0] / "report.json", out); shutil.copy(recs[0] / "lighting.json", out)
+            e = evaluate(cap_dir, out)
+            print(f"  eval: held-out {e['psnr']:.2f}/{e['ssim']:.4f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
