@@ -418,7 +418,8 @@ def bench_reconstruct(args) -> dict:
     print(f"  denoiser: {r['denoiser_gflop_per_patch_forward']:.1f} GFLOP per patch forward, "
           f"{r['denoiser_gflop_per_step_forward_backward']:.0f} GFLOP per step forward+backward -> "
           f"{r['achieved_gflops']:.0f} GFLOP/s = {100 * r['achieved_gflops'] / peak:.0f}% of the bf16 conv rate")
-    print(f"  50 steps (the default 2 samples x 25) would take {50 * st['total'] / 60:.1f} min; peak RSS {r['peak_rss_mb'] / 1024:.2f} GB")
+    print(f"  50 steps (the default 2 samples x 25) would take {50 * st['total'] / 60:.1f} min; "
+          f"peak RSS {r['peak_rss_mb'] / 1024:.2f} GB")
     if "naive_ratio" in r:
         print(f"  rendering one patch: ours {1000 * r['ours_patch_s']:.0f} ms vs padding it to the full map "
               f"{1000 * r['naive_patch_s']:.0f} ms ({r['naive_ratio']:.0f}x); naive rendering alone would cost "

@@ -68,9 +68,14 @@ def ssim(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
     return float(m[mask].mean()) if mask is not None else float(m.mean())
 
 
-def normal_angle_deg(a: torch.Tensor, b: torch.Tensor, mask: np.ndarray) -> float:
+def normal_angle_map(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """[N, N] angle in degrees between normal maps a and b [3, N, N] (each normalised first)."""
     cos = (F.normalize(a, dim=0) * F.normalize(b, dim=0)).sum(0).clamp(-1, 1)
-    return float(torch.rad2deg(torch.acos(cos)).numpy()[mask].mean())
+    return torch.rad2deg(torch.acos(cos))
+
+
+def normal_angle_deg(a: torch.Tensor, b: torch.Tensor, mask: np.ndarray) -> float:
+    return float(normal_angle_map(a, b).numpy()[mask].mean())
 
 
 # ============================================================================ noise and chi^2

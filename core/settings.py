@@ -175,8 +175,8 @@ class ReconstructConfig:
     method: str = _opt("dps", "dps: posterior sampling with the prior; optimize: the prior-free baseline",
                        choices=METHODS)
     guidance: str = _opt("dps", "dps: gradient through the denoiser; x0: w.r.t. x0_hat only", choices=GUIDANCES)
-    steps: int | None = _opt(None, f"sampling steps (dps, default {DEFAULT_DPS_STEPS} per posterior sample) or iterations "
-                                   f"(optimize, default {DEFAULT_OPTIMIZE_STEPS})")
+    steps: int | None = _opt(None, f"sampling steps (dps, default {DEFAULT_DPS_STEPS} per posterior sample) or "
+                                   f"iterations (optimize, default {DEFAULT_OPTIMIZE_STEPS})")
     patch: int | None = _opt(None, "tile size p (default on CPU: 256, N/4 for smaller maps; CUDA: 448)")
     pad: int | None = _opt(None, "overlap padding p_pad (default on CPU: p/8; CUDA: 64)")
     zeta: float = _opt(DEFAULT_ZETA, "guidance strength zeta' (zeta_t = zeta'/sqrt(L_pho))")
@@ -241,7 +241,8 @@ class ReconstructConfig:
             raise SettingsError(f"--device must be 'cpu' or 'cuda' (got {self.device!r}).")
         if self.posterior_samples < 1:
             raise SettingsError(f"--posterior-samples must be at least 1 (got {self.posterior_samples}).")
-        for name in ("refine", "refine_coarse", "refine_coarse_specular", "refine_tilt", "warm_start", "zeta_taper", "fill_below", "normal_band"):
+        for name in ("refine", "refine_coarse", "refine_coarse_specular", "refine_tilt", "warm_start", "zeta_taper",
+                     "fill_below", "normal_band"):
             v = getattr(self, name)
             if v < 0 or not math.isfinite(v):
                 raise SettingsError(f"--{name.replace('_', '-')} must be a finite number >= 0 (got {v}).")

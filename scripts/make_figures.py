@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw
 
-from dora_face.core.evaluate import patch_borders
+from dora_face.core.evaluate import normal_angle_map, patch_borders
 from dora_face.core.fileio import linear_to_srgb, read_json
 from dora_face.core.maps import read_maps
 
@@ -50,10 +50,15 @@ def _label(img: np.ndarray, text: str) -> np.ndarray:
     return np.asarray(im)
 
 
+def _entry(d: str) -> tuple[Path, str]:
+    """DIR[:LABEL] -> (folder, label; the folder's name when no label is given)."""
+    folder, _, label = d.partition(":")
+    return Path(folder), label or Path(folder).name
+
+
 def maps_figure(out: Path, capture: Path, dirs: list[str], crop, tile: int = 256) -> None:
     rows = []
-    entries = [(capture / "gt", "truth")] + [(Path(d.split(":")[0]), d.split(":")[1] if ":" in d else Path(d).name)
-                                            for d in dirs]
+    entries = [(capture / "gt", "truth")] + [_entry(d) for d in dirs]
     for folder, label in entries:
         t = _tiles(folder, crop, tile)
         t[0] = _label(t[0], label)
@@ -94,10 +99,8 @@ def normal_error_figure(out: Path, capture: Path, dirs: list[str], max_deg: floa
     from dora_face.core.posterior import gaussian_blur
 
     gt = read_maps(capture / "gt")
-    entries = [(None, "flat map")] + [(Path(d.split(":")[0]), d.split(":")[1] if ":" in d else Path(d).name)
-                                      for d in dirs]
-    unit = lambda v: v / v.norm(dim=0, keepdim=True).clamp_min(1e-8)
-    angle = lambda a, b: torch.rad2deg(torch.acos((unit(a) * unit(b)).sum(0).clamp(-1, 1))).numpy()
+    entries = [(None, "flat map")] + [_entry(d) for d in dirs]
+    angle = lambda a, b: normal_angle_map(a, b).numpy()
     rows = []
     for folder, label in entries:
         m = read_maps(folder, resolution=gt.resolution) if folder else None

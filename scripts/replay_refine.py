@@ -27,7 +27,7 @@ from dora_face.core.render import PixelSet, Lights, MapRenderer, observed_texels
 from dora_face.core.maps import read_maps, maps_to_model, model_to_maps, write_maps
 from dora_face.core.fileio import read_json, linear_to_srgb
 from dora_face.core import posterior as P
-from dora_face.core.evaluate import evaluate
+from dora_face.core.evaluate import evaluate, normal_angle_map
 
 def main() -> None:
     ap = argparse.ArgumentParser()
@@ -53,17 +53,22 @@ def main() -> None:
     mr = MapRenderer(sub, n)
     o = torch.as_tensor(observed_texels(sub, n)).bool()
     nval = sub.target.numel()
-    flat = torch.rad2deg(torch.acos(gt.normal[2].clamp(-1, 1)))[o].mean()
+    flat_map = torch.zeros_like(gt.normal)
+    flat_map[2] = 1
+    flat = normal_angle_map(flat_map, gt.normal)[o].mean()
+
     def metrics(x):
         m = model_to_maps(x.detach(), r)
         with torch.no_grad():
             chi = float(mr.sse(P.material_from_model(x, r), lights)) / (nval * sig**2)
         ps = lambda a, b: -10 * np.log10(float(((a - b) ** 2)[..., o].mean()))
-        ang = torch.rad2deg(torch.acos((m.normal * gt.normal).sum(0).clamp(-1, 1)))[o].mean()
-        bl = lambda v, s: (lambda b: b / b.norm(dim=0, keepdim=True).clamp_min(1e-8))(P.gaussian_blur(v, s))
-        lo = lambda s: torch.rad2deg(torch.acos((bl(m.normal, s) * bl(gt.normal, s)).sum(0).clamp(-1, 1)))[o].mean()
-        return (f"chi2 {chi:.3f} diff {ps(linear_to_srgb(m.diffuse), linear_to_srgb(gt.diffuse)):.2f} spec {ps(m.specular, gt.specular):.2f} "
-                f"(mean {m.specular[0][o].mean():.3f} vs {gt.specular[0][o].mean():.3f}) normal {ang:.3f} (flat {flat:.3f}) low8 {lo(8):.3f} low32 {lo(32):.3f}")
+        ang = normal_angle_map(m.normal, gt.normal)[o].mean()
+        lo = lambda s: normal_angle_map(P.gaussian_blur(m.normal, s), P.gaussian_blur(gt.normal, s))[o].mean()
+        return (f"chi2 {chi:.3f} diff {ps(linear_to_srgb(m.diffuse), linear_to_srgb(gt.diffuse)):.2f} "
+                f"spec {ps(m.specular, gt.specular):.2f} "
+                f"(mean {m.specular[0][o].mean():.3f} vs {gt.specular[0][o].mean():.3f}) "
+                f"normal {ang:.3f} (flat {flat:.3f}) low8 {lo(8):.3f} low32 {lo(32):.3f}")
+
     xs = [maps_to_model(read_maps(d)) for d in recs]
     anchor = torch.stack(xs).mean(0)
     print(f"== {a.label} {cap_dir.name} samples {len(recs)}", flush=True)
