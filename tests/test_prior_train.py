@@ -78,6 +78,35 @@ def test_resume_continues_from_the_saved_step(toy, tmp_path):
                                                  res2["model"].state_dict().values()))
 
 
+def test_init_fine_tunes_from_a_prior(toy, tmp_path):
+    base = tmp_path / "base.safetensors"
+    first = train(TrainOptions(data=toy, out=base, preset="tiny", steps=60, sample_every=0, val_every=0,
+                               progress=False))
+    # zero steps from --init writes the prior's own weights back: nothing else is mixed in
+    same = tmp_path / "same.safetensors"
+    train(TrainOptions(data=toy, out=same, preset="tiny", steps=0, sample_every=0, val_every=0, progress=False,
+                       init=base, seed=5))
+    assert all(torch.equal(a, b) for a, b in zip(load_prior(same).state_dict().values(),
+                                                 first["prior"].state_dict().values()))
+    # a fine-tuning run is a new run (step 0, fresh optimizer) that starts where the prior was
+    tuned = tmp_path / "tuned.safetensors"
+    res = train(TrainOptions(data=toy, out=tuned, preset="tiny", steps=20, sample_every=0, val_every=0,
+                             progress=False, init=base, channel_scale="auto"))
+    assert res["step"] == 20 and load_train_state(train_state_path(tuned))["step"] == 20
+    meta = read_metadata(tuned)
+    assert meta["training"]["init"]["file"] == "base.safetensors"
+    assert meta["training"]["init"]["training"]["step"] == 60
+    assert meta["config"].channel_scale == first["prior"].config.channel_scale  # the prior's space rules
+    scratch = train(TrainOptions(data=toy, out=tmp_path / "scratch.safetensors", preset="tiny", steps=20,
+                                 sample_every=0, val_every=0, progress=False))
+    vb = _validation_batch(ScanDataset(toy, res["prior"].config), 0)
+    cpu = torch.device("cpu")
+    assert validation_loss(res["prior"], vb, cpu, True) < validation_loss(scratch["prior"], vb, cpu, True)
+    with pytest.raises(SettingsError, match="give one"):
+        train(TrainOptions(data=toy, out=tmp_path / "x.safetensors", preset="tiny", steps=1, progress=False,
+                           init=base, resume=base))
+
+
 def test_bad_options_are_refused(toy, tmp_path):
     with pytest.raises(SettingsError, match="must end in .safetensors"):
         train(TrainOptions(data=toy, out=tmp_path / "x.pt", preset="tiny", steps=1, progress=False))

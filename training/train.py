@@ -21,7 +21,11 @@ global batch, split evenly. Rank 0 writes everything:
 - `NAME.samples.png` (and `NAME_samples/step_NNNNNNN.png`): samples at the five
   reference UV positions next to real patches from there, every `--sample-every` steps.
 
-Seeding: the initial weights come from `--seed`; each process draws crops and
+Fine-tuning (`--init PRIOR`) is a new run that starts from PRIOR's (EMA) weights
+and config instead of random ones: fresh AdamW state, step 0, the warm-up
+again; the checkpoint's training description records PRIOR and its training.
+
+Seeding: the initial weights come from `--seed` (or `--init`); each process draws crops and
 noise from its own generator seeded by (seed, rank, start step), so a run is
 reproducible, and a resumed run is reproducible too (though not bit-identical
 to one that was never interrupted).
@@ -45,7 +49,7 @@ import torch.distributed as dist
 from torch import nn
 
 from ..core.errors import DoraError, SettingsError
-from ..core.prior.checkpoint import load_train_state, save_prior, save_train_state, train_state_path
+from ..core.prior.checkpoint import load_prior, load_train_state, save_prior, save_train_state, train_state_path
 from ..core.prior.config import PRESETS, get_config
 from ..core.prior.edm import Prior
 from .dataset import ScanDataset, propose_channel_space
@@ -62,6 +66,7 @@ class TrainOptions:
     cond: str | None = None  # override the preset's condition (ablations: raw_uv, none)
     overrides: dict | None = None  # any other PriorConfig fields (programmatic use)
     resume: Path | None = None
+    init: Path | None = None  # fine-tune: start from this prior's weights (fresh optimizer and step count)
     device: str = "cpu"
     seed: int = 0
     bf16: bool = True
@@ -186,7 +191,23 @@ def train(opts: TrainOptions) -> dict:
     stem = out.name.removesuffix(".safetensors")
 
     state = None
-    if opts.resume is not None:
+    init = None
+    if opts.resume is not None and opts.init is not None:
+        raise SettingsError("--resume and --init: give one (--resume continues a run; --init starts a new run "
+                            "from a prior's weights).")
+    if opts.init is not None:
+        init = load_prior(opts.init)
+        if not isinstance(init, Prior):
+            raise SettingsError(f"--init {opts.init}: an imported prior cannot be fine-tuned here (its network is "
+                                "k-diffusion's). Fix: pass a prior written by `dora train-prior`.")
+        config = init.config
+        ignored = [f"--cond {opts.cond}"] * bool(opts.cond and opts.cond != config.cond) + \
+            [f"--config {opts.preset}"] * (opts.preset != config.preset and opts.preset != "demo") + \
+            [f"--channel-scale {opts.channel_scale}"] * (opts.channel_scale not in (None, "off"))
+        if ignored and is_main:
+            print(f"train-prior: fine-tuning a {config.preset} prior (cond={config.cond}); ignoring "
+                  f"{', '.join(ignored)}", file=sys.stderr)
+    elif opts.resume is not None:
         state = load_train_state(train_state_path(opts.resume))
         config = state["config"]
         ignored = [f"--cond {opts.cond}"] * bool(opts.cond and opts.cond != config.cond) + \
@@ -205,13 +226,13 @@ def train(opts: TrainOptions) -> dict:
     local_batch = batch // world
 
     data = ScanDataset(opts.data, config, progress=is_main and opts.progress)
-    if state is None and opts.channel_scale not in (None, "off"):
+    if state is None and init is None and opts.channel_scale not in (None, "off"):
         config = config.replace(**_channel_space(opts.channel_scale, data))
         data.use_config(config)
         if is_main:
             print(f"train-prior: channel scale {list(config.channel_scale)}, center {list(config.channel_center)}",
                   file=sys.stderr)
-    config.data_description = _data_description(data)
+    config = config.replace(data_description=_data_description(data))
 
     torch.manual_seed(opts.seed)  # identical initial weights on every rank (DDP also broadcasts them)
     model = Prior(config).to(device)
@@ -226,6 +247,9 @@ def train(opts: TrainOptions) -> dict:
         start = state["step"]
         elapsed0 = float(state["extra"].get("elapsed_s", 0.0))
         samples0 = int(state["extra"].get("samples_seen", 0))
+    elif init is not None:
+        model.load_state_dict(init.state_dict())
+        ema.load_state_dict(init.state_dict())
     net: nn.Module = _Loss(model)
     if world > 1:
         net = nn.parallel.DistributedDataParallel(net, device_ids=[local] if device.type == "cuda" else None)
@@ -256,6 +280,9 @@ def train(opts: TrainOptions) -> dict:
     summary = {"world_size": world, "batch": batch, "lr": lr, "bf16": opts.bf16, "device": device.type,
                "seed": opts.seed, "steps_target": opts.steps, "params": model.n_params(),
                "command": " ".join([Path(sys.argv[0]).name] + sys.argv[1:]), "torch": torch.__version__}
+    if init is not None:  # what it was fine-tuned from: that prior's file and its own training description
+        summary["init"] = {"file": Path(opts.init).name, "training": init.training_info,
+                           "data": init.config.data_description}
     t_start = time.perf_counter()
     t_ckpt = t_start
     t_log, n_log, loss_sum, gnorm = t_start, 0, 0.0, 0.0
@@ -373,6 +400,9 @@ def _add_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch", type=int, default=None, help="global batch size (default: the preset's)")
     p.add_argument("--lr", type=float, default=None, help="peak learning rate (default: the preset's)")
     p.add_argument("--resume", type=Path, default=None, help="continue from CKPT and its .train-state file")
+    p.add_argument("--init", type=Path, default=None, metavar="PRIOR",
+                   help="fine-tune: start from PRIOR's weights and config (a new run: fresh optimizer, step 0, "
+                        "learning-rate warm-up; --config, --cond and --channel-scale come from PRIOR)")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--sample-every", type=int, default=1000, help="steps between sample grids (0: at the end)")
