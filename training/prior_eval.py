@@ -330,7 +330,7 @@ def add_commands(sub) -> None:
     p.add_argument("--n", type=int, default=16, help="samples per region")
     p.add_argument("--steps", type=int, default=32, help="DDIM steps")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--grid", type=Path, default=None, help="sample grid PNG (default: next to the checkpoint)")
+    p.add_argument("--grid", type=Path, default=None, help="sample grid PNG (default: beside --json, else beside the checkpoint; the shipped prior's: here)")
     p.add_argument("--json", type=Path, default=None, help="also write the numbers as JSON")
     p.add_argument("--device", default="cpu")
     p.add_argument("--no-bf16", dest="bf16", action="store_false", help="sample in float32")
@@ -355,7 +355,11 @@ def _cmd_eval(args) -> int:
         res = evaluate(prior, data, n=args.n, seed=args.seed, steps=args.steps, bf16=args.bf16)
     print(format_report(res, prior, f"{len(data)} subjects from {data_dir if args.data else 'procedural (held-out seeds)'}"))
     ckpt = Path(args.ckpt) if args.ckpt else DEMO_PRIOR
-    grid = args.grid or ckpt.with_name(ckpt.name.removesuffix(".safetensors") + ".eval-grid.png")
+    name = ckpt.name.removesuffix(".safetensors") + ".eval-grid.png"
+    # beside the JSON, else beside the checkpoint; never inside the installed package (the shipped prior)
+    shipped = ckpt.resolve().parent == DEMO_PRIOR.resolve().parent
+    grid = args.grid or (Path(args.json).with_name(name) if args.json else Path(name) if shipped else
+                         ckpt.with_name(name))
     write_grid(grid, res["samples"], res["real"])
     print(f"sample grid: {grid}")
     if args.json:
