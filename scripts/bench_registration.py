@@ -8,6 +8,7 @@ within 2 cm of a landmark, where the reconstruction's pixels mostly are).
     python scripts/bench_registration.py --mode detector   # MediaPipe on the renders (needs the capture extra)
     python scripts/bench_registration.py --mode projected  # table points of the true mesh + noise + outliers
     python scripts/bench_registration.py --mode detector --refine   # then the refinement (refine.py), before/after
+    python scripts/bench_registration.py --mode detector --refine --backdrop   # in front of a textured, lit wall
 """
 
 from __future__ import annotations
@@ -31,7 +32,8 @@ def main() -> None:
     from dora_face.core.mesh import load_template
     from dora_face.core.registration.correspondence import load_table
     from dora_face.core.registration.fit import FitSettings, fit_identity
-    from dora_face.core.synth import face_centre, ground_truth_maps, phone_sweep, random_lighting, render_capture_images
+    from dora_face.core.synth import (SynthConfig, add_backdrop, face_centre, ground_truth_maps, phone_sweep,
+                                      random_lighting, render_capture_images)
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--mode", choices=["detector", "projected"], default="projected")
@@ -46,6 +48,11 @@ def main() -> None:
     ap.add_argument("--free-scale", action="store_true", help="also fit the scale (as for SfM cameras)")
     ap.add_argument("--refine", action="store_true", help="also refine each fit against the frames (refine.py)")
     ap.add_argument("--seeds", type=int, nargs="+", default=None, help="identity seeds (default: 0..identities-1)")
+    ap.add_argument("--backdrop", action="store_true", help="paint dora synth's textured wall behind the face")
+    ap.add_argument("--edge", choices=["auto", "threshold", "gradient"], default="auto",
+                    help="how the refinement finds the frame's outline (RefineSettings.edge)")
+    ap.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
+                    help="other RefineSettings fields (floats), e.g. edge_ratio=0.4")
     a = ap.parse_args()
     a.identity_weight = a.identity_weight or [1.0 if a.mode == "projected" else FitSettings.identity_weight]
     template, table = load_template(), load_table()
@@ -65,7 +72,12 @@ def main() -> None:
         cams = phone_sweep(a.views, face_centre(template, mesh), rng, a.width, a.height)
         t0 = time.perf_counter()
         if det is not None or a.refine:
-            images, _ = render_capture_images(mesh, cams, ground_truth_maps(template, 256, seed), random_lighting(rng))
+            lighting = random_lighting(rng)
+            images, gbs = render_capture_images(mesh, cams, ground_truth_maps(template, 256, seed), lighting)
+            if a.backdrop:
+                add_backdrop(images, gbs, cams, mesh, template, lighting,
+                             SynthConfig(seed=seed, views=a.views, width=a.width, height=a.height, noise=0.0,
+                                         backdrop=True))
         if det is not None:
             lms = [det(img) for img in images]
             mask = np.array([[lm is not None] * 478 for lm in lms])
@@ -102,7 +114,8 @@ def main() -> None:
                 t0 = time.perf_counter()
                 # the fit's identity prior; with projected (unbiased) landmarks, their full weight
                 rst = RefineSettings(identity_weight=lam, landmark_weight=1.0 if a.mode == "projected" else
-                                     RefineSettings.landmark_weight)
+                                     RefineSettings.landmark_weight, edge=a.edge,
+                                     **{k: float(v) for k, v in (kv.split("=", 1) for kv in a.set)})
                 ref = refine_mesh(template, cams, images, res, obs, rst, table=tab)
                 verts = ref.vertices / ref.scale if a.free_scale else ref.vertices
                 m, p95, fm, fp95 = errors(template, table, verts, mesh.vertices)

@@ -137,8 +137,35 @@ def test_bad_input_gets_one_line_messages(template, table, sweep):
         refine_mesh(template, cams, [im[::2, ::2] for im in images], fit, obs, FAST, table=table)
     bright = [np.full_like(im, 0.8) for im in images]  # a bright background: no outline to see
     with pytest.raises(BrightBackground, match="not dark.*--no-refine") as e:
-        refine_mesh(template, cams, bright, fit, obs, FAST, table=table)
+        refine_mesh(template, cams, bright, fit, obs, RefineSettings(edge="threshold"), table=table)
     assert "\n" not in str(e.value)
+    with pytest.raises(BrightBackground, match="only 0 points.*gradient edges.*--no-refine") as e:
+        refine_mesh(template, cams, bright, fit, obs, FAST, table=table)  # auto: no step to find either
+    assert "\n" not in str(e.value)
+
+
+def test_in_front_of_a_lit_backdrop_the_outline_is_found_by_its_step(template, table, sweep):
+    """The same sweep with `dora synth`'s textured wall painted behind the face: the threshold cannot see the
+    outline; the gradient edges can, and take about half the identity fit's error away (on black: 2/3)."""
+    from dora_face.core.synth import SynthConfig, add_backdrop
+    from dora_face.core.registration.fit import FitSettings
+
+    truth, cams, images, obs, fit = sweep
+    rng = np.random.default_rng(7)  # the fixture's scene again, for the frames' G-buffers
+    mesh = template.mesh.with_vertices(truth)
+    from dora_face.core.synth import rasterize_views
+
+    walled = [im.copy() for im in images]
+    add_backdrop(walled, rasterize_views(mesh, cams), cams, mesh, template, random_lighting(rng),
+                 SynthConfig(seed=7, views=10, width=400, height=300, noise=0.01, backdrop=True))
+    with pytest.raises(BrightBackground, match="not dark"):
+        refine_mesh(template, cams, walled, fit, obs, RefineSettings(edge="threshold"), table=table)
+    lines = []
+    ref = refine_mesh(template, cams, walled, fit, obs, FAST, table=table, log=lines.append)
+    assert any("background around the face is lit" in m for m in lines)
+    before, after = _err_mm(fit.vertices, truth)[0], _err_mm(ref.vertices, truth)[0]
+    assert after < 0.7 * before, (before, after)  # measured 4.5 -> 2.3 mm (on black: 1.5)
+    assert ref.silhouette_px["after_median"] < 0.5 * ref.silhouette_px["before_median"]
 
 
 def test_refinement_is_cancellable_and_reports_progress(template, table, sweep):
@@ -174,9 +201,10 @@ def test_photo_sweep_finds_the_surface_along_the_normal(template, tris, sweep):
     assert abs(np.median(moved) + 0.12) < 0.04
 
 
-def test_register_keeps_the_identity_fit_in_front_of_a_backdrop(tmp_path, table):
-    """`dora register` on a sweep in front of a textured wall (`dora synth --backdrop`): no dark background, so
-    the refinement is skipped with one line and the identity fit is written."""
+def test_register_refines_in_front_of_a_backdrop_and_skips_in_one_line_where_it_cannot(tmp_path, table):
+    """`dora register` on a sweep in front of a textured wall (`dora synth --backdrop`): the refinement finds the
+    outline by its step; where it cannot (here: a threshold edge forced on the lit wall) it is skipped with one
+    line and the identity fit is written, as --no-refine writes it."""
     from pathlib import Path
 
     from dora_face.core.capture import load_capture
@@ -189,11 +217,25 @@ def test_register_keeps_the_identity_fit_in_front_of_a_backdrop(tmp_path, table)
     cap = load_capture(d)
     P = table.points(cap.mesh.vertices)
     write_landmarks(d / "lm.json", {f.file_path: f.camera.project(P)[0] for f in cap.frames})
+    truth = cap.mesh.vertices
     lines = []
     rep = register(RegisterConfig(capture=d, landmarks=d / "lm.json", keep_scale=True, masks=False), log=lines.append)
-    assert rep["refine"] is None and "not dark" in rep["refine_skipped"]
-    assert sum("refinement skipped" in m for m in lines) == 1
-    skipped = load_capture(d).mesh.vertices
+    assert rep["refine"] is not None and rep["refine_skipped"] is None
+    assert sum("background around the face is lit" in m for m in lines) == 1
+    refined = load_capture(d).mesh.vertices
     register(RegisterConfig(capture=d, landmarks=d / "lm.json", keep_scale=True, masks=False, refine=False),
              log=lines.append)
-    np.testing.assert_allclose(skipped, load_capture(d).mesh.vertices, atol=1e-6)  # what --no-refine writes
+    fitted = load_capture(d).mesh.vertices
+    e_fit, e_ref = (np.linalg.norm(v - truth, axis=1).mean() for v in (fitted, refined))
+    print(f"identity fit {10 * e_fit:.2f} mm, refined in front of the wall {10 * e_ref:.2f} mm")
+    assert np.abs(refined - fitted).max() > 1e-3 and e_ref < 0.85 * e_fit  # measured 3.24 -> 2.28 mm
+    # frames where nothing stands out (a uniform bright picture): skipped in one line, the identity fit written
+    from dora_face.core.fileio import write_image_8bit
+
+    for f in cap.frames:
+        write_image_8bit(f.image_path, np.full((240, 320, 3), 0.8, np.float32))
+    lines.clear()
+    rep = register(RegisterConfig(capture=d, landmarks=d / "lm.json", keep_scale=True, masks=False), log=lines.append)
+    assert rep["refine"] is None and "points of the face's outline" in rep["refine_skipped"]
+    assert sum("refinement skipped" in m for m in lines) == 1
+    np.testing.assert_allclose(fitted, load_capture(d).mesh.vertices, atol=1e-6)  # what --no-refine writes

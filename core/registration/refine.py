@@ -28,7 +28,11 @@ points' residual gradients, three forward-mode passes, times the identity basis 
 
 What is assumed: the background behind the face's outline is darker than `foreground_threshold` (code
 value of the brightest channel). That holds for the synthetic sweeps (a face on black) and for a flash-lit
-dim room in front of a far wall. Hair, a neck or shoulders beyond the mesh's cut and a bright background are
+dim room in front of a far wall. Where the background around the face is brighter (a lit, textured backdrop,
+`dora synth --backdrop`), `edge="auto"` matches each outline point to the nearest strong bright-to-dark step
+along its normal instead (inside minus outside over 2 px, at least `edge_contrast` and half the profile's
+strongest step); the wall's own texture then gives some false matches, which the Huber weights only partly
+absorb (docs/capture.md has the numbers). Hair, a neck or shoulders beyond the mesh's cut and a bright background are
 not modelled: the scalp's outline is then the hair's, and the neck's lower cut is never used (contour
 points within `border_rings` edges of the mesh's open boundary, the eye openings and the mouth are left out).
 
@@ -38,6 +42,7 @@ Arrays: vertices float64 [V, 3] world units (those of the cameras); images float
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -54,6 +59,12 @@ class RefineSettings:
     rounds: int = 2  # contour matches found again on the current mesh, then Gauss-Newton steps (more rounds fit
     # the outline closer but not the shape: 4 rounds gave 1.47 mm mean on the bench, 2 rounds 1.41, with offsets)
     foreground_threshold: float = 0.05  # code value (brightest channel) above which a pixel is the subject
+    # how the frame's outline is found: "threshold" (a dark background: the crossing of foreground_threshold),
+    # "gradient" (the nearest strong bright-to-dark step: a lit backdrop), "auto" (gradient where the background
+    # around the face is brighter than foreground_threshold)
+    edge: str = "auto"
+    edge_contrast: float = 0.03  # gradient: the least step (code value, inside minus outside) taken as an edge
+    edge_peak_fraction: float = 0.5  # gradient: and at least this fraction of the profile's strongest step
     raster_width: int = 480  # the coverage test rasterizes at this width (or the frame's, when smaller): coarser
     # than about 1/2 of a 320 px frame it lets inner contours pass as outline (p90 1.6 px at the truth, 0.6 at 1/1)
     search_px: float = 20.0  # an outline point looks this far (full-resolution pixels) for the frame's edge
@@ -85,7 +96,8 @@ class RefineSettings:
 
 
 class BrightBackground(RegistrationError):
-    """The frames show no dark background around the face: the outline cannot be found (register.py skips)."""
+    """The face's outline cannot be found in the frames (a bright background with `edge="threshold"`, or too few
+    outline points): register.py keeps the identity fit."""
 
 
 @dataclass
@@ -238,20 +250,36 @@ def outline_matches(verts: np.ndarray, tris: np.ndarray, edges: np.ndarray, face
     # the frame's edge along the normal: the inside-to-outside threshold crossing nearest the mesh's outline
     step = 0.5
     sgrid = np.arange(-st.search_px, st.search_px + step / 2, step)
-    prof = _bilinear(bright, p2[:, None, :] + sgrid[None, :, None] * nrm[:, None, :]) - st.foreground_threshold
-    cross = (prof[:, :-1] >= 0) & (prof[:, 1:] < 0)
-    dist = np.where(cross, np.abs(sgrid[:-1] + step / 2)[None], np.inf)
+    w = int(round(2.0 / step))
+    raw_all = _bilinear(bright, p2[:, None, :] + sgrid[None, :, None] * nrm[:, None, :])
+    if st.edge == "gradient":
+        # a lit background (a backdrop, a room): the nearest strong bright-to-dark step, inside minus outside
+        # over 2 px each side, at least `edge_contrast` and half of the profile's strongest step
+        cs = np.concatenate([np.zeros((len(raw_all), 1)), np.cumsum(np.nan_to_num(raw_all), 1)], 1)
+        kk = np.arange(w, len(sgrid) - w - 1)
+        inside = (cs[:, kk + 1] - cs[:, kk + 1 - w]) / w
+        outside = (cs[:, kk + 1 + w] - cs[:, kk + 1]) / w
+        D = np.full((len(raw_all), len(sgrid) - 1), -np.inf)
+        D[:, kk] = inside - outside
+        peak = (D[:, 1:-1] >= D[:, :-2]) & (D[:, 1:-1] >= D[:, 2:])
+        strong = D[:, 1:-1] >= np.maximum(st.edge_contrast, st.edge_peak_fraction * D.max(1, keepdims=True))
+        cand = np.zeros_like(D, bool)
+        cand[:, 1:-1] = peak & strong
+        dist = np.where(cand, np.abs(sgrid[:-1] + step / 2)[None], np.inf)
+    else:
+        prof = raw_all - st.foreground_threshold
+        cross = (prof[:, :-1] >= 0) & (prof[:, 1:] < 0)
+        dist = np.where(cross, np.abs(sgrid[:-1] + step / 2)[None], np.inf)
     k = np.argmin(dist, 1)
     found = np.isfinite(dist[np.arange(len(k)), k])
     # a profile that leaves the frame before its crossing is not trusted (the face is cut by the frame there)
-    found &= ~np.isnan(prof).any(1)
+    found &= ~np.isnan(raw_all).any(1)
     # the edge itself: where the profile crosses half-way between the brightness 2 px inside and 2 px outside
     # (the threshold only finds it: a fixed threshold sits near the dark side of an edge, up to a pixel out)
-    w = int(round(2.0 / step))
     found &= (k >= w) & (k + 1 + w < len(sgrid))
     i = np.nonzero(found)[0]
     k = k[i]
-    raw = prof[i] + st.foreground_threshold
+    raw = raw_all[i]
     level = 0.5 * (raw[np.arange(len(k)), k - w] + raw[np.arange(len(k)), k + 1 + w])
     win = k[:, None] + np.arange(-w, w + 1)[None]  # samples k-w .. k+w and their next ones
     a, b = np.take_along_axis(raw, win, 1) - level[:, None], np.take_along_axis(raw, win + 1, 1) - level[:, None]
@@ -477,7 +505,12 @@ def refine_mesh(template, cams, images, fit, obs: np.ndarray | None = None, sett
     V0 = template.mesh.vertices
     nV = len(V0)
     bg = background_brightness(fit.vertices, tris, cams, bright, st)
-    if bg > st.foreground_threshold:
+    if st.edge == "auto":
+        st = dataclasses.replace(st, edge="gradient" if bg > st.foreground_threshold else "threshold")
+        if st.edge == "gradient" and log is not None:
+            log(f"  refine: the background around the face is lit (median brightness {bg:.2f}); its outline is "
+                "found as the nearest strong bright-to-dark step")
+    if st.edge == "threshold" and bg > st.foreground_threshold:
         raise BrightBackground(f"the background around the face is not dark (median brightness {bg:.2f} just "
                                f"outside the face, above {st.foreground_threshold}): the outline refinement needs a "
                                "face in a dim room. Fix: film with the flash in a dim room, or run with --no-refine.")
@@ -568,9 +601,9 @@ def refine_mesh(template, cams, images, fit, obs: np.ndarray | None = None, sett
         sil, sv, sa = matches(X)
         n_s = len(sv)
         if n_s < st.min_points:
-            raise RegistrationError(f"the frames show only {n_s} points of the face's outline (need "
-                                    f"{st.min_points}): the refinement needs the face against a dark background. "
-                                    "Fix: film in a dim room with the flash on, or run with --no-refine.")
+            raise BrightBackground(f"the frames show only {n_s} points of the face's outline (need {st.min_points}"
+                                   f", {st.edge} edges): the outline refinement needs the face to stand out from its "
+                                   "background. Fix: film in a dim room with the flash on, or run with --no-refine.")
         pc, pc_v = None, np.zeros((0, 3), np.int64)
         if st.photo:
             nrm = np.zeros_like(X)
