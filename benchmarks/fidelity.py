@@ -5,7 +5,8 @@ For each subject (subjects.SUBJECT_NAMES: the in-distribution demo subject, then
 benchmarks/ood_skin.py, one of them rendered by Cycles with an unknown ambient) it makes the capture once
 (cached under --work; truth maps at --map-resolution, default 1024), reconstructs at the defaults with DPS and, unless --no-optimize, with the prior-free
 `--method optimize` (each in its own process, so wall time and peak RSS are its own; results are cached
-too, --rerun redoes them), and prints one table, a row per subject and method:
+too, --rerun redoes them; `--prior CKPT` samples DPS with that prior instead of the shipped one), and prints
+one table, a row per subject and method:
 
 - held-out PSNR / SSIM (core.evaluate, the paper's Table 1 protocol) and, as the reference, the held-out
   PSNR that the TRUE maps give at half the map resolution (under the true lighting when lighting.json was
@@ -50,8 +51,9 @@ def _case_reconstruct(q, kwargs: dict):
 
 
 def run_reconstruction(capture: Path, out: Path, method: str, resolution: int, steps: int | None, views: int,
-                       rerun: bool) -> dict:
-    """report.json of the reconstruction, made in a spawned process unless a matching one is cached."""
+                       rerun: bool, prior: Path | None = None) -> dict:
+    """report.json of the reconstruction, made in a spawned process unless a matching one is cached
+    (prior: a checkpoint for DPS; None: the shipped demo prior)."""
     from ..core.bench import run_case
 
     rp = out / "report.json"
@@ -62,10 +64,11 @@ def run_reconstruction(capture: Path, out: Path, method: str, resolution: int, s
         st = rep.get("settings", {})
         same_code = stamp.is_file() and stamp.read_text().strip() == code
         if same_code and st.get("method") == method and rep.get("resolution") == resolution and \
-                st.get("views") == views and st.get("steps") == (steps or st.get("steps")):
+                st.get("views") == views and st.get("steps") == (steps or st.get("steps")) and \
+                (rep.get("prior") or {}).get("path", "demo") == str(prior or "demo"):
             return rep
     kw = dict(capture=capture, out=out, method=method, resolution=resolution, steps=steps, views=views,
-              holdout=HOLDOUT, force=True, seed=0, preview_every=0)
+              holdout=HOLDOUT, force=True, seed=0, preview_every=0, prior=prior)
     run_case(_case_reconstruct, kw)
     stamp.write_text(code + "\n")
     return read_json(rp)
@@ -218,7 +221,8 @@ def run(args) -> dict:
         for method in methods:
             rec = work / "recon" / f"{name}_{method}_{n}_{args.steps or 'default'}_{args.views}"
             t0 = time.perf_counter()
-            rep = run_reconstruction(cap, rec, method, n, args.steps, args.views, args.rerun)
+            rep = run_reconstruction(cap, rec, method, n, args.steps, args.views, args.rerun,
+                                     args.prior if method == "dps" else None)
             row = evaluate_row(work, name, method, cap, rec, rep)
             rows.append(row)
             print(f"[fidelity] {name} {method}: held-out {row['heldout_psnr']:.2f} dB, chi^2 {row['chi2']:.2f} "

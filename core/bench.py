@@ -477,7 +477,8 @@ def add_commands(sub) -> None:
     p.add_argument("--steps", type=int, default=None,
                    help="reconstruct: sampling steps to time (default 3); fidelity: sampling steps (default: the "
                         "method's)")
-    p.add_argument("--prior", type=Path, default=None)
+    p.add_argument("--prior", type=Path, default=None,
+                   help="prior checkpoint (reconstruct: the timed one; fidelity: DPS's; default: the shipped one)")
     p.add_argument("--patch", type=int, default=None)
     p.add_argument("--pad", type=int, default=None)
     # fidelity's own options (defined here, so the parser works without benchmarks/)
