@@ -330,7 +330,8 @@ def add_commands(sub) -> None:
     p.add_argument("--n", type=int, default=16, help="samples per region")
     p.add_argument("--steps", type=int, default=32, help="DDIM steps")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--grid", type=Path, default=None, help="sample grid PNG (default: beside --json, else beside the checkpoint; the shipped prior's: here)")
+    p.add_argument("--grid", type=Path, default=None,
+                   help="sample grid PNG (default: beside --json, else beside the checkpoint; the shipped prior's: here)")
     p.add_argument("--json", type=Path, default=None, help="also write the numbers as JSON")
     p.add_argument("--device", default="cpu")
     p.add_argument("--no-bf16", dest="bf16", action="store_false", help="sample in float32")

@@ -32,8 +32,8 @@ dim room in front of a far wall. Where the background around the face is brighte
 `dora synth --backdrop`), `edge="auto"` matches each outline point to the nearest strong bright-to-dark step
 along its normal instead (inside minus outside over 2 px, at least `edge_contrast` and half the profile's
 strongest step); the wall's own texture then gives some false matches, which the Huber weights only partly
-absorb (docs/capture.md has the numbers). Hair, a neck or shoulders beyond the mesh's cut and a bright background are
-not modelled: the scalp's outline is then the hair's, and the neck's lower cut is never used (contour
+absorb (docs/capture.md has the numbers). Hair, and a neck or shoulders beyond the mesh's cut, are not
+modelled: the scalp's outline is then the hair's, and the neck's lower cut is never used (contour
 points within `border_rings` edges of the mesh's open boundary, the eye openings and the mouth are left out).
 
 Arrays: vertices float64 [V, 3] world units (those of the cameras); images float [H, W, 3] code values in
