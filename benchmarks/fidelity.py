@@ -167,6 +167,7 @@ def evaluate_row(work: Path, name: str, method: str, cap_dir: Path, rec_dir: Pat
     sig_est = estimate_noise_sigma([cap.load_image(i) for i in train], [cap.load_mask(i) for i in train])
     ref = truth_reference(cap, cap.gt_dir, true_lt, held, n)
     pics = error_pictures(work, f"{name}_{method}", cap, maps, gt, lighting, true_lt, held[0] if held else train[0])
+    refs = map_references(gt, obs, report["settings"])
     return {
         "subject": name, "method": method, "resolution": n, "steps": report["settings"].get("steps"),
         "views": len(train), "holdout": held,
@@ -185,19 +186,41 @@ def evaluate_row(work: Path, name: str, method: str, cap_dir: Path, rec_dir: Pat
         "wall_s": report["timings_s"]["total"], "peak_rss_gb": report["peak_rss_gb"],
         "pictures": [str(p) for p in pics],
         "seam_score_diffuse": m["seam_score_diffuse"],
+        **refs,
     }
 
 
+def map_references(gt, obs: np.ndarray, settings: dict) -> dict:
+    """What two partial truths give, printed beside the maps so that each figure has its scale:
+
+    - specular_psnr_level_only: a constant specular map at the truth's mean (observed texels), i.e. the level
+      known exactly and no layout at all;
+    - normal_angle_truth_band_limited: the true normal map through the pipeline's band limit (the run's
+      normal_band x pixel footprint; 0 when the run kept all detail), the error the band limit alone costs, a
+      floor for any band-limited estimate."""
+    from ..core.evaluate import normal_angle_deg
+    from ..core.maps import maps_to_model, model_to_maps
+    from ..core.posterior import band_limit_normals
+
+    s = gt.specular[0].numpy()[obs]
+    level_only = -10 * np.log10(float(np.mean((s - s.mean()) ** 2)) + 1e-12)
+    band, fp = settings.get("normal_band") or 0.0, settings.get("pixel_footprint_texels") or 0.0
+    limited = model_to_maps(band_limit_normals(maps_to_model(gt), fp, band)) if band > 0 and fp > 0 else gt
+    return {"specular_psnr_level_only": level_only,
+            "normal_angle_truth_band_limited": normal_angle_deg(limited.normal, gt.normal, obs)}
+
+
 def format_table(rows: list[dict]) -> str:
-    head = ("| subject | method | held-out PSNR / SSIM | truth at N/2 | diffuse sRGB | diffuse linear | specular | "
-            "normal (flat map) | chi^2 (true maps) | wall | peak RSS |")
+    head = ("| subject | method | held-out PSNR / SSIM | truth at N/2 | diffuse sRGB | diffuse linear | "
+            "specular (level only) | normal (flat map; truth band-limited) | chi^2 (true maps) | wall | peak RSS |")
     lines = [head, "| " + " | ".join(["---"] * 11) + " |"]
     for r in rows:
         lines.append(
             f"| {r['subject']} | {r['method']} | {r['heldout_psnr']:.2f} dB / {r['heldout_ssim']:.3f} | "
             f"{r['truth_half_heldout_psnr']:.2f} dB | {r['diffuse_psnr_srgb']:.2f} dB | "
-            f"{r['diffuse_psnr_linear']:.2f} dB | {r['specular_psnr']:.2f} dB | "
-            f"{r['normal_angle_deg']:.2f} deg ({r['flat_normal_angle_deg']:.2f}) | "
+            f"{r['diffuse_psnr_linear']:.2f} dB | {r['specular_psnr']:.2f} dB ({r['specular_psnr_level_only']:.2f}) | "
+            f"{r['normal_angle_deg']:.2f} deg ({r['flat_normal_angle_deg']:.2f}; "
+            f"{r['normal_angle_truth_band_limited']:.2f}) | "
             f"{r['chi2']:.2f} ({r['chi2_true_maps']:.2f}) | {r['wall_s'] / 60:.1f} min | {r['peak_rss_gb']:.2f} GB |")
     return "\n".join(lines)
 
@@ -231,6 +254,7 @@ def run(args) -> dict:
     print()
     print(format_table(rows))
     print(f"\nchi^2 = L_pho / (n sigma^2) on the training views, sigma the capture's known noise (in brackets: the "
-          f"true maps at N); truth at N/2: held-out PSNR of the true maps at half resolution. JSON: {out_json}; "
-          f"pictures: {work / 'pictures'}")
+          f"true maps at N); truth at N/2: held-out PSNR of the true maps at half resolution; specular's level "
+          f"only: a constant map at the truth's mean; truth band-limited: the true normals through the run's band "
+          f"limit. JSON: {out_json}; pictures: {work / 'pictures'}")
     return {"rows": rows}

@@ -4,13 +4,21 @@ re-sampling (docs/reconstruction.md, "A prior on the normals' tilt", "The poster
     dora reconstruct SUBJECT --out RUN --resolution 1024 --views 20 --holdout 4 --refine 0 --fill-below 0 \
         --posterior-samples 1 [--steps S] [--seed K]          # the DPS stage alone, once per seed
     python scripts/replay_refine.py SUBJECT RUN[,RUN2,...] --tilt 0,0.005,0.002 [--out PREFIX]
+    python scripts/replay_refine.py SUBJECT RUN,RUN2 --sweep tau=0.02:0.02:0.02,0.02:0.1:0.02 [--set iters=60]
+    python scripts/replay_refine.py SUBJECT RUN --oracle specular     # the frames' own bound on specular
 
-Several RUNs are averaged first (the posterior mean). Each value of --tilt runs the shipped phase
+Several RUNs are averaged first (the posterior mean). Each value of --tilt (or of --sweep's field, any
+`posterior.Refine` field; a tuple's items joined by ':'; --set fixes others) runs the shipped phase
 (`posterior.refine_maps`), the fill and the band limit, then prints chi^2 and the maps against SUBJECT/gt over
 the observed texels (normal: mean angle; low 8 / 32: both blurred at 8 / 32 texels); --out also writes the maps
 and the held-out PSNR. The saved DPS maps went through the band limit once already, so the normals here are
 band-limited twice (the same for every variant). Use dev subjects (benchmarks/subjects.py DEV_SEEDS), never the
-benchmark's."""
+benchmark's.
+
+--oracle specular|normal: the other maps held at the truth, that map fitted to the frames alone (specular from a
+constant 0.3, or with --oracle-cells C only a free C x C field on it; normals from the flat map; no prior, no smoothing; 200 Adam iterations of the same phase at lr 0.02): what
+the frames say about it when everything else is known, a bound for any prior-free estimate at this capture's
+resolution. Also prints the truth band-limited as the pipeline does, what the band limit alone costs."""
 from __future__ import annotations
 
 import argparse
@@ -36,6 +44,13 @@ def main() -> None:
     ap.add_argument("--coarse-spec", type=int, default=8); ap.add_argument("--iters", type=int, default=30)
     ap.add_argument("--out", default=None); ap.add_argument("--label", default="")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--sweep", default=None, help="FIELD=V1,V2,...: one run per value of a Refine field")
+    ap.add_argument("--set", action="append", default=[], help="FIELD=VALUE: a Refine field for every run")
+    ap.add_argument("--oracle", choices=("specular", "normal"), default=None)
+    ap.add_argument("--oracle-cells", type=int, default=0, help="--oracle specular: fit only a specular field "
+                    "of C x C cells (texels held), what the frames tell at that scale")
+    ap.add_argument("--truth-anchor", default="", help="diffuse,specular,normal: those channels of the start "
+                    "replaced by the truth (a diagnostic: which map's error biases the others)")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     cap_dir = Path(a.cap); recs = [Path(r) for r in a.recs.split(",")]
@@ -71,22 +86,61 @@ def main() -> None:
 
     xs = [maps_to_model(read_maps(d)) for d in recs]
     anchor = torch.stack(xs).mean(0)
+    for ch in filter(None, a.truth_anchor.split(",")):
+        sl = {"diffuse": P.DIFFUSE, "specular": P.SPECULAR, "normal": P.NORMAL}[ch]
+        anchor[sl] = maps_to_model(gt)[sl]
     print(f"== {a.label} {cap_dir.name} samples {len(recs)}", flush=True)
     print("dps  :", metrics(anchor), flush=True)
     conf = P.confidence_map(sub, n)
-    for tilt in [float(t) for t in a.tilt.split(",")]:
+    if a.oracle:
         t0 = time.time()
-        R = P.Refine(iters=a.iters, coarse=a.coarse, coarse_specular=a.coarse_spec, tilt=tilt)
+        xg = maps_to_model(gt)
+        start, tau = xg.clone(), [1e-4, 1e-4, 1e-4]
+        if a.oracle == "specular":  # from specular albedo 0.3, no anchor (or only a free field of C cells)
+            start[P.SPECULAR], tau[1] = 2 * 0.3 - 1, (1e-4 if a.oracle_cells else 10.0)
+        else:
+            start[P.NORMAL], tau[2] = torch.tensor([0.0, 0.0, 1.0]).view(3, 1, 1), 10.0  # from the flat map
+        R = P.Refine(iters=200, lr=0.02, tau=tuple(tau), smooth=0, coarse=0, coarse_specular=a.oracle_cells,
+                     coarse_lr=0.03, tilt=0)
+        x = P.refine_maps(start, px, lights, r, R, sig**2, None, renderer=mr)
+        fp = P.pixel_footprint(px, n)
+        print("truth:", metrics(xg), flush=True)
+        print(f"truth, normals band-limited at 0.5 x footprint {fp:.2f}:",
+              metrics(P.band_limit_normals(xg, fp, 0.5)), flush=True)
+        print(f"oracle {a.oracle}:", metrics(x), f"{time.time()-t0:.0f}s", flush=True)
+        if a.oracle == "normal":
+            print("oracle normal, band-limited:", metrics(P.band_limit_normals(x, fp, 0.5)), flush=True)
+        return
+    base = dict(iters=a.iters, coarse=a.coarse, coarse_specular=a.coarse_spec)
+    for kv in a.set:
+        k, v = kv.split("=", 1)
+        base[k] = parse_field(k, v)
+    if a.sweep:
+        field, vals = a.sweep.split("=", 1)
+        runs = [(f"{field}={v}", {**base, field: parse_field(field, v)}) for v in vals.split(",")]
+    else:
+        runs = [(f"tilt {t}", {**base, "tilt": float(t)}) for t in a.tilt.split(",")]
+    for label, kw in runs:
+        t0 = time.time()
+        R = P.Refine(**kw)
         x = P.refine_maps(anchor, px, lights, r, R, sig**2, conf, renderer=mr)
         x = P.smooth_unobserved(x, conf, c0=0.2)
         x = P.band_limit_normals(x, P.pixel_footprint(px, n), 0.5)
-        print(f"tilt {tilt:g}:", metrics(x), f"{time.time()-t0:.0f}s", flush=True)
+        print(f"{label}:", metrics(x), f"{time.time()-t0:.0f}s", flush=True)
         if a.out:
-            out = Path(f"{a.out}_t{tilt:g}"); out.mkdir(parents=True, exist_ok=True)
+            out = Path(f"{a.out}_{label.replace(' ', '').replace('=', '')}"); out.mkdir(parents=True, exist_ok=True)
             write_maps(out, model_to_maps(x, r))
             shutil.copy(recs[0] / "report.json", out); shutil.copy(recs[0] / "lighting.json", out)
             e = evaluate(cap_dir, out)
             print(f"  eval: held-out {e['psnr']:.2f}/{e['ssim']:.4f}", flush=True)
+
+
+def parse_field(field: str, value: str):
+    """A Refine field's value from text: a tuple's items joined by ':', else the field's own type."""
+    default = getattr(P.Refine(), field)
+    if isinstance(default, tuple):
+        return tuple(float(v) for v in value.split(":"))
+    return type(default)(value)
 
 
 if __name__ == "__main__":

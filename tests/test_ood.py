@@ -241,11 +241,37 @@ def test_fidelity_table_has_every_figure():
     row = {"subject": "ood-light", "method": "dps", "heldout_psnr": 37.3, "heldout_ssim": 0.953,
            "truth_half_heldout_psnr": 45.6, "diffuse_psnr_srgb": 29.5, "diffuse_psnr_linear": 25.9,
            "specular_psnr": 15.9, "normal_angle_deg": 3.15, "flat_normal_angle_deg": 2.02, "chi2": 2.3,
-           "chi2_true_maps": 1.0, "wall_s": 480.0, "peak_rss_gb": 4.2}
+           "chi2_true_maps": 1.0, "wall_s": 480.0, "peak_rss_gb": 4.2, "specular_psnr_level_only": 20.7,
+           "normal_angle_truth_band_limited": 1.21}
     t = format_table([row])
-    for s in ("37.30 dB / 0.953", "45.60 dB", "29.50 dB", "25.90 dB", "15.90 dB", "3.15 deg (2.02)", "2.30 (1.00)",
-              "8.0 min", "4.20 GB"):
+    for s in ("37.30 dB / 0.953", "45.60 dB", "29.50 dB", "25.90 dB", "15.90 dB (20.70)", "3.15 deg (2.02; 1.21)",
+              "2.30 (1.00)", "8.0 min", "4.20 GB"):
         assert s in t, s
+
+
+def test_map_references_give_the_level_only_specular_and_the_band_limited_truth():
+    """The two scales printed beside each row: a constant specular at the truth's mean (its PSNR is the
+    truth's own spread), and the true normals through the run's band limit (zero without one)."""
+    import torch.nn.functional as F
+
+    from dora_face.benchmarks.fidelity import map_references
+    from dora_face.core.maps import Maps
+
+    n = 64
+    g = torch.Generator().manual_seed(0)
+    spec = (0.4 + 0.1 * torch.randn(1, n, n, generator=g)).clamp(0, 1)
+    normal = F.normalize(torch.cat([0.05 * torch.randn(2, n, n, generator=g), torch.ones(1, n, n)]), dim=0)
+    gt = Maps(diffuse=torch.full((3, n, n), 0.3), specular=spec, normal=normal, roughness=torch.full((1, n, n), 0.4))
+    obs = np.ones((n, n), bool)
+    obs[:8] = False
+    ref = map_references(gt, obs, {"normal_band": 0.5, "pixel_footprint_texels": 2.0})
+    s = spec[0].numpy()[obs]
+    assert abs(ref["specular_psnr_level_only"] - (-10 * np.log10(s.astype(np.float64).var()))) < 1e-4
+    assert 19.0 < ref["specular_psnr_level_only"] < 21.0  # std 0.1: about 20 dB
+    flat = float(torch.rad2deg(torch.acos(normal[2].clamp(max=1))).numpy()[obs].mean())
+    assert 0.2 * flat < ref["normal_angle_truth_band_limited"] < flat  # white detail: mostly lost, not all
+    none = map_references(gt, obs, {"normal_band": 0.0, "pixel_footprint_texels": 2.0})
+    assert none["normal_angle_truth_band_limited"] < 1e-2
 
 
 def test_a_tiny_cycles_subject_has_unknown_ambient_and_looks_like_the_model_render(tmp_path, template):
