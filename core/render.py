@@ -294,9 +294,10 @@ def shade(material: torch.Tensor, px: PixelSet, lights: Lights, flash_only: bool
 SHADE_BLOCK_CPU = 8192  # pixels per block on CPU: [3, block] stays under torch's intra-op grain, and in L2
 SHADE_THREADS: int | None = None  # threads over the blocks (None: torch.get_num_threads())
 # The renderers' default: False, the eager `shade` (the reference); True: shade_fused / shade_sse, about 2x faster
-# per render. Off by default while a 1K demo run with it ends its data-consistency phase at chi^2 1.46 instead of
-# 1.40 (held-out 39.70 vs 40.20 dB) although value and gradient agree to float32 rounding. The 1K result moves
-# that much from rounding alone (docs/reconstruction.md, "The fused renderer"), so the check needs seeded repeats.
+# per render single-threaded (`dora bench render`). Off by default: seeded repeats at 1K on the demo (2026-12-21)
+# match eager quality (maps within 0.1 dB, held-out +0.3 dB), but the whole run was not faster on 2 idle threads
+# (967 vs 917 s: the sampling step's fused forward costs 2.96 vs 1.41 s; only the refinement gains, 71 vs 121 s);
+# docs/reconstruction.md, "The fused renderer".
 FUSED = False
 
 
