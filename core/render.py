@@ -295,8 +295,8 @@ SHADE_BLOCK_CPU = 8192  # pixels per block on CPU: [3, block] stays under torch'
 SHADE_THREADS: int | None = None  # threads over the blocks (None: torch.get_num_threads())
 # The renderers' default: False, the eager `shade` (the reference); True: shade_fused / shade_sse, about 2x faster
 # per render single-threaded (`dora bench render`). Off by default: seeded repeats at 1K on the demo (2026-12-21)
-# match eager quality (maps within 0.1 dB, held-out +0.3 dB), but the whole run was not faster on 2 idle threads
-# (967 vs 917 s: the sampling step's fused forward costs 2.96 vs 1.41 s; only the refinement gains, 71 vs 121 s);
+# match eager quality (maps within 0.1 dB, held-out +0.3 dB), but the speed-up is not shown for the whole run (one
+# process, one step: 0.80x; two whole runs: 967 vs 917 s, the sampling step's fused forward 2.96 vs 1.41 s);
 # docs/reconstruction.md, "The fused renderer".
 FUSED = False
 
