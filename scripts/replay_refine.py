@@ -16,9 +16,9 @@ band-limited twice (the same for every variant). Use dev subjects (benchmarks/su
 benchmark's.
 
 --oracle specular|normal: the other maps held at the truth, that map fitted to the frames alone (specular from a
-constant 0.3, or with --oracle-cells C only a free C x C field on it; normals from the flat map; no prior, no smoothing; 200 Adam iterations of the same phase at lr 0.02): what
-the frames say about it when everything else is known, a bound for any prior-free estimate at this capture's
-resolution. Also prints the truth band-limited as the pipeline does, what the band limit alone costs."""
+constant 0.3, or with --oracle-cells C only a free C x C field on it; normals from the flat map; no prior, no
+smoothing; 200 Adam iterations of the same phase at lr 0.02): what the frames say about it when everything else
+is known, a bound for any prior-free estimate at this capture's resolution. Also prints the truth band-limited as the pipeline does, what the band limit alone costs."""
 from __future__ import annotations
 
 import argparse
@@ -86,15 +86,15 @@ def main() -> None:
 
     xs = [maps_to_model(read_maps(d)) for d in recs]
     anchor = torch.stack(xs).mean(0)
+    xg = maps_to_model(gt)  # the truth in model units
     for ch in filter(None, a.truth_anchor.split(",")):
         sl = {"diffuse": P.DIFFUSE, "specular": P.SPECULAR, "normal": P.NORMAL}[ch]
-        anchor[sl] = maps_to_model(gt)[sl]
+        anchor[sl] = xg[sl]
     print(f"== {a.label} {cap_dir.name} samples {len(recs)}", flush=True)
     print("dps  :", metrics(anchor), flush=True)
     conf = P.confidence_map(sub, n)
     if a.oracle:
         t0 = time.time()
-        xg = maps_to_model(gt)
         start, tau = xg.clone(), [1e-4, 1e-4, 1e-4]
         if a.oracle == "specular":  # from specular albedo 0.3, no anchor (or only a free field of C cells)
             start[P.SPECULAR], tau[1] = 2 * 0.3 - 1, (1e-4 if a.oracle_cells else 10.0)
