@@ -18,7 +18,8 @@ benchmark's.
 --oracle specular|normal: the other maps held at the truth, that map fitted to the frames alone (specular from a
 constant 0.3, or with --oracle-cells C only a free C x C field on it; normals from the flat map; no prior, no
 smoothing; 200 Adam iterations of the same phase at lr 0.02): what the frames say about it when everything else
-is known, a bound for any prior-free estimate at this capture's resolution. Also prints the truth band-limited as the pipeline does, what the band limit alone costs."""
+is known, a bound for any prior-free estimate at this capture's resolution. Also prints the truth band-limited as
+the pipeline does, what the band limit alone costs."""
 from __future__ import annotations
 
 import argparse
