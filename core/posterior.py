@@ -569,3 +569,39 @@ def band_limit_normals(x: torch.Tensor, footprint: float, factor: float) -> torc
     if factor <= 0:
         return x
     return torch.cat([x[:4], gaussian_blur(x[4:7], factor * footprint)])
+
+
+# ============================================================================ the posterior mean
+
+
+def consensus_mean(xs: torch.Tensor, groups: tuple[slice, ...] = (slice(0, 3), slice(3, 4), slice(4, 7)),
+                   scales: tuple[float, ...] = (1, 2, 4, 8, 16), window: float = 4.0) -> torch.Tensor:
+    """[K, C, N, N] posterior samples (K >= 2) -> [C, N, N]: their mean, with the detail the samples disagree on
+    shrunk towards zero, band by band (a Wiener gain whose noise is measured by the samples' own spread).
+
+    The mean of K samples is the posterior mean plus the samples' invention averaged down by K only: m = mu + e
+    with var(e) = var(sample) / K. Both are split into bands (differences of Gaussian low-passes at `scales`
+    texels; what is coarser than the last stays as it is). Per band, the local power of m and of e (e's from the
+    samples' residuals x_k - m, band-passed the same way, scaled to be unbiased; means over a Gaussian window
+    of `window` x the band's scale, summed over each group's channels) give the gain max(0, 1 - P_e / P_m): 1
+    where the samples agree (the frames or the prior's layout decided), 0 where they are noise around each
+    other (invention). Noise shared by the samples (the frames' own, fitted by both) is not seen here."""
+    k = xs.shape[0]
+    if k < 2:
+        return xs[0]
+    out = xs.mean(0)
+    for g in groups:  # one channel group at a time: at 4K the bands of all seven channels would cost GBs
+        m = out[g]
+        # the samples' residuals, band-passed like m (their texels are correlated: no white-noise formula),
+        # scaled so that a band's mean square over the K rows, / K, is that band's var(e)
+        r = ((xs[:, g] - m) * math.sqrt(k / (k - 1))).flatten(0, 1)
+        acc = torch.zeros_like(m)
+        for s in scales:
+            lo_m, lo_r = gaussian_blur(m, s), gaussian_blur(r, s)
+            bm, br = m - lo_m, r - lo_r
+            pm = gaussian_blur(bm.square().sum(0, keepdim=True), window * s)
+            pr = gaussian_blur(br.square().sum(0, keepdim=True), window * s) / (k * k)
+            acc += (1 - pr / pm.clamp_min(1e-20)).clamp(0, 1) * bm
+            m, r = lo_m, lo_r
+        out[g] = m + acc
+    return out

@@ -467,3 +467,37 @@ def test_smooth_unobserved_keeps_observed_texels_and_removes_speckle():
     right = out[:, :, n // 2 + 8:]
     assert float(right.std()) < 0.35 * float(x[:, :, n // 2 + 8:].std())  # measured 0.29 (blur sigma N/128)
     assert float(right.mean()) == pytest.approx(0.3, abs=0.02)  # the fill keeps the prior's level
+
+
+def _smooth_field(c: int, n: int, seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return P.gaussian_blur(torch.randn(c, n, n, generator=g), 6.0) * 10
+
+
+def test_consensus_mean_keeps_what_the_samples_agree_on():
+    """Identical samples: no spread, gain 1 in every band, the sample itself back (the bands sum to it)."""
+    x = _smooth_field(7, 64, 0) + 0.1 * torch.randn(7, 64, 64, generator=torch.Generator().manual_seed(1))
+    out = P.consensus_mean(torch.stack([x, x, x]))
+    assert torch.allclose(out, x, atol=1e-5)
+    assert torch.equal(P.consensus_mean(x[None]), x)  # one sample: itself
+
+
+def test_consensus_mean_removes_detail_the_samples_disagree_on():
+    """Samples = a shared smooth signal + independent fine detail (invention): the consensus is closer to the
+    shared signal than the plain mean, by far, and keeps the shared signal's own detail where it is shared."""
+    n, c = 96, 7
+    shared = _smooth_field(c, n, 2)
+    shared_detail = 0.3 * (torch.randn(c, n, n, generator=torch.Generator().manual_seed(3)))
+    shared_detail[:, :, : n // 2] = 0  # the frames told detail on the right half only
+    truth = shared + shared_detail
+    g = torch.Generator().manual_seed(4)
+    xs = torch.stack([truth + 0.3 * torch.randn(c, n, n, generator=g) for _ in range(2)])
+    mean, cons = xs.mean(0), P.consensus_mean(xs)
+    err = lambda y, sl: float((y - truth)[..., sl].square().mean())
+    left, right = slice(8, n // 2 - 8), slice(n // 2 + 8, n - 8)
+    assert err(cons, left) < 0.4 * err(mean, left)  # invented detail, nothing shared: mostly removed
+    # where real detail is shared the gain stays high: the consensus keeps it (no worse than the mean by much,
+    # and far better than dropping the detail altogether)
+    dropped = float(shared_detail[..., right].square().mean())
+    assert err(cons, right) < 0.5 * dropped
+    assert err(cons, right) < 1.2 * err(mean, right)
