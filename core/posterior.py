@@ -574,34 +574,47 @@ def band_limit_normals(x: torch.Tensor, footprint: float, factor: float) -> torc
 # ============================================================================ the posterior mean
 
 
+def _pyramid_down(x: torch.Tensor) -> torch.Tensor:
+    return F.avg_pool2d(gaussian_blur(x, 1.0)[None], 2, ceil_mode=True)[0]
+
+
+def _pyramid_up(x: torch.Tensor, shape: tuple[int, int]) -> torch.Tensor:
+    return F.interpolate(x[None], size=shape, mode="bilinear", align_corners=False)[0]
+
+
 def consensus_mean(xs: torch.Tensor, groups: tuple[slice, ...] = (slice(0, 3), slice(3, 4), slice(4, 7)),
-                   scales: tuple[float, ...] = (1, 2, 4, 8, 16), window: float = 4.0) -> torch.Tensor:
+                   levels: int = 5, window: float = 4.0) -> torch.Tensor:
     """[K, C, N, N] posterior samples (K >= 2) -> [C, N, N]: their mean, with the detail the samples disagree on
     shrunk towards zero, band by band (a Wiener gain whose noise is measured by the samples' own spread).
 
     The mean of K samples is the posterior mean plus the samples' invention averaged down by K only: m = mu + e
-    with var(e) = var(sample) / K. Both are split into bands (differences of Gaussian low-passes at `scales`
-    texels; what is coarser than the last stays as it is). Per band, the local power of m and of e (e's from the
-    samples' residuals x_k - m, band-passed the same way, scaled to be unbiased; means over a Gaussian window
-    of `window` x the band's scale, summed over each group's channels) give the gain max(0, 1 - P_e / P_m): 1
-    where the samples agree (the frames or the prior's layout decided), 0 where they are noise around each
-    other (invention). Noise shared by the samples (the frames' own, fitted by both) is not seen here."""
+    with var(e) = var(sample) / K. Both are split into the bands of a Laplacian pyramid (`levels` octaves, 1 to
+    2^(levels - 1) texels; what is coarser stays as it is). Per band, the local power of m and of e (e's from
+    the samples' residuals x_k - m, through the same pyramid, scaled to be unbiased; means over a Gaussian
+    window of `window` of the band's own texels, summed over each group's channels) give the gain
+    max(0, 1 - P_e / P_m): 1 where the samples agree (the frames or the prior's layout decided), 0 where they
+    are noise around each other (invention). Noise shared by the samples (the frames' own, fitted by both) is
+    not seen here. Linear time: at 1K about a second."""
     k = xs.shape[0]
     if k < 2:
         return xs[0]
     out = xs.mean(0)
-    for g in groups:  # one channel group at a time: at 4K the bands of all seven channels would cost GBs
+    for g in groups:  # one channel group at a time (memory at 4K)
         m = out[g]
-        # the samples' residuals, band-passed like m (their texels are correlated: no white-noise formula),
-        # scaled so that a band's mean square over the K rows, / K, is that band's var(e)
+        c = m.shape[0]
+        # the residuals ride along as extra channels: the pyramid is linear, so their bands are e's bands
         r = ((xs[:, g] - m) * math.sqrt(k / (k - 1))).flatten(0, 1)
-        acc = torch.zeros_like(m)
-        for s in scales:
-            lo_m, lo_r = gaussian_blur(m, s), gaussian_blur(r, s)
-            bm, br = m - lo_m, r - lo_r
-            pm = gaussian_blur(bm.square().sum(0, keepdim=True), window * s)
-            pr = gaussian_blur(br.square().sum(0, keepdim=True), window * s) / (k * k)
-            acc += (1 - pr / pm.clamp_min(1e-20)).clamp(0, 1) * bm
-            m, r = lo_m, lo_r
-        out[g] = m + acc
+        g_l = torch.cat([m, r])
+        bands = []
+        for _ in range(levels):
+            g_next = _pyramid_down(g_l)
+            b = g_l - _pyramid_up(g_next, g_l.shape[-2:])
+            pm = gaussian_blur(b[:c].square().sum(0, keepdim=True), window)
+            pr = gaussian_blur(b[c:].square().sum(0, keepdim=True), window) / (k * k)
+            bands.append((1 - pr / pm.clamp_min(1e-20)).clamp(0, 1) * b[:c])
+            g_l = g_next
+        y = g_l[:c]
+        for b in reversed(bands):
+            y = _pyramid_up(y, b.shape[-2:]) + b
+        out[g] = y
     return out

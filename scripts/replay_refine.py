@@ -52,8 +52,8 @@ def main() -> None:
                     "of C x C cells (texels held), what the frames tell at that scale")
     ap.add_argument("--truth-anchor", default="", help="diffuse,specular,normal: those channels of the start "
                     "replaced by the truth (a diagnostic: which map's error biases the others)")
-    ap.add_argument("--consensus", default="", help="SCALES[:WINDOW], e.g. 1:2:4:8:16/4: the samples combined "
-                    "by posterior.consensus_mean instead of their plain mean")
+    ap.add_argument("--consensus", default="", help="LEVELS[/WINDOW], e.g. 5/4: the samples combined by "
+                    "posterior.consensus_mean instead of their plain mean")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     cap_dir = Path(a.cap); recs = [Path(r) for r in a.recs.split(",")]
@@ -89,9 +89,8 @@ def main() -> None:
 
     xs = [maps_to_model(read_maps(d)) for d in recs]
     if a.consensus:
-        sc, _, win = a.consensus.partition("/")
-        anchor = P.consensus_mean(torch.stack(xs), scales=tuple(float(v) for v in sc.split(":")),
-                                  window=float(win or 4))
+        lv, _, win = a.consensus.partition("/")
+        anchor = P.consensus_mean(torch.stack(xs), levels=int(lv), window=float(win or 4))
     else:
         anchor = torch.stack(xs).mean(0)
     xg = maps_to_model(gt)  # the truth in model units

@@ -316,10 +316,10 @@ def _run_dps(cfg, prior, px, lights, resolution, roughness, noise, *, emit, cloc
             x = x + x_init
         xs.append(P.sample_dps(prior, x, sigmas, callback=on_step, ctx=ctx, guide=guide,
                                x0_every=cfg.preview_every, cancel=cancel))
-    # the posterior mean of `samples` samples, with the detail they disagree on shrunk away (one: the sample)
-    x = P.consensus_mean(torch.stack(xs))
     n_patches, patch_size, coverage, bf16 = len(ctx.patches), ctx.patches[0].size, ctx.pixel_coverage, ctx.bf16
     del ctx  # the per-patch pixel tables: free them before the full-map renderer is built (peak memory)
+    # the posterior mean of `samples` samples, with the detail they disagree on shrunk away (one: the sample)
+    x = P.consensus_mean(torch.stack(xs))
     mr = MapRenderer(px.subset(torch.nonzero(px.mask).reshape(-1)), resolution)
     fit = {"noise_sigma": noise["sigma"], "noise_source": noise["source"]}
     after_dps = P.residual_stats(x, px, lights, roughness, mr, layout)
