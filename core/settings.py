@@ -37,8 +37,9 @@ DEFAULT_ZETA = 3.0
 DEFAULT_ROUGHNESS = 0.4
 
 DEFAULT_DPS_STEPS = 25  # per posterior sample
-# Posterior samples averaged before the data-consistency phase: two samples of 25 steps cost what one of 50 does
-# and gave better maps on every dev subject (docs/reconstruction.md, "The posterior mean").
+# Posterior samples combined (posterior.consensus_mean) before the data-consistency phase: two samples of 25 steps
+# cost what one of 50 does and gave better maps on every dev subject (docs/reconstruction.md, "The posterior mean",
+# "The consensus of the samples").
 DEFAULT_POSTERIOR_SAMPLES = 2
 DEFAULT_OPTIMIZE_STEPS = 300
 
@@ -196,8 +197,8 @@ class ReconstructConfig:
     # the fidelity levers (docs/reconstruction.md, "Data consistency")
     zeta_taper: float = _opt(0.0, "sigma below which the guidance step tapers linearly to 0 (0: off)")
     warm_start: float = _opt(0.0, "start sampling at this sigma from a quick prior-free fit (0: from noise)")
-    posterior_samples: int = _opt(DEFAULT_POSTERIOR_SAMPLES, "posterior samples averaged into the result, each "
-                                                             "of --steps steps (1: a single sample)")
+    posterior_samples: int = _opt(DEFAULT_POSTERIOR_SAMPLES, "posterior samples combined into the result (their "
+                                                             "consensus), each of --steps steps (1: a single sample)")
     refine: int = _opt(DEFAULT_REFINE, "Adam iterations of the final data-consistency phase (0: none)")
     refine_coarse: int = _opt(DEFAULT_REFINE_COARSE, "cells per side of the data-consistency phase's free coarse "
                                                      "diffuse + normal field (0: none, every texel anchored)")
