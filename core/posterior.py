@@ -582,7 +582,7 @@ def _pyramid_up(x: torch.Tensor, shape: tuple[int, int]) -> torch.Tensor:
     return F.interpolate(x[None], size=shape, mode="bilinear", align_corners=False)[0]
 
 
-def consensus_mean(xs: torch.Tensor, groups: tuple[slice, ...] = (slice(0, 3), slice(3, 4), slice(4, 7)),
+def consensus_mean(xs: torch.Tensor, groups: tuple[slice, ...] = (DIFFUSE, SPECULAR, NORMAL),
                    levels: int = 5, window: float = 4.0) -> torch.Tensor:
     """[K, C, N, N] posterior samples (K >= 2) -> [C, N, N]: their mean, with the detail the samples disagree on
     shrunk towards zero, band by band (a Wiener gain whose noise is measured by the samples' own spread).
@@ -594,7 +594,7 @@ def consensus_mean(xs: torch.Tensor, groups: tuple[slice, ...] = (slice(0, 3), s
     window of `window` of the band's own texels, summed over each group's channels) give the gain
     max(0, 1 - P_e / P_m): 1 where the samples agree (the frames or the prior's layout decided), 0 where they
     are noise around each other (invention). Noise shared by the samples (the frames' own, fitted by both) is
-    not seen here. Linear time: at 1K about a second."""
+    not seen here. Linear time: 1.7 s at 1K, 36 s at 4K (2 threads)."""
     k = xs.shape[0]
     if k < 2:
         return xs[0]

@@ -7,13 +7,13 @@ re-sampling (docs/reconstruction.md, "A prior on the normals' tilt", "The poster
     python scripts/replay_refine.py SUBJECT RUN,RUN2 --sweep tau=0.02:0.02:0.02,0.02:0.1:0.02 [--set iters=60]
     python scripts/replay_refine.py SUBJECT RUN --oracle specular     # the frames' own bound on specular
 
-Several RUNs are averaged first (the plain mean; --consensus: the pipeline's consensus_mean). Each value of --tilt (or of --sweep's field, any
-`posterior.Refine` field; a tuple's items joined by ':'; --set fixes others) runs the shipped phase
-(`posterior.refine_maps`), the fill and the band limit, then prints chi^2 and the maps against SUBJECT/gt over
-the observed texels (normal: mean angle; low 8 / 32: both blurred at 8 / 32 texels); --out also writes the maps
-and the held-out PSNR. The saved DPS maps went through the band limit once already, so the normals here are
-band-limited twice (the same for every variant). Use dev subjects (benchmarks/subjects.py DEV_SEEDS), never the
-benchmark's.
+Several RUNs are combined first (their plain mean; --consensus: the pipeline's consensus_mean). Each value of
+--tilt (or of --sweep's field, any `posterior.Refine` field; a tuple's items joined by ':'; --set fixes others)
+runs the shipped phase (`posterior.refine_maps`), the fill and the band limit, then prints chi^2 and the maps
+against SUBJECT/gt over the observed texels (normal: mean angle; low 8 / 32: both blurred at 8 / 32 texels); --out
+also writes the maps and the held-out PSNR. The saved DPS maps went through the band limit once already, so the
+normals here are band-limited twice (the same for every variant). Use dev subjects (benchmarks/subjects.py
+DEV_SEEDS), never the benchmark's.
 
 --oracle specular|normal: the other maps held at the truth, that map fitted to the frames alone (specular from a
 constant 0.3, or with --oracle-cells C only a free C x C field on it; normals from the flat map; no prior, no
