@@ -293,12 +293,11 @@ def shade(material: torch.Tensor, px: PixelSet, lights: Lights, flash_only: bool
 
 SHADE_BLOCK_CPU = 8192  # pixels per block on CPU: [3, block] stays under torch's intra-op grain, and in L2
 SHADE_THREADS: int | None = None  # threads over the blocks (None: torch.get_num_threads())
-# The renderers' default: False, the eager `shade` (the reference); True: shade_fused / shade_sse, about 2x faster
-# per render single-threaded (`dora bench render`). Off by default: seeded repeats at 1K on the demo (2026-12-21)
-# match eager quality (maps within 0.1 dB, held-out +0.3 dB), but the speed-up is not shown for the whole run (one
-# process, one step: 0.80x; two whole runs: 967 vs 917 s, the sampling step's fused forward 2.96 vs 1.41 s);
-# docs/reconstruction.md, "The fused renderer".
-FUSED = False
+# The renderers' default: True, shade_fused / shade_sse (hand-written backward); False: the eager reference `shade`.
+# Seeded repeats at 1K on the demo match eager quality (maps within 0.1 dB, held-out +0.3 dB); whole runs paired
+# with eager in turn (1K, 10 steps + 6 refinement iterations) take 0.91x the CPU time, 0.96x the wall time and
+# 0.93x the peak memory; docs/reconstruction.md, "The fused renderer".
+FUSED = True
 
 
 def shading_geometry(px: PixelSet) -> torch.Tensor:
