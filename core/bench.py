@@ -239,11 +239,26 @@ def print_step(r: dict) -> None:
 
 
 def run_case(fn, *args) -> dict:
+    """fn(q, *args) in a fresh process (so that its peak RSS is its own): what it puts on q. A case that dies
+    without a result ends the benchmark with its exit code (its traceback is on stderr), instead of a wait."""
+    import queue
+
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
     p = ctx.Process(target=fn, args=(q, *args))
     p.start()
-    out = q.get()
+    while True:
+        try:
+            out = q.get(timeout=1.0)
+            break
+        except queue.Empty:
+            if not p.is_alive():
+                try:  # it may have put its result just before it ended
+                    out = q.get(timeout=1.0)
+                    break
+                except queue.Empty:
+                    raise SystemExit(f"benchmark case {fn.__name__} ended without a result (exit code "
+                                     f"{p.exitcode}; its error is above)") from None
     p.join()
     return out
 
@@ -335,6 +350,22 @@ def _case_reconstruct(q, resolution: int, steps: int, prior_path, patch, pad, vi
     flops_batch = fc.get_total_flops()
     flops_patch = flops_batch / len(xp)
 
+    # The denoiser alone as a DPS step runs it (bf16 autocast, forward and the gradient to its input only: the
+    # weights are frozen), on one batch: its FLOPs counted, not estimated, and its time without the renderer.
+    sig_b, uv_b = torch.full((len(xp),), 1.0), dps.uv_patches[: s.batch]
+
+    def denoiser_fwd_grad():
+        xg = xp.clone().requires_grad_(True)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=s.bf16):
+            d = prior(xg, sig_b, uv_b)
+        d.float().square().sum().backward()  # not autograd.grad: FlopCounterMode's hooks refuse it on a leaf
+        return xg.grad
+
+    with FlopCounterMode(display=False) as fc:
+        denoiser_fwd_grad()
+    flops_fb_batch = fc.get_total_flops()
+    t_fb_batch = best_time(denoiser_fwd_grad, repeat=3)
+
     # Each step twice from the same state, the eager reference renderer and the fused one alternately (so that
     # a load change on the machine hits both); the fused step's result goes on.
     rows, eager_rows = [], []
@@ -352,14 +383,15 @@ def _case_reconstruct(q, resolution: int, steps: int, prior_path, patch, pad, vi
     keep_e = eager_rows[1:] if len(eager_rows) > 1 else eager_rows
     mean_eager = {k: float(np.mean([r[k] for r in keep_e])) for k in keep_e[0]}
     n_patches = len(dps.patches)
-    den_flops = flops_patch * n_patches  # forward, per step
-    fwd_bwd_flops = 3 * den_flops  # backward through the network costs about 2 forwards
+    n_batches = -(-n_patches // s.batch)
+    fwd_bwd_flops = flops_fb_batch * n_batches  # per step, counted (the input gradient only)
+    t_fb = t_fb_batch * n_batches
     out = {"resolution": resolution, "views": views, "pixels": len(px), "masked_pixels": int(px.mask.sum()),
            "p": p_used, "p_pad": pad_used, "patch_size": dps.patches[0].size, "n_patches": n_patches,
            "batch": s.batch, "bf16": s.bf16, "setup_s": setup, "first_step_s": rows[0]["total"],
            "step_s": mean, "step_s_eager_renderer": mean_eager, "denoiser_gflop_per_patch_forward": flops_patch / 1e9,
            "denoiser_gflop_per_step_forward_backward": fwd_bwd_flops / 1e9,
-           "achieved_gflops": fwd_bwd_flops / 1e9 / max(mean["denoise"] + mean["backward"], 1e-9),
+           "denoiser_forward_backward_s": t_fb, "achieved_gflops": fwd_bwd_flops / 1e9 / max(t_fb, 1e-9),
            "peak_rss_mb": peak_rss_mb(), "threads": torch.get_num_threads()}
     if naive:
         # the naive way to render one patch: pad it into a full map and render every pixel of every view
@@ -416,8 +448,9 @@ def bench_reconstruct(args) -> dict:
     print(f"  the same steps with the eager reference renderer: rendering {se['render']:.2f} s, backward "
           f"{se['backward']:.2f} s, total {se['total']:.2f} s -> fused/eager {st['total'] / se['total']:.2f}x")
     print(f"  denoiser: {r['denoiser_gflop_per_patch_forward']:.1f} GFLOP per patch forward, "
-          f"{r['denoiser_gflop_per_step_forward_backward']:.0f} GFLOP per step forward+backward -> "
-          f"{r['achieved_gflops']:.0f} GFLOP/s = {100 * r['achieved_gflops'] / peak:.0f}% of the bf16 conv rate")
+          f"{r['denoiser_gflop_per_step_forward_backward']:.0f} GFLOP per step forward + input gradient (counted; not the CPU attention kernel), "
+          f"{r['denoiser_forward_backward_s']:.2f} s alone -> {r['achieved_gflops']:.0f} GFLOP/s = "
+          f"{100 * r['achieved_gflops'] / peak:.0f}% of the bf16 conv rate (floor {r['denoiser_gflop_per_step_forward_backward'] / peak:.2f} s)")
     print(f"  50 steps (the default 2 samples x 25) would take {50 * st['total'] / 60:.1f} min; "
           f"peak RSS {r['peak_rss_mb'] / 1024:.2f} GB")
     if "naive_ratio" in r:

@@ -322,3 +322,16 @@ def test_bench_fidelity_reuses_a_cached_reconstruction_only_from_the_same_code(t
     fb.run_reconstruction(tmp_path, out, "dps", 64, None, 20, rerun=False)
     assert len(calls) == 2  # made by other code: made again
     assert len(fb.code_fingerprint()) == 64 and fb.code_fingerprint() == fb.code_fingerprint()
+
+
+def test_run_case_returns_the_result_and_a_dead_case_ends_with_its_exit_code():
+    """A benchmark case runs in a fresh process: what it puts on the queue comes back; one that dies without
+    a result ends the benchmark with a message, instead of waiting for ever."""
+    import multiprocessing.queues
+    import sys
+
+    from dora_face.core import bench
+
+    assert bench.run_case(multiprocessing.queues.Queue.put, {"a": 1}) == {"a": 1}
+    with pytest.raises(SystemExit, match="ended without a result"):
+        bench.run_case(sys.exit)  # the child exits (code 1) before it puts anything
