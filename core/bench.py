@@ -447,10 +447,11 @@ def bench_reconstruct(args) -> dict:
     se = r["step_s_eager_renderer"]
     print(f"  the same steps with the eager reference renderer: rendering {se['render']:.2f} s, backward "
           f"{se['backward']:.2f} s, total {se['total']:.2f} s -> fused/eager {st['total'] / se['total']:.2f}x")
-    print(f"  denoiser: {r['denoiser_gflop_per_patch_forward']:.1f} GFLOP per patch forward, "
-          f"{r['denoiser_gflop_per_step_forward_backward']:.0f} GFLOP per step forward + input gradient (counted; not the CPU attention kernel), "
+    gflop = r["denoiser_gflop_per_step_forward_backward"]
+    print(f"  denoiser: {r['denoiser_gflop_per_patch_forward']:.1f} GFLOP per patch forward, {gflop:.0f} GFLOP per "
+          f"step forward + input gradient (counted; not the CPU attention kernel), "
           f"{r['denoiser_forward_backward_s']:.2f} s alone -> {r['achieved_gflops']:.0f} GFLOP/s = "
-          f"{100 * r['achieved_gflops'] / peak:.0f}% of the bf16 conv rate (floor {r['denoiser_gflop_per_step_forward_backward'] / peak:.2f} s)")
+          f"{100 * r['achieved_gflops'] / peak:.0f}% of the bf16 conv rate (floor {gflop / peak:.2f} s)")
     print(f"  50 steps (the default 2 samples x 25) would take {50 * st['total'] / 60:.1f} min; "
           f"peak RSS {r['peak_rss_mb'] / 1024:.2f} GB")
     if "naive_ratio" in r:
