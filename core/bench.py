@@ -248,17 +248,14 @@ def run_case(fn, *args) -> dict:
     p = ctx.Process(target=fn, args=(q, *args))
     p.start()
     while True:
+        ended = not p.is_alive()  # before the wait: a result put before it ended is in the pipe by then
         try:
             out = q.get(timeout=1.0)
             break
         except queue.Empty:
-            if not p.is_alive():
-                try:  # it may have put its result just before it ended
-                    out = q.get(timeout=1.0)
-                    break
-                except queue.Empty:
-                    raise SystemExit(f"benchmark case {fn.__name__} ended without a result (exit code "
-                                     f"{p.exitcode}; its error is above)") from None
+            if ended:
+                raise SystemExit(f"benchmark case {fn.__name__} ended without a result (exit code "
+                                 f"{p.exitcode}; its error is above)") from None
     p.join()
     return out
 
