@@ -61,7 +61,12 @@ class SfmSettings:
     sequential_overlap: int = 10  # sequential: each frame against this many next ones
     max_distortion_px: float = 0.5  # SIMPLE_RADIAL: undistort when k1 moves a corner pixel by more than this
     max_features: int = 8192
-    threads: int = -1  # -1: all cores
+    threads: int = -1  # feature extraction; -1: all cores
+    # matching (its geometric verification) and mapping (bundle adjustment): with more than one thread COLMAP's
+    # results do not repeat, and the same 24 frames came out 0.07 or 0.27 deg (median rotation error) from run to
+    # run; with one, 0.068-0.069 deg (extraction's threads still reorder a few features; threads=1 too repeats to
+    # the bit), for 1.2x the matching time and the same mapping time here (2 cores)
+    solve_threads: int = 1
     seed: int = 0  # pycolmap's random seed (RANSAC, mapping order): repeatable runs
     min_frames: int = 3  # a largest model with fewer frames is reported, not converted (nor undistorted)
 
@@ -170,7 +175,7 @@ def _run(pycolmap, folder: Path, names, width, height, st: SfmSettings, progress
         t = time.perf_counter()
         report("SfM matching", 0, 1)
         mopt = pycolmap.FeatureMatchingOptions()
-        mopt.num_threads = st.threads
+        mopt.num_threads = st.solve_threads
         with _token(pycolmap, cancel) as tok:
             if len(files) <= st.exhaustive_max:
                 pycolmap.match_exhaustive(db, matching_options=mopt, device=pycolmap.Device.cpu, cancellation_token=tok)
@@ -187,7 +192,7 @@ def _run(pycolmap, folder: Path, names, width, height, st: SfmSettings, progress
 
         t = time.perf_counter()
         opts = pycolmap.IncrementalPipelineOptions()
-        opts.num_threads = st.threads
+        opts.num_threads = st.solve_threads
         opts.random_seed = st.seed
         opts.mapper.random_seed = st.seed
         opts.extract_colors = False
