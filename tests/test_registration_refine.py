@@ -18,7 +18,7 @@ from dora_face.core.registration.refine import (BrightBackground, RefineSettings
 from dora_face.core.synth import face_centre, ground_truth_maps, phone_sweep, random_lighting, render_capture_images
 
 FAST = RefineSettings()
-MAX_STRAIN = 0.1  # |offset difference| / edge length along any edge; measured 0.033
+MAX_STRAIN = 0.1  # |offset difference| / edge length along any edge; measured 0.072
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +68,7 @@ def test_refinement_recovers_the_shape_that_biased_landmarks_miss(template, tabl
     print(f"identity fit {m0:.2f} mm mean (p95 {p0:.2f}) -> refined {m1:.2f} (p95 {p1:.2f}); outline "
           f"{res.silhouette_px}; {res.timings}; flipped against the truth {flipped_faces(tris, truth, res.vertices)} "
           f"(the fit: {flipped_faces(tris, truth, fit.vertices)})")
-    # measured: 4.47 mm mean (p95 8.32) -> 1.49 (p95 4.21), a factor 3.0; the outline 3.7 -> 0.23 px median
+    # measured: 4.47 mm mean (p95 8.32) -> 1.51 (p95 4.10), a factor 3.0; the outline 3.7 -> 0.22 px median
     assert m1 < 0.5 * m0 and m1 < 2.0 and p1 < 0.65 * p0
     assert res.silhouette_px["after_median"] < 0.4 and res.silhouette_px["before_median"] > 2.5
     # valid: the identity model itself turns a few of its tiniest triangles over (a random identity turns 2
@@ -94,7 +94,7 @@ def test_offset_field_stays_smooth_bounded_and_valid(template, table, tris, swee
               / np.linalg.norm(template.mesh.vertices[e[:, 0]] - template.mesh.vertices[e[:, 1]], axis=1))
     print(f"with offsets: {m0:.2f} -> {m1:.2f} mm mean; largest offset {10 * d.max():.2f} mm, largest strain "
           f"{strain.max():.3f}; flipped by the field {flipped_faces(tris, bare, res.vertices)}")
-    # measured: 4.47 -> 1.51 mm mean, largest offset 0.42 mm, strain 0.033
+    # measured: 4.47 -> 1.51 mm mean, largest offset 0.91 mm, strain 0.072
     assert m1 < 0.5 * m0
     assert flipped_faces(tris, bare, res.vertices) == 0
     assert 0 < d.max() <= st.max_offset_cm * np.sqrt(3) + 1e-9
@@ -111,7 +111,7 @@ def test_without_landmarks_the_outline_alone_still_helps(template, tris, sweep):
     res = refine_mesh(template, cams, images, start, None, FAST)
     m1, _ = _err_mm(res.vertices, truth)
     print(f"mean template {m0:.2f} mm -> refined {m1:.2f}")
-    assert m1 < 0.6 * m0  # measured: 4.23 -> 1.91 mm mean, a factor 2.2
+    assert m1 < 0.6 * m0  # measured: 4.23 -> 1.63 mm mean, a factor 2.6
     assert flipped_faces(tris, start.vertices, res.vertices) <= 10
 
 
@@ -164,7 +164,7 @@ def test_in_front_of_a_lit_backdrop_the_outline_is_found_by_its_step(template, t
     ref = refine_mesh(template, cams, walled, fit, obs, FAST, table=table, log=lines.append)
     assert any("background around the face is lit" in m for m in lines)
     before, after = _err_mm(fit.vertices, truth)[0], _err_mm(ref.vertices, truth)[0]
-    assert after < 0.7 * before, (before, after)  # measured 4.5 -> 2.3 mm (on black: 1.5)
+    assert after < 0.7 * before, (before, after)  # measured 4.5 -> 2.1 mm (on black: 1.5)
     assert ref.silhouette_px["after_median"] < 0.5 * ref.silhouette_px["before_median"]
 
 

@@ -56,8 +56,11 @@ from .fit import RegistrationError, _rodrigues
 
 @dataclass
 class RefineSettings:
-    rounds: int = 2  # contour matches found again on the current mesh, then Gauss-Newton steps (more rounds fit
-    # the outline closer but not the shape: 4 rounds gave 1.47 mm mean on the bench, 2 rounds 1.41, with offsets)
+    # contour matches found again on the current mesh, then Levenberg-Marquardt steps: each round's matches only
+    # reach as far as the mesh has moved, and from the fit (4.5-5.5 mm off on the tuning identities) it takes
+    # about 8 to settle: 2 / 5 / 8 / 12 rounds gave 1.54 / 1.19 / 1.16 / 1.16 mm mean on the tuning identities
+    # (docs/capture.md), at about 3 s a round for 20 views 960x720
+    rounds: int = 8
     foreground_threshold: float = 0.05  # code value (brightest channel) above which a pixel is the subject
     # how the frame's outline is found: "threshold" (a dark background: the crossing of foreground_threshold),
     # "gradient" (the nearest strong bright-to-dark step: a lit backdrop), "auto" (gradient where the background
@@ -68,8 +71,18 @@ class RefineSettings:
     raster_width: int = 480  # the coverage test rasterizes at this width (or the frame's, when smaller): coarser
     # than about 1/2 of a 320 px frame it lets inner contours pass as outline (p90 1.6 px at the truth, 0.6 at 1/1)
     search_px: float = 20.0  # an outline point looks this far (full-resolution pixels) for the frame's edge
-    silhouette_sigma_px: float = 1.0
-    huber: float = 2.0  # in units of sigma
+    # the spread of an outline point's distance, at the surface: in the image, this times the focal length over the
+    # point's depth (1.6 px at 960x720 and 40 cm, 0.7 px at 400x300). A fixed pixel spread weighted the outline by
+    # the frame's size squared against the identity prior: 1 px was right at 400x300 (10 views), and a third of
+    # that weight was best at 960x720 (20 views: the points lie about a pixel apart and their errors run along the
+    # outline). 0.6 mm suits both: 1.15 mm mean on the tuning identities at 960x720 (1 px: 1.35; 0.4 / 0.9 mm:
+    # 1.16 / 1.20), 1.51 mm on the test's 400x300 sweep (1 px: 1.49). docs/capture.md
+    silhouette_sigma_cm: float = 0.06
+    # ... for the steps found in front of a lit backdrop (edge "gradient"), which the wall's own texture makes
+    # noisier: on the test's backdrop sweep 0.6 / 0.9 / 1.2 / 1.8 mm gave 3.48 / 2.77 / 2.14 / 2.17 mm mean
+    gradient_sigma_cm: float = 0.12
+    huber: float = 2.0  # photo-consistency's, in units of its sigma
+    huber_px: float = 2.0  # the outline's: points farther than this from the frame's edge are down-weighted
     landmark_weight: float = 0.05  # multiplies the identity fit's landmark terms
     identity_weight: float = 10.0  # the Gaussian prior on the identity coefficients (fit.py's weight)
     # the offset field beyond the identity model: off by default, since against outlines it did not help (3 held-out
@@ -458,10 +471,11 @@ def _jacobian(f, Pt: torch.Tensor, t: np.ndarray, sR: np.ndarray, verts: np.ndar
     return J.numpy()
 
 
-def _point_residuals(cam_w2c: torch.Tensor, intr: torch.Tensor, sil: dict, lm: dict | None, sigma: float,
+def _point_residuals(cam_w2c: torch.Tensor, intr: torch.Tensor, sil: dict, lm: dict | None,
                      pc: dict | None = None):
-    """The residual function of world points: silhouette points (one signed distance each), photo-consistency
-    points (one distance to their plane-sweep place), then landmarks (two)."""
+    """The residual function of world points: silhouette points (one signed distance each, over its spread
+    sil["sigma"] in pixels), photo-consistency points (one distance to their plane-sweep place), then landmarks
+    (two)."""
     def f(P):
         n_s = len(sil["view"])
         n_p = 0 if pc is None else len(pc["y"])
@@ -472,7 +486,7 @@ def _point_residuals(cam_w2c: torch.Tensor, intr: torch.Tensor, sil: dict, lm: d
             k = intr[view]
             return torch.stack([k[:, 2] + k[:, 0] * pc[:, 0] / z, k[:, 3] - k[:, 1] * pc[:, 1] / z], 1)
 
-        r = [((proj(P[:n_s], sil["view"]) - sil["y"]) * sil["n"]).sum(1) * sil["w"] / sigma]
+        r = [((proj(P[:n_s], sil["view"]) - sil["y"]) * sil["n"]).sum(1) * sil["w"] / sil["sigma"]]
         if n_p:
             r.append(((P[n_s:n_s + n_p] - pc["y"]) * pc["n"]).sum(1) * pc["w"])
         if lm is not None:
@@ -583,7 +597,14 @@ def refine_mesh(template, cams, images, fit, obs: np.ndarray | None = None, sett
         v, e, tt, nrm, target = (np.concatenate(a) for a in zip(*out))
         verts = np.concatenate([e, e[:, :1]], 1)
         alpha = np.stack([1 - tt, tt, np.zeros_like(tt)], 1)
-        return {"view": torch.tensor(v), "n": torch.tensor(nrm), "y": torch.tensor(target)}, verts, alpha
+        depth = np.empty(len(v))
+        for i, cam in enumerate(cams):
+            sel = v == i
+            depth[sel] = cam.project(points(X, verts[sel], alpha[sel]))[1]
+        sigma = (st.gradient_sigma_cm if st.edge == "gradient" else st.silhouette_sigma_cm) \
+            * intr[torch.tensor(v), 0].numpy() / depth
+        return ({"view": torch.tensor(v), "n": torch.tensor(nrm), "y": torch.tensor(target),
+                 "sigma": torch.tensor(sigma)}, verts, alpha)
 
     def points(X, verts, alpha):
         return (alpha[:, :, None] * X[verts]).sum(1)
@@ -620,17 +641,18 @@ def refine_mesh(template, cams, images, fit, obs: np.ndarray | None = None, sett
         pv, pa = np.concatenate([sv, pc_v, lm_v]), np.concatenate([sa, pc_a, lm_a])
         # Huber weights of the outline residuals for this round (IRLS)
         sil["w"] = torch.ones(n_s, dtype=torch.float64)
-        f = _point_residuals(w2c, intr, sil, lm, st.silhouette_sigma_px, pc)
+        f = _point_residuals(w2c, intr, sil, lm, pc)
         Pt = torch.tensor(points(X, pv, pa))
         with torch.no_grad():
             r_all = f(Pt)
             r_abs = r_all[:n_s].abs()
-            sil["w"] = torch.sqrt(torch.where(r_abs <= st.huber, torch.ones_like(r_abs), st.huber / r_abs))
+            r_px = r_abs * sil["sigma"]
+            sil["w"] = torch.sqrt(torch.where(r_px <= st.huber_px, torch.ones_like(r_px), st.huber_px / r_px))
             if pc is not None:
                 rp = r_all[n_s:n_s + n_p].abs()
                 pc["w"] = pc["w"] * torch.sqrt(torch.where(rp <= st.huber, torch.ones_like(rp), st.huber / rp))
         if first is None:
-            first = r_abs.numpy() * st.silhouette_sigma_px
+            first = (r_abs * sil["sigma"]).numpy()
         row_pt = np.concatenate([np.arange(n_s + n_p), n_s + n_p + np.repeat(np.arange(len(lm_v)), 2)])
 
         def cost_at(R_, t_, s_, w_, c_):
@@ -669,7 +691,7 @@ def refine_mesh(template, cams, images, fit, obs: np.ndarray | None = None, sett
                 break
             Pt = torch.tensor(points(s * local(w, c) @ R.T + t, pv, pa))
         timings["solve_s"] += time.perf_counter() - tm
-        med = float(np.median(r_abs.numpy())) * st.silhouette_sigma_px
+        med = float(np.median((r_abs * sil["sigma"]).numpy()))
         hist.append({"points": n_s, "median_px": med, "photo_points": n_p})
         if log:
             log(f"  refine round {rnd + 1}/{st.rounds}: {n_s} outline points, median {med:.2f} px")
@@ -680,7 +702,8 @@ def refine_mesh(template, cams, images, fit, obs: np.ndarray | None = None, sett
     sil, sv, sa = matches(X)
     sil["w"] = torch.ones(len(sv), dtype=torch.float64)
     with torch.no_grad():
-        last = _point_residuals(w2c, intr, sil, None, 1.0)(torch.tensor(points(X, sv, sa))).abs().numpy()
+        sil["sigma"] = torch.ones(len(sv), dtype=torch.float64)
+        last = _point_residuals(w2c, intr, sil, None)(torch.tensor(points(X, sv, sa))).abs().numpy()
     res = RefineResult(vertices=X, weights=w, offsets_cm=Wb @ c, rotation=R, translation=t, scale=s, points=hist,
                        silhouette_px={"before_median": float(np.median(first)),
                                       "before_p90": float(np.percentile(first, 90)),
