@@ -59,7 +59,8 @@ class RefineSettings:
     # contour matches found again on the current mesh, then Levenberg-Marquardt steps: each round's matches only
     # reach as far as the mesh has moved, and from the fit (4.5-5.5 mm off on the tuning identities) it takes
     # about 8 to settle: 2 / 5 / 8 / 12 rounds gave 1.54 / 1.19 / 1.16 / 1.16 mm mean on the tuning identities
-    # (docs/capture.md), at about 3 s a round for 20 views 960x720
+    # (docs/capture.md; a 1 px spread and a 3x prior, which the spread below replaced), about 2.5 s a round for
+    # 20 views 960x720
     rounds: int = 8
     foreground_threshold: float = 0.05  # code value (brightest channel) above which a pixel is the subject
     # how the frame's outline is found: "threshold" (a dark background: the crossing of foreground_threshold),

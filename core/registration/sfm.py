@@ -64,8 +64,8 @@ class SfmSettings:
     threads: int = -1  # feature extraction; -1: all cores
     # matching (its geometric verification) and mapping (bundle adjustment): with more than one thread COLMAP's
     # results do not repeat, and the same 24 frames came out 0.07 or 0.27 deg (median rotation error) from run to
-    # run; with one, 0.068-0.069 deg (extraction's threads still reorder a few features; threads=1 too repeats to
-    # the bit), for 1.2x the matching time and the same mapping time here (2 cores)
+    # run; with one, 0.068-0.069 deg (extraction's threads still reorder a few features; with threads=1 as well a
+    # run repeats to the bit), for 1.2x the matching time and the same mapping time here (2 cores)
     solve_threads: int = 1
     seed: int = 0  # pycolmap's random seed (RANSAC, mapping order): repeatable runs
     min_frames: int = 3  # a largest model with fewer frames is reported, not converted (nor undistorted)
