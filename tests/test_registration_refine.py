@@ -183,7 +183,7 @@ def test_refinement_is_cancellable_and_reports_progress(template, table, sweep):
 
 
 def test_photo_sweep_finds_the_surface_along_the_normal(template, tris, sweep):
-    """The plane sweep (RefineSettings.photo, off by default): vertices of a mesh pushed 1.2 mm out along its
+    """The plane sweep (RefineSettings.photo, on by default): vertices of a mesh pushed 1.2 mm out along its
     normals are placed back near the true surface by where nearby views' patches agree."""
     from dora_face.core.registration.refine import photo_matches
 
