@@ -68,7 +68,8 @@ def test_refinement_recovers_the_shape_that_biased_landmarks_miss(template, tabl
     print(f"identity fit {m0:.2f} mm mean (p95 {p0:.2f}) -> refined {m1:.2f} (p95 {p1:.2f}); outline "
           f"{res.silhouette_px}; {res.timings}; flipped against the truth {flipped_faces(tris, truth, res.vertices)} "
           f"(the fit: {flipped_faces(tris, truth, fit.vertices)})")
-    # measured: 4.47 mm mean (p95 8.32) -> 1.51 (p95 4.10), a factor 3.0; the outline 3.7 -> 0.22 px median
+    # measured: 4.47 mm mean (p95 8.32) -> 1.31 (p95 3.07), a factor 3.4 (the outline alone: 1.51); the outline
+    # 3.7 -> 0.22 px median
     assert m1 < 0.5 * m0 and m1 < 2.0 and p1 < 0.65 * p0
     assert res.silhouette_px["after_median"] < 0.4 and res.silhouette_px["before_median"] > 2.5
     # valid: the identity model itself turns a few of its tiniest triangles over (a random identity turns 2
@@ -94,7 +95,7 @@ def test_offset_field_stays_smooth_bounded_and_valid(template, table, tris, swee
               / np.linalg.norm(template.mesh.vertices[e[:, 0]] - template.mesh.vertices[e[:, 1]], axis=1))
     print(f"with offsets: {m0:.2f} -> {m1:.2f} mm mean; largest offset {10 * d.max():.2f} mm, largest strain "
           f"{strain.max():.3f}; flipped by the field {flipped_faces(tris, bare, res.vertices)}")
-    # measured: 4.47 -> 1.51 mm mean, largest offset 0.91 mm, strain 0.072
+    # measured: 4.47 -> 1.35 mm mean, largest offset 0.91 mm, strain 0.072
     assert m1 < 0.5 * m0
     assert flipped_faces(tris, bare, res.vertices) == 0
     assert 0 < d.max() <= st.max_offset_cm * np.sqrt(3) + 1e-9
@@ -111,7 +112,7 @@ def test_without_landmarks_the_outline_alone_still_helps(template, tris, sweep):
     res = refine_mesh(template, cams, images, start, None, FAST)
     m1, _ = _err_mm(res.vertices, truth)
     print(f"mean template {m0:.2f} mm -> refined {m1:.2f}")
-    assert m1 < 0.6 * m0  # measured: 4.23 -> 1.63 mm mean, a factor 2.6
+    assert m1 < 0.6 * m0  # measured: 4.23 -> 1.50 mm mean, a factor 2.8
     assert flipped_faces(tris, start.vertices, res.vertices) <= 10
 
 
@@ -164,7 +165,9 @@ def test_in_front_of_a_lit_backdrop_the_outline_is_found_by_its_step(template, t
     ref = refine_mesh(template, cams, walled, fit, obs, FAST, table=table, log=lines.append)
     assert any("background around the face is lit" in m for m in lines)
     before, after = _err_mm(fit.vertices, truth)[0], _err_mm(ref.vertices, truth)[0]
-    assert after < 0.7 * before, (before, after)  # measured 4.5 -> 2.1 mm (on black: 1.5)
+    print(f"identity fit {before:.2f} mm, refined in front of the wall {after:.2f} mm")
+    assert after < 0.7 * before, (before, after)  # measured 4.47 -> 2.50 mm (on black: 1.31; the outline alone:
+    # 2.1, so at 400x300 with a 64^2 skin the plane sweep costs here what it gains at 960x720, docs/capture.md)
     assert ref.silhouette_px["after_median"] < 0.5 * ref.silhouette_px["before_median"]
 
 
@@ -228,7 +231,7 @@ def test_register_refines_in_front_of_a_backdrop_and_skips_in_one_line_where_it_
     fitted = load_capture(d).mesh.vertices
     e_fit, e_ref = (np.linalg.norm(v - truth, axis=1).mean() for v in (fitted, refined))
     print(f"identity fit {10 * e_fit:.2f} mm, refined in front of the wall {10 * e_ref:.2f} mm")
-    assert np.abs(refined - fitted).max() > 1e-3 and e_ref < 0.85 * e_fit  # measured 3.24 -> 2.28 mm
+    assert np.abs(refined - fitted).max() > 1e-3 and e_ref < 0.85 * e_fit  # measured 3.24 -> 2.42 mm (the outline alone: 2.28)
     # frames where nothing stands out (a uniform bright picture): skipped in one line, the identity fit written
     from dora_face.core.fileio import write_image_8bit
 
