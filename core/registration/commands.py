@@ -132,7 +132,8 @@ def _cmd_register(args: argparse.Namespace) -> int:
           f"{rep['scale_source']}; eye distance {rep['eye_distance_mm']:.1f} mm")
     if rep["refine"] is not None:
         o = rep["refine"]["outline_px"]
-        print(f"refined against the frames' outlines: outline error median {o['before_median']:.2f} -> "
+        photo = " and photo-consistency" if rep["refine"]["settings"]["photo"] else ""
+        print(f"refined against the frames' outlines{photo}: outline error median {o['before_median']:.2f} -> "
               f"{o['after_median']:.2f} px (p90 {o['before_p90']:.2f} -> {o['after_p90']:.2f})"
               + (f", largest offset {rep['refine']['max_offset_mm']:.1f} mm" if rep["refine"]["settings"]["offsets"]
                  else ""))
@@ -155,7 +156,7 @@ def add_commands(sub) -> None:
     r.add_argument("--no-masks", action="store_true", help="write no mask/ (the reconstruction then uses every "
                                                           "pixel the mesh covers)")
     r.add_argument("--no-refine", action="store_true", help="keep the identity fit: no refinement against the "
-                                                           "frames' outlines (which assumes a dark background)")
+                                                           "frames' outlines and photo-consistency")
     r.add_argument("--identity-weight", type=float, default=FitSettings.identity_weight,
                    help="regularisation of the identity coefficients (1: their Gaussian prior)")
     r.add_argument("--ict-dir", type=Path, default=None, help="ICT template folder (default: $DORA_ICT_DIR)")

@@ -33,7 +33,8 @@ class RegisterConfig:
     ipd_mm: float | None = None  # measured inter-pupillary distance; sets the metric scale
     keep_scale: bool = False  # the cameras are metric (centimetres): no scale is fitted
     masks: bool = True
-    refine: bool = True  # refine the identity fit against the frames' outlines (refine.py); --no-refine skips it
+    refine: bool = True  # refine the identity fit against the frames' outlines and photo-consistency (refine.py);
+    # --no-refine skips it
     identity_weight: float = FitSettings.identity_weight
     ict_dir: Path | None = None
 
