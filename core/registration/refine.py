@@ -104,7 +104,7 @@ class RefineSettings:
     # views agree best (a plane sweep); its residual is the distance to that place, with a spread of photo_sigma_cm.
     # On the tuning identities (seeds 10-13, 960x720, 20 views) it took the mean from 1.15 to 0.97 mm, p95 2.80 to
     # 2.35, the front 0.82 to 0.65 (spread 0.5 / 0.7 / 1.0 / 1.4 / 2.0 mm: 1.11 / 1.06 / 0.97 / 1.04 / 1.10 mm mean),
-    # at about 7 s a round more (2 threads). Without it the refinement rests on the outline alone
+    # at about 2-3 s a round more (2 threads). Without it the refinement rests on the outline alone
     photo: bool = True
     photo_range_cm: float = 0.24  # the sweep, +- along the normal (9 steps)
     photo_stride: int = 2  # every n-th vertex is swept
@@ -227,10 +227,11 @@ def _bilinear(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
 
 
 def outline_matches(verts: np.ndarray, tris: np.ndarray, edges: np.ndarray, faces: np.ndarray, cam,
-                    bright: np.ndarray, st: RefineSettings):
+                    bright: np.ndarray, st: RefineSettings, raster=None):
     """The mesh's outline in one view, matched to the frame's.
 
-    bright: float [H, W] the frame's brightest channel. Returns (edges' vertex pairs int [N, 2], position along
+    bright: float [H, W] the frame's brightest channel; raster: `_raster(verts, tris, cam, st)` when the caller
+    has it. Returns (edges' vertex pairs int [N, 2], position along
     the edge float [N], outward unit normal in the image [N, 2], matched image point [N, 2])."""
     xy, z = cam.project(verts)
     if (z <= 1e-3).any():
@@ -256,9 +257,7 @@ def outline_matches(verts: np.ndarray, tris: np.ndarray, edges: np.ndarray, face
     inward = xy[tris[front]].mean(1) - p2
     nrm *= np.where((nrm * inward).sum(1) > 0, -1.0, 1.0)[:, None]
     # on the outer silhouette: coverage empty just outside, full just inside
-    s = min(1.0, st.raster_width / cam.w)
-    H, W = max(int(round(cam.h * s)), 1), max(int(round(cam.w * s)), 1)
-    pix, _, _ = rasterize_2d(xy * s, tris, H, W, 1.0 / z)
+    pix, _, _, H, W, s = raster if raster is not None else _raster(verts, tris, cam, st)
     cov = np.zeros(H * W, np.float64)
     cov[pix] = 1.0
     cov = cov.reshape(H, W)
@@ -313,11 +312,21 @@ def outline_matches(verts: np.ndarray, tris: np.ndarray, edges: np.ndarray, face
     return e[i], t[i], nrm[i], target
 
 
-def _depth_image(verts: np.ndarray, tris: np.ndarray, cam, scale: float) -> np.ndarray:
-    """float [h, w] depth (-Z) of the nearest surface at `scale` of the frame size; inf where nothing is."""
+def _raster(verts: np.ndarray, tris: np.ndarray, cam, st: RefineSettings):
+    """The mesh rasterized in one view at the coverage test's resolution (`raster_width`, or the frame's when
+    smaller): (pixel ids, triangle ids, barycentrics, H, W, scale). One per view and round serves the outline's
+    coverage test and the plane sweep's visibility."""
+    scale = min(1.0, st.raster_width / cam.w)
     xy, z = cam.project(verts)
     H, W = max(int(round(cam.h * scale)), 1), max(int(round(cam.w * scale)), 1)
     pix, t, bary = rasterize_2d(xy * scale, tris, H, W, 1.0 / z)
+    return pix, t, bary, H, W, scale
+
+
+def _depth_image(verts: np.ndarray, tris: np.ndarray, cam, st: RefineSettings, raster=None) -> np.ndarray:
+    """float [h, w] depth (-Z) of the nearest surface at the coverage test's resolution; inf where nothing is."""
+    pix, t, bary, H, W, _ = raster if raster is not None else _raster(verts, tris, cam, st)
+    z = cam.project(verts)[1]
     d = np.full(H * W, np.inf)
     d[pix] = 1.0 / (bary * (1.0 / z[tris[t]])).sum(1)
     return d.reshape(H, W)
@@ -338,11 +347,11 @@ def _sample(gray: np.ndarray, view: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return np.where(inside, v, np.nan)
 
 
-def photo_matches(verts: np.ndarray, normals: np.ndarray, tris: np.ndarray, cams, gray: np.ndarray, st):
+def photo_matches(verts: np.ndarray, normals: np.ndarray, tris: np.ndarray, cams, gray: np.ndarray, st, rasters=None):
     """Plane sweep along each visible vertex's normal: where 5x5 patches on its tangent plane, seen by pairs of
     nearby views, agree best (mean normalised cross-correlation). The flash moves with the camera, so the
     shading differs between views; over a patch of a few pixels and views a few degrees apart that is close to
-    an affine change of brightness, which NCC ignores.
+    an affine change of brightness, which NCC ignores. rasters: `_raster` of each view, when the caller has them.
 
     Returns (vertex ids [N], unit normals [N, 3], target points [N, 3])."""
     F = len(cams)
@@ -359,12 +368,12 @@ def photo_matches(verts: np.ndarray, normals: np.ndarray, tris: np.ndarray, cams
     pairs = sorted(pairs)
     if not pairs:
         return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3))
-    sc = min(1.0, st.raster_width / cams[0].w)
     seen = np.zeros((F, len(verts)), bool)
     for i, c in enumerate(cams):
-        dimg = _depth_image(verts, tris, c, sc)
+        r = rasters[i] if rasters is not None else _raster(verts, tris, c, st)
+        dimg = _depth_image(verts, tris, c, st, r)
         xy, z = c.project(verts)
-        d = _bilinear(np.where(np.isfinite(dimg), dimg, 1e9), xy * sc)
+        d = _bilinear(np.where(np.isfinite(dimg), dimg, 1e9), xy * r[5])
         v = pos[i] - verts
         facing = (v * normals).sum(1) / np.linalg.norm(v, axis=1)
         seen[i] = (facing > 0.5) & (np.nan_to_num(d, nan=-1) > 0) & (z <= np.nan_to_num(d, nan=-1) + 0.2)
@@ -392,17 +401,23 @@ def photo_matches(verts: np.ndarray, normals: np.ndarray, tris: np.ndarray, cams
     w2c = np.stack([c.w2c[:3] for c in cams])
     intr = np.array([[c.fl_x, c.fl_y, c.cx, c.cy] for c in cams])
 
-    def proj(P, view):
-        pc = np.einsum("nij,nkj->nki", w2c[view, :, :3], P) + w2c[view, None, :, 3]
+    def camera_frame(P, view):  # P [T, k, 3] in view [T]'s camera frame: the rotation's columns as multiply-adds
+        Rv = w2c[view, None, :, :3]  # [T, 1, 3, 3]
+        return P[..., 0:1] * Rv[..., 0] + P[..., 1:2] * Rv[..., 1] + P[..., 2:3] * Rv[..., 2]
+
+    def pixels(pc, view):
         z = -pc[..., 2]
         k = intr[view][:, None]
         return np.stack([k[..., 2] + k[..., 0] * pc[..., 0] / z, k[..., 3] - k[..., 1] * pc[..., 1] / z], -1)
 
+    # a point of the sweep is verts + dlt n + off: in each view's camera frame base + dlt Rn, so the rotation is
+    # applied twice per view, not once per step
+    P0 = verts[tv][:, None] + off  # [T, 25, 3]
+    frames = [(view, camera_frame(P0, view) + w2c[view, None, :, 3], camera_frame(n[:, None], view))
+              for view in (ti, tj)]
     score = np.zeros((len(tv), len(deltas)))
     for k, dlt in enumerate(deltas):
-        P = verts[tv][:, None] + dlt * n[:, None] + off  # [T, 25, 3]
-        A = _sample(gray, ti[:, None], proj(P, ti))
-        B = _sample(gray, tj[:, None], proj(P, tj))
+        A, B = (_sample(gray, view[:, None], pixels(base + dlt * rn, view)) for view, base, rn in frames)
         A = A - A.mean(1, keepdims=True)
         B = B - B.mean(1, keepdims=True)
         score[:, k] = (A * B).sum(1) / np.sqrt((A * A).sum(1) * (B * B).sum(1) + 1e-12)
@@ -432,7 +447,7 @@ def background_brightness(verts: np.ndarray, tris: np.ndarray, cams, bright, st)
     vals = []
     for cam, b in zip(cams, bright):
         sc = min(1.0, st.raster_width / cam.w)
-        dimg = _depth_image(verts, tris, cam, sc)
+        dimg = _depth_image(verts, tris, cam, st)
         cov = np.isfinite(dimg)
         near, far = cov.copy(), cov.copy()
         for r in range(1, 13):  # dilation by one pixel per step (4-neighbours)
@@ -595,10 +610,11 @@ def refine_mesh(template, cams, images, fit, obs: np.ndarray | None = None, sett
         lm = {"view": torch.tensor(fv), "y": torch.tensor(obs[fv, ids[lv]], dtype=torch.float64),
               "w": torch.tensor(np.sqrt(wts[fv, lv]) / fit.obs_sigma_px[fv, lv], dtype=torch.float64)}
 
-    def matches(X):
+    def matches(X, rasters=None):
         out = []
         for i, cam in enumerate(cams):
-            e, tt, nrm, target = outline_matches(X, tris, edges, faces, cam, bright[i], st)
+            e, tt, nrm, target = outline_matches(X, tris, edges, faces, cam, bright[i], st,
+                                                 None if rasters is None else rasters[i])
             out.append((np.full(len(e), i), e, tt, nrm, target))
         v, e, tt, nrm, target = (np.concatenate(a) for a in zip(*out))
         verts = np.concatenate([e, e[:, :1]], 1)
@@ -625,7 +641,8 @@ def refine_mesh(template, cams, images, fit, obs: np.ndarray | None = None, sett
         tm = time.perf_counter()
         Y = s * local(w, c) @ R.T
         X = Y + t
-        sil, sv, sa = matches(X)
+        rasters = [_raster(X, tris, cam, st) for cam in cams]  # the outline's coverage and the sweep's visibility
+        sil, sv, sa = matches(X, rasters)
         n_s = len(sv)
         if n_s < st.min_points:
             raise BrightBackground(f"the frames show only {n_s} points of the face's outline (need {st.min_points}"
@@ -635,7 +652,7 @@ def refine_mesh(template, cams, images, fit, obs: np.ndarray | None = None, sett
         if st.photo:
             nrm = np.zeros_like(X)
             nrm[template.mesh.corner_v] = template.mesh.with_vertices(X).corner_normals
-            ids, pn, targets = photo_matches(X, nrm, tris, cams, gray, st)
+            ids, pn, targets = photo_matches(X, nrm, tris, cams, gray, st, rasters)
             pc = {"n": torch.tensor(pn), "y": torch.tensor(targets),
                   "w": torch.full((len(ids),), 1.0 / st.photo_sigma_cm, dtype=torch.float64)}
             pc_v = np.stack([ids, ids, ids], 1)
