@@ -446,9 +446,9 @@ def background_brightness(verts: np.ndarray, tris: np.ndarray, cams, bright, st)
     about 0 for a face on black, the room's brightness for a backdrop."""
     vals = []
     for cam, b in zip(cams, bright):
-        sc = min(1.0, st.raster_width / cam.w)
-        dimg = _depth_image(verts, tris, cam, st)
-        cov = np.isfinite(dimg)
+        r = _raster(verts, tris, cam, st)
+        sc = r[5]
+        cov = np.isfinite(_depth_image(verts, tris, cam, st, r))
         near, far = cov.copy(), cov.copy()
         for r in range(1, 13):  # dilation by one pixel per step (4-neighbours)
             grown = far.copy()
