@@ -291,13 +291,17 @@ def shade(material: torch.Tensor, px: PixelSet, lights: Lights, flash_only: bool
 # saved gradient. On a GPU the whole pixel set is one block (plain torch ops, nothing CPU-only).
 # `shade` stays the reference (tests/test_render_fused.py).
 
-SHADE_BLOCK_CPU = 8192  # pixels per block on CPU: [3, block] stays under torch's intra-op grain, and in L2
+SHADE_BLOCK_CPU = 8192  # pixels per block on CPU (the compiled kernel's is its own BLOCK): [3, block] stays under torch's intra-op grain, and in L2
 SHADE_THREADS: int | None = None  # threads over the blocks (None: torch.get_num_threads())
 # The renderers' default: True, shade_fused / shade_sse (hand-written backward); False: the eager reference `shade`.
 # Seeded repeats at 1K on the demo match eager quality (maps within 0.1 dB, held-out +0.3 dB); whole runs paired
 # with eager in turn (1K, 10 steps + 6 refinement iterations) take 0.91x the CPU time, 0.96x the wall time and
 # 0.93x the peak memory; docs/reconstruction.md, "The fused renderer".
 FUSED = True
+# The fused path's CPU kernel: "auto" the compiled one (core.render_numba) when numba is installed, else the
+# torch block; "numba" or "torch" force one (tests, benchmarks).
+SHADE_KERNEL = "auto"
+_KERNEL: dict = {}
 
 
 def shading_geometry(px: PixelSet) -> torch.Tensor:
@@ -533,14 +537,35 @@ def _single_threaded() -> None:
     torch.set_num_threads(1)
 
 
+def compiled_kernel():
+    """The compiled shading module (core.render_numba), or None where SHADE_KERNEL is "torch" or numba is not
+    installed (then the torch block runs; the same model to rounding)."""
+    if SHADE_KERNEL == "torch":
+        return None
+    if "numba" not in _KERNEL:
+        try:
+            from . import render_numba
+        except ImportError:
+            if SHADE_KERNEL == "numba":
+                raise
+            render_numba = None
+        _KERNEL["numba"] = render_numba
+    return _KERNEL["numba"]
+
+
 def _shade_all(material, geo, flash, sh, beta, transfer, flash_only, grad_out=None, target=None,
-               light_grads=False):
-    """`_shade_block` over all pixels: values [K, 3], or (L, dL/dmaterial [K, 8], dL/dflash, dL/dsh)."""
+               light_grads=False, geo_blocked=None):
+    """`_shade_block` over all pixels: values [K, 3], or (L, dL/dmaterial [K, 8], dL/dflash, dL/dsh).
+    The gradients without the lights' go to the compiled kernel where there is one (geo_blocked:
+    `blocked_geometry`, its layout of geo)."""
     kpx = material.shape[0]
     dev, dt = material.device, material.dtype
     value_mode = grad_out is None and target is None
-    out = torch.empty(kpx, 3 if value_mode else MATERIAL_CHANNELS, dtype=dt, device=dev)
     lt = _BlockLights.of(flash, sh, beta, transfer, flash_only, dt)
+    kernel = compiled_kernel() if dev.type == "cpu" and not value_mode and not light_grads else None
+    if kernel is not None and geo_blocked is not None:
+        return _shade_all_compiled(kernel, material, geo_blocked, lt, grad_out, target)
+    out = torch.empty(kpx, 3 if value_mode else MATERIAL_CHANNELS, dtype=dt, device=dev)
 
     def run(blocks):  # a group of blocks; each writes its own rows of `out`, the sums are returned
         sums = [None, None, None]
@@ -570,13 +595,58 @@ def _shade_all(material, geo, flash, sh, beta, transfer, flash_only, grad_out=No
     return loss, out, g_flash, g_sh
 
 
+def _blocked(t: torch.Tensor, nb: int, block: int) -> torch.Tensor:
+    """[K, C] -> [nb, C, block] (zero-padded): per block, channel-major, the compiled kernel's layout."""
+    k, c = t.shape
+    out = t.new_zeros(nb * block, c)
+    out[:k] = t
+    return out.view(nb, block, c).transpose(1, 2).contiguous()
+
+
+def blocked_geometry(px: PixelSet, block: int) -> torch.Tensor:
+    """shading_geometry(px) in the compiled kernel's layout [nb, 13, block], built once per PixelSet."""
+    g = px.__dict__.get("_geometry_blocked")
+    if g is None or g.shape[2] != block:
+        geo = shading_geometry(px)
+        g = _blocked(geo.t(), -(-geo.shape[1] // block), block)
+        px.__dict__["_geometry_blocked"] = g
+    return g
+
+
+def _shade_all_compiled(kernel, material, geo_blocked, lt, grad_out, target):
+    """(L, dL/dmaterial [K, 8]) from the compiled kernel (core.render_numba): blocks over the thread pool, each
+    its own partial loss, summed in block order, so the result does not depend on the thread count."""
+    dt, k = material.dtype, material.shape[0]
+    nb, bs = geo_blocked.shape[0], kernel.BLOCK
+    m = _blocked(material.detach(), nb, bs).numpy()
+    tg = _blocked((target if target is not None else grad_out).detach().to(dt), nb, bs).numpy()
+    geo = geo_blocked.to(dt).numpy()
+    tup = lambda t: tuple(float(v) for v in t.detach().double().reshape(-1))
+    consts = (tup(lt.flash), tup(lt.sh_q), tup(lt.sh_l), tup(lt.sh_k0), lt.beta, 0.0 if lt.flash_only else 1.0,
+              kernel.transfer(lt.srgb, lt.lo, lt.power), 1.0 if target is not None else 0.0)
+    res = torch.empty(nb, MATERIAL_CHANNELS, bs, dtype=dt)
+    o = res.numpy()
+    partial = np.zeros(nb)
+
+    def run(blocks):
+        for b in blocks:
+            n = min(bs, k - b * bs)
+            partial[b] = kernel.shade_block(m[b].reshape(-1), geo[b].reshape(-1), tg[b].reshape(-1), n, *consts,
+                                            o[b].reshape(-1))
+
+    _run_parallel(run, list(range(nb)), material.device)
+    gm = res.transpose(1, 2).reshape(nb * bs, MATERIAL_CHANNELS)[:k]
+    return torch.as_tensor(partial.sum(), dtype=dt), gm, None, None
+
+
 class _ShadeFn(torch.autograd.Function):
     """Values [K, 3]; backward recomputes the block's forward terms (nothing per pixel is saved but the input)."""
 
     @staticmethod
-    def forward(ctx, material, flash, sh, geo, beta, transfer, flash_only):
+    def forward(ctx, material, flash, sh, geo, beta, transfer, flash_only, geo_blocked):
         ctx.save_for_backward(material, flash, sh, geo)
         ctx.meta = (beta, transfer, flash_only)
+        ctx.geo_blocked = geo_blocked
         return _shade_all(material, geo, flash, sh, beta, transfer, flash_only)
 
     @staticmethod
@@ -585,22 +655,22 @@ class _ShadeFn(torch.autograd.Function):
         material, flash, sh, geo = ctx.saved_tensors
         lights = ctx.needs_input_grad[1] or ctx.needs_input_grad[2]
         _, gm, gf, gs = _shade_all(material, geo, flash, sh, *ctx.meta, grad_out=grad.contiguous(),
-                                   light_grads=lights)
-        return gm, _cast(gf, flash), _cast(gs, sh), None, None, None, None
+                                   light_grads=lights, geo_blocked=ctx.geo_blocked)
+        return gm, _cast(gf, flash), _cast(gs, sh), None, None, None, None, None
 
 
 class _ShadeSSEFn(torch.autograd.Function):
     """L = sum (values - target)^2 [scalar]; the gradients are computed in forward (when asked for) and saved."""
 
     @staticmethod
-    def forward(ctx, material, flash, sh, geo, target, beta, transfer, flash_only):
+    def forward(ctx, material, flash, sh, geo, target, beta, transfer, flash_only, geo_blocked):
         want = ctx.needs_input_grad[:3]
         if not any(want):
             with torch.no_grad():
                 val = _shade_all(material, geo, flash, sh, beta, transfer, flash_only)
             return ((val - target) ** 2).sum()
         loss, gm, gf, gs = _shade_all(material, geo, flash, sh, beta, transfer, flash_only, target=target,
-                                      light_grads=want[1] or want[2])
+                                      light_grads=want[1] or want[2], geo_blocked=geo_blocked)
         ctx.save_for_backward(gm, _cast(gf, flash), _cast(gs, sh))
         return loss
 
@@ -609,7 +679,13 @@ class _ShadeSSEFn(torch.autograd.Function):
     def backward(ctx, grad):
         gm, gf, gs = ctx.saved_tensors
         scale = lambda g: None if g is None else g * grad
-        return scale(gm), scale(gf), scale(gs), None, None, None, None, None
+        return scale(gm), scale(gf), scale(gs), None, None, None, None, None, None
+
+
+def _kernel_geometry(material: torch.Tensor, px: PixelSet):
+    """The compiled kernel's layout of px's geometry, or None where the kernel does not run."""
+    kernel = compiled_kernel() if material.device.type == "cpu" else None
+    return None if kernel is None else blocked_geometry(px, kernel.BLOCK)
 
 
 def _cast(g, like):
@@ -619,14 +695,14 @@ def _cast(g, like):
 def shade_fused(material: torch.Tensor, px: PixelSet, lights: Lights, flash_only: bool = False) -> torch.Tensor:
     """`shade` as one autograd Function (values and gradients agree with it to rounding, clamps included)."""
     return _ShadeFn.apply(material, lights.flash, lights.sh, shading_geometry(px), float(lights.beta),
-                          lights.transfer, flash_only)
+                          lights.transfer, flash_only, _kernel_geometry(material, px))
 
 
 def shade_sse(material: torch.Tensor, px: PixelSet, lights: Lights, target: torch.Tensor,
               flash_only: bool = False) -> torch.Tensor:
     """sum over px's pixels of (shade(material) - target)^2, value and gradient in one pass. target [K, 3]."""
     return _ShadeSSEFn.apply(material, lights.flash, lights.sh, shading_geometry(px), target.to(material.dtype),
-                             float(lights.beta), lights.transfer, flash_only)
+                             float(lights.beta), lights.transfer, flash_only, _kernel_geometry(material, px))
 
 
 def squared_error(material: torch.Tensor, px: PixelSet, lights: Lights, target: torch.Tensor,

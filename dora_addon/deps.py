@@ -53,6 +53,7 @@ PACKAGES: list[tuple[str, str, bool]] = [
     ("pypng", "png", True),
     ("tqdm", "tqdm", False),
     ("pillow", "PIL", True),
+    ("numba", "numba", False),
 ]
 
 # What "Install Dependencies" asks pip for (pyproject.toml's ranges). numpy is
@@ -65,6 +66,7 @@ REQUIREMENTS = [
     "pillow>=10.0",
     "OpenEXR>=3.2",
     "xatlas>=0.0.9",
+    "numba>=0.60",  # optional: the compiled shading kernel (core/render_numba.py), else the torch block
 ]
 BUNDLED = ["safetensors", "pypng", "tqdm"]
 TORCH_CPU_INDEX = "https://download.pytorch.org/whl/cpu"

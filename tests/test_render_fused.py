@@ -153,6 +153,106 @@ def test_no_pixels_give_zero_loss_and_zero_gradient():
     assert RD.shade_fused(mat.detach(), px, lights()).shape == (0, 3)
 
 
+# ---------------------------------------------------------------------------- the compiled kernel (numba)
+#
+# The sampler's and the refinement's hot path: L and dL/dmaterial with the lights fixed (core.render_numba).
+# The tests above mostly ask for the lights' gradients too, which the torch block computes; these force the
+# compiled kernel and hold it to eager autograd through `shade`.
+
+
+def material_grad(fn, material):
+    """(value, d value / d material) with the lights fixed."""
+    m = material.clone().requires_grad_(True)
+    out = fn(m)
+    if out.dim():  # values: a fixed random projection
+        out = (out * torch.randn(out.shape, generator=torch.Generator().manual_seed(3), dtype=out.dtype)).sum()
+    (g,) = torch.autograd.grad(out, m)
+    return out.detach(), g
+
+
+@pytest.fixture
+def compiled(monkeypatch):
+    monkeypatch.setattr(RD, "SHADE_KERNEL", "numba")  # fails, not falls back, without numba
+    return RD.compiled_kernel()
+
+
+@pytest.mark.parametrize("transfer,flash_only", CASES)
+def test_compiled_kernel_equals_eager_autograd_in_float64(compiled, transfer, flash_only):
+    px, mat = random_pixels(3000), random_material(3000)
+    lt = lights(transfer=transfer)
+    eager_sse = lambda m: ((RD.shade(m, px, lt, flash_only) - px.target) ** 2).sum()
+    v_e, g_e = material_grad(eager_sse, mat)
+    v_k, g_k = material_grad(lambda m: RD.shade_sse(m, px, lt, px.target, flash_only), mat)
+    torch.testing.assert_close(v_k, v_e, rtol=1e-12, atol=0)
+    torch.testing.assert_close(g_k, g_e, rtol=1e-9, atol=1e-9 * float(g_e.abs().max()))
+    # the backward of the values (dL/dvalues given) through the same kernel
+    v_e, g_e = material_grad(lambda m: RD.shade(m, px, lt, flash_only), mat)
+    v_k, g_k = material_grad(lambda m: RD.shade_fused(m, px, lt, flash_only), mat)
+    torch.testing.assert_close(g_k, g_e, rtol=1e-9, atol=1e-9 * float(g_e.abs().max()))
+    # and gradcheck of its derivative against its own finite differences
+    few, m0 = random_pixels(30), random_material(30)
+    f = lambda m: RD.shade_sse(m, few, lt, few.target, flash_only)
+    assert torch.autograd.gradcheck(f, (m0.clone().requires_grad_(True),), eps=1e-6, atol=1e-7, rtol=1e-5)
+
+
+def test_compiled_kernel_takes_the_clamps_as_eager_does(compiled):
+    """The clamps test above, for the kernel (lights fixed): back-facing, grazing, saturated and dark pixels,
+    a zero tangent-space normal."""
+    k = 4000
+    px = random_pixels(k, facing=3.0, seed=5)
+    mat = random_material(k, seed=6)
+    mat[:200, 4:7] = 0.0
+    mat[200:400, 4:6] = torch.tensor([4.0, -3.0], dtype=mat.dtype)
+    for transfer, flash in (("srgb", 40000.0), ("srgb", 0.5), (2.2, 40000.0), (2.2, 0.5)):
+        lt = lights(transfer=transfer, flash=flash)
+        lt.sh[0] = -2.0 if flash < 10 else lt.sh[0]
+        v_e, g_e = material_grad(lambda m: ((RD.shade(m, px, lt) - px.target) ** 2).sum(), mat)
+        v_k, g_k = material_grad(lambda m: RD.shade_sse(m, px, lt, px.target), mat)
+        torch.testing.assert_close(v_k, v_e, rtol=1e-12, atol=0)
+        scale = g_e.abs().amax(-1, keepdim=True)  # per pixel: |t| = 0 has gradients ~1e12
+        assert bool(((g_k - g_e).abs() <= 1e-8 * scale + 1e-8 * g_e.abs()).all())
+
+
+def test_compiled_kernel_in_float32_agrees_with_the_torch_block(compiled, monkeypatch):
+    px, mat = random_pixels(20000, dtype=torch.float32), random_material(20000, dtype=torch.float32)
+    lt = lights(dtype=torch.float32)
+    v_k, g_k = material_grad(lambda m: RD.shade_sse(m, px, lt, px.target), mat)
+    monkeypatch.setattr(RD, "SHADE_KERNEL", "torch")
+    v_t, g_t = material_grad(lambda m: RD.shade_sse(m, px, lt, px.target), mat)
+    torch.testing.assert_close(v_k, v_t, rtol=1e-5, atol=0)
+    torch.testing.assert_close(g_k, g_t, rtol=1e-4, atol=5e-5 * float(g_t.abs().max()))
+
+
+def test_compiled_kernel_result_does_not_depend_on_blocks_or_threads(compiled, monkeypatch):
+    k = 2 * compiled.BLOCK + 123  # three blocks, the last one short
+    px, mat = random_pixels(k), random_material(k)
+    lt = lights()
+    runs = []
+    for threads in (1, 2):
+        monkeypatch.setattr(RD, "SHADE_THREADS", threads)
+        runs.append(material_grad(lambda m: RD.shade_sse(m, px, lt, px.target), mat))
+    assert torch.equal(runs[0][0], runs[1][0]) and torch.equal(runs[0][1], runs[1][1])
+    v_e, g_e = material_grad(lambda m: ((RD.shade(m, px, lt) - px.target) ** 2).sum(), mat)
+    torch.testing.assert_close(runs[0][0], v_e, rtol=1e-12, atol=0)
+    torch.testing.assert_close(runs[0][1], g_e, rtol=1e-9, atol=1e-9 * float(g_e.abs().max()))
+
+
+def test_compiled_exp_and_log_are_accurate_to_a_few_ulp(compiled):
+    import numba
+
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.uniform(-700, 700, 20000), rng.uniform(-1, 1, 20000), [0.0, -1e-300, 1e-300]])
+    y = np.exp(rng.uniform(-700, 700, 20000))
+    z = np.concatenate([rng.uniform(0, 1, 20000), 10.0 ** rng.uniform(-300, 0, 2000), [0.0]])
+    f = numba.njit(lambda a: np.array([compiled.vexp(v) for v in a]))
+    g = numba.njit(lambda a: np.array([compiled.vlog(v) for v in a]))
+    h = numba.njit(lambda a: np.array([compiled.vlog1p(v) for v in a]))
+    ulp = np.finfo(np.float64).eps
+    assert np.max(np.abs(f(x) / np.exp(x) - 1)) < 4 * ulp
+    assert np.max(np.abs(g(y) - np.log(y)) / np.maximum(np.abs(np.log(y)), 1.0)) < 4 * ulp
+    assert np.max(np.abs(h(z) - np.log1p(z)) / np.maximum(np.log1p(z), 1e-300)) < 4 * ulp
+
+
 # ---------------------------------------------------------------------------- end to end, on the tiny capture
 
 
