@@ -169,9 +169,12 @@ def measured_bandwidth_gbs(mb: int = 512) -> float:
     return 2 * a.numel() * 4 / best_time(lambda: b.copy_(a), repeat=5) / 1e9
 
 
+RENDERERS = ("eager", "block", "compiled")  # autograd through render.shade; the torch block; core.render_numba
+
+
 def _case_step(q, views: int, resolution: int, threads: int | None, repeat: int):
     """The render's share of one DPS step at `resolution` with the CPU tiling: every patch's pixels rendered,
-    their sum of squared errors, and its gradient back to the patch maps; eager and fused alternately."""
+    their sum of squared errors, and its gradient back to the patch maps; each renderer in turn."""
     px, torch = _views_pixelset(views, cached=True)
     if threads:
         torch.set_num_threads(threads)
@@ -192,24 +195,34 @@ def _case_step(q, views: int, resolution: int, threads: int | None, repeat: int)
         for k in range(len(patches)):
             mats.append(pr.samplers[k].sample(mip_table(maps[k], pr.levels[k])))
 
-    def step(fused: bool, grad: bool = True):
-        pr.fused = fused
+    from . import render as RD
+
+    def use(renderer: str):  # "eager" (autograd through render.shade), "block" (the torch block), "compiled"
+        pr.fused = renderer != "eager"
+        RD.SHADE_KERNEL = "torch" if renderer == "block" else "numba"
+
+    def step(renderer: str, grad: bool = True):
+        use(renderer)
         xp = maps.clone().requires_grad_(grad)
         with torch.set_grad_enabled(grad):  # unbind, as patch_losses does
             loss = sum(pr.sse(k, m, lights) for k, m in enumerate(xp.unbind(0)))
         if grad:
             loss.backward()
 
-    def shading(fused: bool):  # the shading alone, on materials sampled beforehand
+    def shading(renderer: str):  # the shading alone, on materials sampled beforehand
+        use(renderer)
         for k, m in enumerate(mats):
             m = m.clone().requires_grad_(True)
             sub = pr._subset(k)
-            squared_error(m, sub, lights, sub.target, fused=fused).backward()
+            squared_error(m, sub, lights, sub.target, fused=renderer != "eager").backward()
 
-    cases = {"eager_s": lambda: step(False), "fused_s": lambda: step(True),
-             "eager_forward_s": lambda: step(False, False), "fused_forward_s": lambda: step(True, False),
-             "eager_shading_s": lambda: shading(False), "fused_shading_s": lambda: shading(True)}
-    for fn in cases.values():  # warm-up: the CSR transposes, the cached geometry
+    cases = {}
+    for r in RENDERERS:
+        cases[f"{r}_s"] = lambda r=r: step(r)
+        cases[f"{r}_shading_s"] = lambda r=r: shading(r)
+    # without gradients the fused path is the torch block's whichever kernel (the compiled one is backward's)
+    cases.update(eager_forward_s=lambda: step("eager", False), fused_forward_s=lambda: step("block", False))
+    for fn in cases.values():  # warm-up: the CSR transposes, the cached geometry, the kernel's compilation
         fn()
     best = {k: float("inf") for k in cases}
     for _ in range(repeat):  # alternately, so that a load change on the machine hits both
@@ -217,6 +230,7 @@ def _case_step(q, views: int, resolution: int, threads: int | None, repeat: int)
             t = time.perf_counter()
             fn()
             best[k] = min(best[k], time.perf_counter() - t)
+    RD.SHADE_KERNEL = "auto"
     bw = measured_bandwidth_gbs()
     floor = FLOOR_BYTES_PER_PIXEL * pixels / (bw * 1e9)
     q.put({"resolution": resolution, "views": views, "patches": len(patches), "pixels": pixels,
@@ -228,14 +242,14 @@ def _case_step(q, views: int, resolution: int, threads: int | None, repeat: int)
 def print_step(r: dict) -> None:
     print(f"  {r['patches']} patches, {r['pixels'] / 1e6:.2f} M patch pixels (overlaps counted), "
           f"{r['threads']} threads; setup {r['setup_s']:.1f} s; peak RSS {r['peak_rss_mb'] / 1024:.2f} GB")
-    print(f"  {'per step':34s} {'eager':>8s} {'fused':>8s} {'ratio':>7s}")
-    for key, what in (("", "forward + backward"), ("_forward", "forward only (no grad)"),
-                      ("_shading", "shading alone, forward + backward")):
-        e, f = r[f"eager{key}_s"], r[f"fused{key}_s"]
-        print(f"  {what:34s} {e:7.2f}s {f:7.2f}s {e / f:6.2f}x")
+    print(f"  {'per step':34s} {'eager':>8s} {'block':>8s} {'compiled':>9s} {'block/compiled':>15s}")
+    for key, what in (("", "forward + backward"), ("_shading", "shading alone, forward + backward")):
+        e, b, c = (r[f"{n}{key}_s"] for n in RENDERERS)
+        print(f"  {what:34s} {e:7.2f}s {b:7.2f}s {c:8.2f}s {b / c:14.2f}x")
+    print(f"  {'forward only (no grad)':34s} {r['eager_forward_s']:7.2f}s {r['fused_forward_s']:7.2f}s")
     print(f"  floor: {r['bytes_per_pixel']} B/pixel x {r['pixels'] / 1e6:.2f} M pixels at {r['bandwidth_gbs']:.1f} GB/s"
-          f" (copy bandwidth, measured now) = {r['floor_s']:.3f} s; fused forward + backward = "
-          f"{r['fused_s'] / r['floor_s']:.1f}x the floor")
+          f" (copy bandwidth, measured now) = {r['floor_s']:.3f} s; compiled forward + backward = "
+          f"{r['compiled_s'] / r['floor_s']:.1f}x the floor (the torch block {r['block_s'] / r['floor_s']:.1f}x)")
 
 
 def run_case(fn, *args) -> dict:
@@ -262,7 +276,7 @@ def run_case(fn, *args) -> dict:
 
 def bench_render(views: int = 20, threads: int | None = None, big: bool = True) -> dict:
     res = {}
-    print(f"the render's share of a DPS step: 1024x1024 map, CPU tiling, {views} views 960x720, eager vs fused")
+    print(f"the render's share of a DPS step: 1024x1024 map, CPU tiling, {views} views 960x720, each renderer")
     res["step_1024"] = r = run_case(_case_step, views, 1024, threads, 3)
     print_step(r)
     print(f"rasterization: 960x720, ICT face region ({views} views of a phone sweep)")
@@ -319,7 +333,7 @@ def _case_reconstruct(q, resolution: int, steps: int, prior_path, patch, pad, vi
     from .posterior import Guide, build_context, dps_step, split_patches
     from .raster import default_cache_dir, rasterize_views
     from .reconstruct.pipeline import _bf16_helps, _load_checked_prior
-    from .settings import default_tiling
+    from .settings import default_tiling, denoiser_batch
     from .render import Lights, MapRenderer, PixelSet
     from .sampling import initial_noise, karras_sigmas
 
@@ -333,7 +347,8 @@ def _case_reconstruct(q, resolution: int, steps: int, prior_path, patch, pad, vi
     prior = _load_checked_prior(prior_path, torch.device("cpu"))
     p_def, pad_def = default_tiling(resolution, "cpu")
     p_used, pad_used = patch or p_def, pad if pad is not None else pad_def
-    dps = build_context(px, lights, resolution, p_used, pad_used, bf16=_bf16_helps(torch.device("cpu")))
+    dps = build_context(px, lights, resolution, p_used, pad_used, batch=denoiser_batch("cpu"),
+                        bf16=_bf16_helps(torch.device("cpu")))
     s = dps  # batch and bf16 below
     sigmas = karras_sigmas(max(steps, 2))
     guide = Guide()
@@ -363,22 +378,25 @@ def _case_reconstruct(q, resolution: int, steps: int, prior_path, patch, pad, vi
     flops_fb_batch = fc.get_total_flops()
     t_fb_batch = best_time(denoiser_fwd_grad, repeat=3)
 
-    # Each step twice from the same state, the eager reference renderer and the fused one alternately (so that
-    # a load change on the machine hits both); the fused step's result goes on.
-    rows, eager_rows = [], []
+    # Each step twice from the same state: as before the compiled kernel (the torch block's shading, batches
+    # of 4 windows) and as today, alternately (so that a load change on the machine hits both); today's result
+    # goes on.
+    from . import render as RD
+
+    rows, block_rows = [], []
     for i in range(steps):
-        for fused in (False, True):
-            dps.renderer.fused = fused
+        for kernel, batch in (("torch", 4), ("auto", denoiser_batch("cpu"))):
+            RD.SHADE_KERNEL, dps.batch = kernel, batch
             t = time.perf_counter()
             r = dps_step(prior, x, float(sigmas[i]), float(sigmas[i + 1]), dps, guide)
             r["timings"]["total"] = time.perf_counter() - t
-            (rows if fused else eager_rows).append(r["timings"])
+            (rows if kernel == "auto" else block_rows).append(r["timings"])
         x = r["x"]
     # the first step also builds the per-patch sparse transposes: report it apart
     keep = rows[1:] if len(rows) > 1 else rows
     mean = {k: float(np.mean([r[k] for r in keep])) for k in keep[0]}
-    keep_e = eager_rows[1:] if len(eager_rows) > 1 else eager_rows
-    mean_eager = {k: float(np.mean([r[k] for r in keep_e])) for k in keep_e[0]}
+    keep_b = block_rows[1:] if len(block_rows) > 1 else block_rows
+    mean_block = {k: float(np.mean([r[k] for r in keep_b])) for k in keep_b[0]}
     n_patches = len(dps.patches)
     n_batches = -(-n_patches // s.batch)
     fwd_bwd_flops = flops_fb_batch * n_batches  # per step, counted (the input gradient only)
@@ -386,7 +404,7 @@ def _case_reconstruct(q, resolution: int, steps: int, prior_path, patch, pad, vi
     out = {"resolution": resolution, "views": views, "pixels": len(px), "masked_pixels": int(px.mask.sum()),
            "p": p_used, "p_pad": pad_used, "patch_size": dps.patches[0].size, "n_patches": n_patches,
            "batch": s.batch, "bf16": s.bf16, "setup_s": setup, "first_step_s": rows[0]["total"],
-           "step_s": mean, "step_s_eager_renderer": mean_eager, "denoiser_gflop_per_patch_forward": flops_patch / 1e9,
+           "step_s": mean, "step_s_torch_block": mean_block, "denoiser_gflop_per_patch_forward": flops_patch / 1e9,
            "denoiser_gflop_per_step_forward_backward": fwd_bwd_flops / 1e9,
            "denoiser_forward_backward_s": t_fb, "achieved_gflops": fwd_bwd_flops / 1e9 / max(t_fb, 1e-9),
            "peak_rss_mb": peak_rss_mb(), "threads": torch.get_num_threads()}
@@ -441,9 +459,10 @@ def bench_reconstruct(args) -> dict:
           f"batch {r['batch']}, bf16 {r['bf16']}; setup {r['setup_s']:.1f} s, first step {r['first_step_s']:.1f} s")
     print(f"  per step: denoiser forward {st['denoise']:.2f} s, rendering {st['render']:.2f} s, "
           f"backward {st['backward']:.2f} s, blending {st['blend']:.3f} s, total {st['total']:.2f} s")
-    se = r["step_s_eager_renderer"]
-    print(f"  the same steps with the eager reference renderer: rendering {se['render']:.2f} s, backward "
-          f"{se['backward']:.2f} s, total {se['total']:.2f} s -> fused/eager {st['total'] / se['total']:.2f}x")
+    se = r["step_s_torch_block"]
+    print(f"  the same steps as before the compiled kernel (the torch block's shading, batches of 4): rendering "
+          f"{se['render']:.2f} s, backward {se['backward']:.2f} s, total {se['total']:.2f} s -> today/before "
+          f"{st['total'] / se['total']:.2f}x")
     gflop = r["denoiser_gflop_per_step_forward_backward"]
     print(f"  denoiser: {r['denoiser_gflop_per_patch_forward']:.1f} GFLOP per patch forward, {gflop:.0f} GFLOP per "
           f"step forward + input gradient (counted; not the CPU attention kernel), "

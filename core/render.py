@@ -289,6 +289,8 @@ def shade(material: torch.Tensor, px: PixelSet, lights: Lights, flash_only: bool
 # terms it needs instead of saving them. `shade_sse` also fuses the loss: the guidance needs only
 # L = sum (render - target)^2 and dL/dmaterial, so it computes both in one pass and backward only scales the
 # saved gradient. On a GPU the whole pixel set is one block (plain torch ops, nothing CPU-only).
+# On CPU, the gradient with the lights fixed (the sampler's and the refinement's loops) goes to a compiled,
+# vectorised kernel instead (core/render_numba.py, numba): 3x faster than this torch block at 1K.
 # `shade` stays the reference (tests/test_render_fused.py).
 
 SHADE_BLOCK_CPU = 8192  # pixels per block on CPU (the compiled kernel's is its own BLOCK): [3, block] stays under torch's intra-op grain, and in L2
@@ -595,20 +597,16 @@ def _shade_all(material, geo, flash, sh, beta, transfer, flash_only, grad_out=No
     return loss, out, g_flash, g_sh
 
 
-def _blocked(t: torch.Tensor, nb: int, block: int) -> torch.Tensor:
-    """[K, C] -> [nb, C, block] (zero-padded): per block, channel-major, the compiled kernel's layout."""
-    k, c = t.shape
-    out = t.new_zeros(nb * block, c)
-    out[:k] = t
-    return out.view(nb, block, c).transpose(1, 2).contiguous()
-
-
 def blocked_geometry(px: PixelSet, block: int) -> torch.Tensor:
-    """shading_geometry(px) in the compiled kernel's layout [nb, 13, block], built once per PixelSet."""
+    """shading_geometry(px) in the compiled kernel's layout, built once per PixelSet: [nb, 13, block] (per
+    block of pixels channel-major, the last block zero-padded)."""
     g = px.__dict__.get("_geometry_blocked")
     if g is None or g.shape[2] != block:
         geo = shading_geometry(px)
-        g = _blocked(geo.t(), -(-geo.shape[1] // block), block)
+        nb = -(-geo.shape[1] // block)
+        g = geo.new_zeros(13, nb * block)
+        g[:, :geo.shape[1]] = geo
+        g = g.view(13, nb, block).transpose(0, 1).contiguous()
         px.__dict__["_geometry_blocked"] = g
     return g
 
@@ -618,24 +616,21 @@ def _shade_all_compiled(kernel, material, geo_blocked, lt, grad_out, target):
     its own partial loss, summed in block order, so the result does not depend on the thread count."""
     dt, k = material.dtype, material.shape[0]
     nb, bs = geo_blocked.shape[0], kernel.BLOCK
-    m = _blocked(material.detach(), nb, bs).numpy()
-    tg = _blocked((target if target is not None else grad_out).detach().to(dt), nb, bs).numpy()
+    m = material.detach().contiguous().numpy()
+    tg = (target if target is not None else grad_out).detach().to(dt).contiguous().numpy()
     geo = geo_blocked.to(dt).numpy()
     tup = lambda t: tuple(float(v) for v in t.detach().double().reshape(-1))
     consts = (tup(lt.flash), tup(lt.sh_q), tup(lt.sh_l), tup(lt.sh_k0), lt.beta, 0.0 if lt.flash_only else 1.0,
               kernel.transfer(lt.srgb, lt.lo, lt.power), 1.0 if target is not None else 0.0)
-    res = torch.empty(nb, MATERIAL_CHANNELS, bs, dtype=dt)
-    o = res.numpy()
+    gm = torch.empty(k, MATERIAL_CHANNELS, dtype=dt)
+    g = gm.numpy()
     partial = np.zeros(nb)
 
     def run(blocks):
         for b in blocks:
-            n = min(bs, k - b * bs)
-            partial[b] = kernel.shade_block(m[b].reshape(-1), geo[b].reshape(-1), tg[b].reshape(-1), n, *consts,
-                                            o[b].reshape(-1))
+            partial[b] = kernel.shade_rows(m, tg, geo[b].reshape(-1), b * bs, min(bs, k - b * bs), *consts, g)
 
     _run_parallel(run, list(range(nb)), material.device)
-    gm = res.transpose(1, 2).reshape(nb * bs, MATERIAL_CHANNELS)[:k]
     return torch.as_tensor(partial.sum(), dtype=dt), gm, None, None
 
 

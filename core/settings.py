@@ -84,6 +84,13 @@ BLENDS = ("feather", "mean")
 DEVICES = ("cpu", "cuda")
 
 
+def denoiser_batch(device: str) -> int:
+    """Windows per denoiser call. CPU: 2 (320^2 windows, the demo prior, bf16, 2 threads: the forward and input
+    gradient of a 1K step's 16 windows took 0.83-0.86x the time of batches of 4, in three interleaved runs;
+    8 and 16 were slower still, and 1 too: docs/reconstruction.md, "The compiled shading kernel"). CUDA: 8."""
+    return 2 if device == "cpu" else 8
+
+
 def default_tiling(resolution: int, device: str, prior_config=None) -> tuple[int, int]:
     """(p, p_pad). CPU: 256 + 2 * 32 = 320^2 windows (at 1K a 4 x 4 grid; at 4K 16 x 16, so memory is set by
     the window and the batch, not by the map), N/4 for smaller maps. CUDA: the paper's 448 + 2 * 64 = 576.

@@ -32,7 +32,8 @@ from ..mesh import ICT_TEMPLATE_ID
 from ..raster import default_cache_dir, rasterize_views
 from ..render import Lights, MapRenderer, PixelSet, observed_texels
 from ..results import Progress, ProgressFn, ReconstructResult
-from ..settings import DEFAULT_DPS_STEPS, DEFAULT_OPTIMIZE_STEPS, OUTPUT_FILES, ReconstructConfig, resolve_tiling
+from ..settings import (DEFAULT_DPS_STEPS, DEFAULT_OPTIMIZE_STEPS, OUTPUT_FILES, ReconstructConfig, denoiser_batch,
+                        resolve_tiling)
 from .baseline import LR, SMOOTHNESS, optimize_maps, quick_fit
 from .lighting import estimate_lighting
 from .preview import _diffuse_preview, write_preview
@@ -263,7 +264,7 @@ def _run_dps(cfg, prior, px, lights, resolution, roughness, noise, *, emit, cloc
     p, pad = resolve_tiling(resolution, device.type, cfg.patch, cfg.pad, prior.config,
                             multiple=_size_multiple(prior), no_overlap=cfg.no_overlap)
     steps = cfg.steps or DEFAULT_DPS_STEPS
-    batch = 4 if device.type == "cpu" else 8
+    batch = denoiser_batch(device.type)
     bf16 = _bf16_helps(device)
     if bf16 and hasattr(prior, "set_weight_dtype"):  # an imported prior: a large network, bf16 weights
         prior.set_weight_dtype(torch.bfloat16)
