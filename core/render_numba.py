@@ -56,6 +56,20 @@ _LN2 = 0.6931471805599453
 _SQRT2 = 1.4142135623730951
 
 
+# Horner coefficients, highest power first: exp's Taylor series 1/k!, k = 13..0, and atanh(s)/s in s^2,
+# 1/(2k+1), k = 9..0
+_EXP_TAYLOR = tuple(1.0 / math.factorial(k) for k in range(13, -1, -1))
+_ATANH_SERIES = tuple(1.0 / (2 * k + 1) for k in range(9, -1, -1))
+
+
+@numba.njit(**_INLINE)
+def _horner(coeffs, x):
+    p = coeffs[0]
+    for k in range(1, len(coeffs)):
+        p = p * x + coeffs[k]
+    return p
+
+
 @numba.njit(**_INLINE)
 def vexp(x):
     """exp(x) to ~1 ulp: 2^k exp(r), |r| <= ln2 / 2, exp(r) by its Taylor series to r^13 (remainder < 2e-16).
@@ -63,21 +77,7 @@ def vexp(x):
     x = min(max(x, -708.0), 709.0)
     k = np.floor(x * _LOG2E + 0.5)
     r = (x - k * _LN2_HI) - k * _LN2_LO
-    p = 1.0 / 6227020800.0
-    p = p * r + 1.0 / 479001600.0
-    p = p * r + 1.0 / 39916800.0
-    p = p * r + 1.0 / 3628800.0
-    p = p * r + 1.0 / 362880.0
-    p = p * r + 1.0 / 40320.0
-    p = p * r + 1.0 / 5040.0
-    p = p * r + 1.0 / 720.0
-    p = p * r + 1.0 / 120.0
-    p = p * r + 1.0 / 24.0
-    p = p * r + 1.0 / 6.0
-    p = p * r + 0.5
-    p = p * r + 1.0
-    p = p * r + 1.0
-    return p * _from_bits((np.int64(k) + 1023) << 52)
+    return _horner(_EXP_TAYLOR, r) * _from_bits((np.int64(k) + 1023) << 52)
 
 
 @numba.njit(**_INLINE)
@@ -90,18 +90,7 @@ def vlog(x):
     m = m * 0.5 if big else m
     e = np.float64((b >> 52) - 1023) + (1.0 if big else 0.0)
     s = (m - 1.0) / (m + 1.0)
-    s2 = s * s
-    p = 1.0 / 19.0
-    p = p * s2 + 1.0 / 17.0
-    p = p * s2 + 1.0 / 15.0
-    p = p * s2 + 1.0 / 13.0
-    p = p * s2 + 1.0 / 11.0
-    p = p * s2 + 1.0 / 9.0
-    p = p * s2 + 1.0 / 7.0
-    p = p * s2 + 1.0 / 5.0
-    p = p * s2 + 1.0 / 3.0
-    p = p * s2 + 1.0
-    return e * _LN2 + 2.0 * s * p
+    return e * _LN2 + 2.0 * s * _horner(_ATANH_SERIES, s * s)
 
 
 @numba.njit(**_INLINE)
