@@ -147,6 +147,7 @@ def test_install_dependencies_runs_pip_off_the_main_thread_into_the_extension_fo
     assert r["poll_while_running"] is False
     assert r["state"] == "done" and r["progress"] == 1.0 and r["log_has_success"], r["message"]
     assert r["after"] == [True, "1.2.3", True]
-    assert r["rows"] == ["torch", "numpy", "trimesh", "OpenEXR", "xatlas", "safetensors", "pypng", "tqdm", "pillow"]
+    assert r["rows"] == ["torch", "numpy", "trimesh", "OpenEXR", "xatlas", "safetensors", "pypng", "tqdm", "pillow",
+                         "numba"]
     assert r["bad"][0] == "failed" and "no-such-package-dora" in r["bad"][1]
     assert r["on_path_after"] is False
