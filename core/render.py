@@ -293,7 +293,8 @@ def shade(material: torch.Tensor, px: PixelSet, lights: Lights, flash_only: bool
 # vectorised kernel instead (core/render_numba.py, numba): 3x faster than this torch block at 1K.
 # `shade` stays the reference (tests/test_render_fused.py).
 
-SHADE_BLOCK_CPU = 8192  # pixels per block on CPU (the compiled kernel's is its own BLOCK): [3, block] stays under torch's intra-op grain, and in L2
+SHADE_BLOCK_CPU = 8192  # pixels per block on CPU: [3, block] stays under torch's intra-op grain, and in L2
+# (the compiled kernel has its own, render_numba.BLOCK)
 SHADE_THREADS: int | None = None  # threads over the blocks (None: torch.get_num_threads())
 # The renderers' default: True, shade_fused / shade_sse (hand-written backward); False: the eager reference `shade`.
 # Seeded repeats at 1K on the demo match eager quality (maps within 0.1 dB, held-out +0.3 dB); whole runs paired
@@ -558,15 +559,15 @@ def compiled_kernel():
 def _shade_all(material, geo, flash, sh, beta, transfer, flash_only, grad_out=None, target=None,
                light_grads=False, geo_blocked=None):
     """`_shade_block` over all pixels: values [K, 3], or (L, dL/dmaterial [K, 8], dL/dflash, dL/dsh).
-    The gradients without the lights' go to the compiled kernel where there is one (geo_blocked:
-    `blocked_geometry`, its layout of geo)."""
+    The gradients without the lights' go to the compiled kernel where there is one (geo_blocked: a callable
+    giving `blocked_geometry`, its layout of geo, called only when the kernel runs)."""
     kpx = material.shape[0]
     dev, dt = material.device, material.dtype
     value_mode = grad_out is None and target is None
     lt = _BlockLights.of(flash, sh, beta, transfer, flash_only, dt)
     kernel = compiled_kernel() if dev.type == "cpu" and not value_mode and not light_grads else None
     if kernel is not None and geo_blocked is not None:
-        return _shade_all_compiled(kernel, material, geo_blocked, lt, grad_out, target)
+        return _shade_all_compiled(kernel, material, geo_blocked(), lt, grad_out, target)
     out = torch.empty(kpx, 3 if value_mode else MATERIAL_CHANNELS, dtype=dt, device=dev)
 
     def run(blocks):  # a group of blocks; each writes its own rows of `out`, the sums are returned
@@ -678,9 +679,10 @@ class _ShadeSSEFn(torch.autograd.Function):
 
 
 def _kernel_geometry(material: torch.Tensor, px: PixelSet):
-    """The compiled kernel's layout of px's geometry, or None where the kernel does not run."""
+    """A callable giving the compiled kernel's layout of px's geometry (built on first use: a render of values
+    alone never needs it), or None where the kernel cannot run."""
     kernel = compiled_kernel() if material.device.type == "cpu" else None
-    return None if kernel is None else blocked_geometry(px, kernel.BLOCK)
+    return None if kernel is None else (lambda: blocked_geometry(px, kernel.BLOCK))
 
 
 def _cast(g, like):
