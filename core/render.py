@@ -557,17 +557,16 @@ def compiled_kernel():
 
 
 def _shade_all(material, geo, flash, sh, beta, transfer, flash_only, grad_out=None, target=None,
-               light_grads=False, geo_blocked=None):
+               light_grads=False):
     """`_shade_block` over all pixels: values [K, 3], or (L, dL/dmaterial [K, 8], dL/dflash, dL/dsh).
-    The gradients without the lights' go to the compiled kernel where there is one (geo_blocked: a callable
-    giving `blocked_geometry`, its layout of geo, called only when the kernel runs)."""
+    The gradients without the lights' go to the compiled kernel where there is one."""
     kpx = material.shape[0]
     dev, dt = material.device, material.dtype
     value_mode = grad_out is None and target is None
     lt = _BlockLights.of(flash, sh, beta, transfer, flash_only, dt)
     kernel = compiled_kernel() if dev.type == "cpu" and not value_mode and not light_grads else None
-    if kernel is not None and geo_blocked is not None:
-        return _shade_all_compiled(kernel, material, geo_blocked(), lt, grad_out, target)
+    if kernel is not None:
+        return _shade_all_compiled(kernel, material, geo, lt, grad_out, target)
     out = torch.empty(kpx, 3 if value_mode else MATERIAL_CHANNELS, dtype=dt, device=dev)
 
     def run(blocks):  # a group of blocks; each writes its own rows of `out`, the sums are returned
@@ -598,28 +597,16 @@ def _shade_all(material, geo, flash, sh, beta, transfer, flash_only, grad_out=No
     return loss, out, g_flash, g_sh
 
 
-def blocked_geometry(px: PixelSet, block: int) -> torch.Tensor:
-    """shading_geometry(px) in the compiled kernel's layout, built once per PixelSet: [nb, 13, block] (per
-    block of pixels channel-major, the last block zero-padded)."""
-    g = px.__dict__.get("_geometry_blocked")
-    if g is None or g.shape[2] != block:
-        geo = shading_geometry(px)
-        nb = -(-geo.shape[1] // block)
-        g = geo.new_zeros(13, nb * block)
-        g[:, :geo.shape[1]] = geo
-        g = g.view(13, nb, block).transpose(0, 1).contiguous()
-        px.__dict__["_geometry_blocked"] = g
-    return g
-
-
-def _shade_all_compiled(kernel, material, geo_blocked, lt, grad_out, target):
-    """(L, dL/dmaterial [K, 8]) from the compiled kernel (core.render_numba): blocks over the thread pool, each
-    its own partial loss, summed in block order, so the result does not depend on the thread count."""
+def _shade_all_compiled(kernel, material, geo, lt, grad_out, target):
+    """(L, dL/dmaterial [K, 8]) from the compiled kernel (core.render_numba), geo the channel-major [13, K] of
+    shading_geometry: blocks over the thread pool, each its own partial loss, summed in block order, so the
+    result does not depend on the thread count."""
     dt, k = material.dtype, material.shape[0]
-    nb, bs = geo_blocked.shape[0], kernel.BLOCK
+    bs = kernel.BLOCK
+    nb = -(-k // bs)
     m = material.detach().contiguous().numpy()
     tg = (target if target is not None else grad_out).detach().to(dt).contiguous().numpy()
-    geo = geo_blocked.to(dt).numpy()
+    geo = geo.detach().to(dt).contiguous().numpy()
     tup = lambda t: tuple(float(v) for v in t.detach().double().reshape(-1))
     consts = (tup(lt.flash), tup(lt.sh_q), tup(lt.sh_l), tup(lt.sh_k0), lt.beta, 0.0 if lt.flash_only else 1.0,
               kernel.transfer(lt.srgb, lt.lo, lt.power), 1.0 if target is not None else 0.0)
@@ -629,7 +616,7 @@ def _shade_all_compiled(kernel, material, geo_blocked, lt, grad_out, target):
 
     def run(blocks):
         for b in blocks:
-            partial[b] = kernel.shade_rows(m, tg, geo[b].reshape(-1), b * bs, min(bs, k - b * bs), *consts, g)
+            partial[b] = kernel.shade_rows(m, tg, geo, b * bs, min(bs, k - b * bs), *consts, g)
 
     _run_parallel(run, list(range(nb)), material.device)
     return torch.as_tensor(partial.sum(), dtype=dt), gm, None, None
@@ -639,10 +626,9 @@ class _ShadeFn(torch.autograd.Function):
     """Values [K, 3]; backward recomputes the block's forward terms (nothing per pixel is saved but the input)."""
 
     @staticmethod
-    def forward(ctx, material, flash, sh, geo, beta, transfer, flash_only, geo_blocked):
+    def forward(ctx, material, flash, sh, geo, beta, transfer, flash_only):
         ctx.save_for_backward(material, flash, sh, geo)
         ctx.meta = (beta, transfer, flash_only)
-        ctx.geo_blocked = geo_blocked
         return _shade_all(material, geo, flash, sh, beta, transfer, flash_only)
 
     @staticmethod
@@ -651,22 +637,22 @@ class _ShadeFn(torch.autograd.Function):
         material, flash, sh, geo = ctx.saved_tensors
         lights = ctx.needs_input_grad[1] or ctx.needs_input_grad[2]
         _, gm, gf, gs = _shade_all(material, geo, flash, sh, *ctx.meta, grad_out=grad.contiguous(),
-                                   light_grads=lights, geo_blocked=ctx.geo_blocked)
-        return gm, _cast(gf, flash), _cast(gs, sh), None, None, None, None, None
+                                   light_grads=lights)
+        return gm, _cast(gf, flash), _cast(gs, sh), None, None, None, None
 
 
 class _ShadeSSEFn(torch.autograd.Function):
     """L = sum (values - target)^2 [scalar]; the gradients are computed in forward (when asked for) and saved."""
 
     @staticmethod
-    def forward(ctx, material, flash, sh, geo, target, beta, transfer, flash_only, geo_blocked):
+    def forward(ctx, material, flash, sh, geo, target, beta, transfer, flash_only):
         want = ctx.needs_input_grad[:3]
         if not any(want):
             with torch.no_grad():
                 val = _shade_all(material, geo, flash, sh, beta, transfer, flash_only)
             return ((val - target) ** 2).sum()
         loss, gm, gf, gs = _shade_all(material, geo, flash, sh, beta, transfer, flash_only, target=target,
-                                      light_grads=want[1] or want[2], geo_blocked=geo_blocked)
+                                      light_grads=want[1] or want[2])
         ctx.save_for_backward(gm, _cast(gf, flash), _cast(gs, sh))
         return loss
 
@@ -675,14 +661,7 @@ class _ShadeSSEFn(torch.autograd.Function):
     def backward(ctx, grad):
         gm, gf, gs = ctx.saved_tensors
         scale = lambda g: None if g is None else g * grad
-        return scale(gm), scale(gf), scale(gs), None, None, None, None, None, None
-
-
-def _kernel_geometry(material: torch.Tensor, px: PixelSet):
-    """A callable giving the compiled kernel's layout of px's geometry (built on first use: a render of values
-    alone never needs it), or None where the kernel cannot run."""
-    kernel = compiled_kernel() if material.device.type == "cpu" else None
-    return None if kernel is None else (lambda: blocked_geometry(px, kernel.BLOCK))
+        return scale(gm), scale(gf), scale(gs), None, None, None, None, None
 
 
 def _cast(g, like):
@@ -692,14 +671,14 @@ def _cast(g, like):
 def shade_fused(material: torch.Tensor, px: PixelSet, lights: Lights, flash_only: bool = False) -> torch.Tensor:
     """`shade` as one autograd Function (values and gradients agree with it to rounding, clamps included)."""
     return _ShadeFn.apply(material, lights.flash, lights.sh, shading_geometry(px), float(lights.beta),
-                          lights.transfer, flash_only, _kernel_geometry(material, px))
+                          lights.transfer, flash_only)
 
 
 def shade_sse(material: torch.Tensor, px: PixelSet, lights: Lights, target: torch.Tensor,
               flash_only: bool = False) -> torch.Tensor:
     """sum over px's pixels of (shade(material) - target)^2, value and gradient in one pass. target [K, 3]."""
     return _ShadeSSEFn.apply(material, lights.flash, lights.sh, shading_geometry(px), target.to(material.dtype),
-                             float(lights.beta), lights.transfer, flash_only, _kernel_geometry(material, px))
+                             float(lights.beta), lights.transfer, flash_only)
 
 
 def squared_error(material: torch.Tensor, px: PixelSet, lights: Lights, target: torch.Tensor,

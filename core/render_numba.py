@@ -256,18 +256,23 @@ def shade_block(m, geo, tgt, n, flash, q, lin, k0, beta, amb, tf, ut, out):
 
 @numba.njit(**_JIT)
 def shade_rows(m, tgt, geo, i0, n, flash, q, lin, k0, beta, amb, tf, ut, gm):
-    """`shade_block` on pixels i0 .. i0 + n (n <= BLOCK) of row-major arrays, as autograd has them: m [K, 8],
-    tgt [K, 3], gm [K, 8] (written: dL/dm); geo is the block's [13 BLOCK] (render.blocked_geometry). Each
-    block is copied into channel-major buffers and back (a pass in cache), so that the caller makes no copies."""
+    """`shade_block` on pixels i0 .. i0 + n (n <= BLOCK) of the arrays as autograd and the renderer have them:
+    m [K, 8], tgt [K, 3], gm [K, 8] (written: dL/dm) row-major, geo [13, K] channel-major
+    (render.shading_geometry). The block's rows are copied into channel-major buffers of stride BLOCK and back
+    (a pass in cache), so that the caller makes no copies and keeps no second layout of the geometry."""
     mt = np.empty(8 * BLOCK, dtype=m.dtype)
     tt = np.empty(3 * BLOCK, dtype=m.dtype)
+    gt = np.empty(13 * BLOCK, dtype=m.dtype)
     ot = np.empty(8 * BLOCK, dtype=m.dtype)
     for i in range(n):
         for c in range(8):
             mt[c * BLOCK + i] = m[i0 + i, c]
         for c in range(3):
             tt[c * BLOCK + i] = tgt[i0 + i, c]
-    loss = shade_block(mt, geo, tt, n, flash, q, lin, k0, beta, amb, tf, ut, ot)
+    for c in range(13):
+        for i in range(n):
+            gt[c * BLOCK + i] = geo[c, i0 + i]
+    loss = shade_block(mt, gt, tt, n, flash, q, lin, k0, beta, amb, tf, ut, ot)
     for i in range(n):
         for c in range(8):
             gm[i0 + i, c] = ot[c * BLOCK + i]
