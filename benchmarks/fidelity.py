@@ -54,7 +54,7 @@ def run_reconstruction(capture: Path, out: Path, method: str, resolution: int, s
                        rerun: bool, prior: Path | None = None) -> dict:
     """report.json of the reconstruction, made in a spawned process unless a matching one is cached
     (prior: a checkpoint for DPS; None: the shipped demo prior)."""
-    from ..core.bench import run_case
+    from .cases import run_case
 
     rp = out / "report.json"
     stamp = out.parent / f"{out.name}.code"  # beside OUT: the reconstruction's own files stay the contract's

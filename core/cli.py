@@ -20,7 +20,6 @@ from .errors import Cancelled, DoraError, Interrupted
 
 COMMAND_MODULES = [
     "synth",
-    "bench",
     "reconstruct",
     "evaluate",
     "ict_prepare",
@@ -36,13 +35,47 @@ TRAINING_COMMANDS = {
 }
 
 
+# Commands that live outside core and are found through this entry point group of the installed distribution
+# (pyproject.toml `[project.entry-points."dora_face.commands"]`: name = "dora_face.<module>:add_commands"), so
+# core never imports them. One listed here that no installed entry point provides (the extension zip, a wheel
+# without benchmarks/) answers with one line.
+PLUGIN_GROUP = "dora_face.commands"
+PLUGIN_COMMANDS = {
+    "bench": ("bench: benchmarks need a source checkout (benchmarks/ is not in the extension zip or this install). "
+              "Fix: run `dora bench` in a git clone of DoRA Face Capture after `pip install -e .` there."),
+}
+
+
+def _add_plugin_commands(sub, missing: dict, root: str) -> None:
+    from importlib.metadata import entry_points
+
+    found = set()
+    for ep in entry_points(group=PLUGIN_GROUP):
+        if not ep.value.startswith(f"{root}."):
+            continue  # another copy of the package (its own entry point names its own root)
+        module = ep.value.partition(":")[0]
+        try:
+            add = ep.load()
+        except ModuleNotFoundError as e:
+            if not module.startswith(f"{e.name}.") and e.name != module:
+                raise  # a missing dependency of the command's module, not the module itself
+            continue
+        add(sub)
+        found.add(ep.name)
+    for command, message in PLUGIN_COMMANDS.items():
+        if command not in found:
+            sub.add_parser(command, help="(needs a source checkout)")
+            missing[command] = message
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dora", description="DoRA Face Capture: facial appearance capture at home.")
-    parser.missing = {}  # training commands whose package is absent: command -> error message
+    parser.missing = {}  # training and plugin commands whose code is absent: command -> error message
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMAND_MODULES:
         importlib.import_module(f"{__package__}.{name}").add_commands(sub)
     root = __package__.rpartition(".")[0]  # dora_face
+    _add_plugin_commands(sub, parser.missing, root)
     for name, commands in TRAINING_COMMANDS.items():
         try:
             module = importlib.import_module(f"{root}.{name}")

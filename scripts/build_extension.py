@@ -12,8 +12,8 @@ Which builder runs (--tool auto tries them in this order):
    same ZIP_DEFLATED level-9 entries, so it makes the same zip.
 
 What goes in: the manifest's `paths_exclude_pattern` leaves out tests/, docs/images/ (the docs travel),
-scripts/ and benchmarks/ (the fidelity benchmark and its skin model are
-development tools; `dora bench fidelity` says so when they are absent).
+scripts/ and benchmarks/ (`dora bench`, the fidelity benchmark and its skin model are
+development tools; `dora bench` says in one line that they need a source checkout).
 
 Before building, the manifest's `wheels` (small pure or abi3 wheels that
 Blender installs with the extension) are fetched into wheels/ with `pip

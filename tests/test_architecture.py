@@ -131,6 +131,19 @@ def test_core_never_imports_blender():
     assert not bad, bad
 
 
+def test_core_never_imports_the_benchmarks_or_training():
+    """benchmarks/ and training/ stay out of the extension zip; `dora bench` reaches benchmarks/ through an entry
+    point (core/cli.py PLUGIN_GROUP), never an import, and nothing of the source mentions the old path."""
+    graph, _ = _graph()
+    bad = [f"{name} imports {m}" for name in graph if name.startswith(f"{PKG}.core")
+           for m in sorted(graph[name]) if m.split(".")[1:2] and m.split(".")[1] in ("benchmarks", "training")]
+    assert not bad, bad
+    assert f"{PKG}.benchmarks.bench" in graph and f"{PKG}.core.bench" not in graph
+    assert f"{PKG}.core.settings" in graph[f"{PKG}.benchmarks.bench"]  # the arrow points into core
+    sources = [p for p in (ROOT / "core").rglob("*.py")]
+    assert not [p for p in sources if "benchmarks.fidelity" in p.read_text(encoding="utf-8")]
+
+
 def test_settings_imports_no_torch_even_indirectly():
     graph, outside = _graph()
     start = f"{PKG}.core.settings"

@@ -220,19 +220,31 @@ def test_bench_fidelity_refuses_an_unknown_subject_with_one_line(tmp_path, capsy
     assert not (tmp_path / "subjects").exists()  # refused before any work
 
 
-def test_bench_fidelity_without_the_benchmarks_folder_says_why(monkeypatch, capsys):
-    import importlib.util
+def test_bench_without_the_benchmarks_says_in_one_line_that_they_need_a_checkout(monkeypatch, capsys):
+    """The extension zip and a wheel without benchmarks/ have no `dora_face.commands` entry point for bench."""
+    import importlib.metadata
 
-    from dora_face.core import bench
     from dora_face.core.cli import main
 
-    real = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec",
-                        lambda name, *a: None if name.endswith("benchmarks.fidelity") else real(name, *a))
+    monkeypatch.setattr(importlib.metadata, "entry_points", lambda **kw: [])
     assert main(["bench", "fidelity"]) == 2
-    err = capsys.readouterr().err
-    assert "benchmarks/" in err and "extension zip" in err
-    assert bench._fidelity_module.__doc__
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "benchmarks need a source checkout" in err[0] and "pip install -e ." in err[0]
+
+
+def test_bench_comes_from_the_benchmarks_entry_point_not_from_core():
+    """`dora bench` is benchmarks/bench.py's, found through the installed entry point (pip install -e .)."""
+    import importlib.metadata
+
+    from dora_face.benchmarks import bench
+    from dora_face.core.cli import PLUGIN_GROUP, build_parser
+
+    (ep,) = [e for e in importlib.metadata.entry_points(group=PLUGIN_GROUP) if e.name == "bench"]
+    assert ep.load() is bench.add_commands
+    parser = build_parser()
+    assert "bench" not in parser.missing
+    assert parser.parse_args(["bench", "render"]).func is bench._cmd_bench
+    assert not (REPO / "core" / "bench.py").exists() and not (REPO / "core" / "prior" / "import_benchmark.py").exists()
 
 
 def test_fidelity_table_has_every_figure():
@@ -302,7 +314,7 @@ def test_a_tiny_cycles_subject_has_unknown_ambient_and_looks_like_the_model_rend
 def test_bench_fidelity_reuses_a_cached_reconstruction_only_from_the_same_code(tmp_path, monkeypatch):
     """A changed default must be measured, not answered by a result the old code made."""
     from dora_face.benchmarks import fidelity as fb
-    from dora_face.core import bench
+    from dora_face.benchmarks import cases
     from dora_face.core.fileio import write_json
 
     out = tmp_path / "recon" / "s_dps_64_default_20"
@@ -313,7 +325,7 @@ def test_bench_fidelity_reuses_a_cached_reconstruction_only_from_the_same_code(t
         out.mkdir(parents=True, exist_ok=True)
         write_json(out / "report.json", {"settings": {"method": "dps", "views": 20, "steps": 50}, "resolution": 64})
 
-    monkeypatch.setattr(bench, "run_case", fake_run_case)
+    monkeypatch.setattr(cases, "run_case", fake_run_case)
     fb.run_reconstruction(tmp_path, out, "dps", 64, None, 20, rerun=False)
     assert len(calls) == 1  # nothing cached: made
     fb.run_reconstruction(tmp_path, out, "dps", 64, None, 20, rerun=False)
@@ -330,8 +342,8 @@ def test_run_case_returns_the_result_and_a_dead_case_ends_with_its_exit_code():
     import multiprocessing.queues
     import sys
 
-    from dora_face.core import bench
+    from dora_face.benchmarks import cases
 
-    assert bench.run_case(multiprocessing.queues.Queue.put, {"a": 1}) == {"a": 1}
+    assert cases.run_case(multiprocessing.queues.Queue.put, {"a": 1}) == {"a": 1}
     with pytest.raises(SystemExit, match="ended without a result"):
-        bench.run_case(sys.exit)  # the child exits (code 1) before it puts anything
+        cases.run_case(sys.exit)  # the child exits (code 1) before it puts anything

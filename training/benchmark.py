@@ -20,7 +20,7 @@ import argparse
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from ..core.bench import best_time
+from ..benchmarks.cases import best_time
 from ..core.maps import uv_grid
 from ..core.prior.config import PRESETS, get_config
 from ..core.prior.edm import Prior

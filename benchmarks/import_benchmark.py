@@ -1,5 +1,5 @@
 """Per-step time and peak memory of an imported image_v1 prior at 1K:
-`python -m dora_face.core.prior.import_benchmark [--prior F.safetensors | --standin NAME] [--size 1024]`.
+`python -m dora_face.benchmarks.import_benchmark [--prior F.safetensors | --standin NAME] [--size 1024]`.
 
 One DPS step's denoiser work on one window: forward under bf16 autocast and
 the backward to the input only (weights frozen), with and without
@@ -26,7 +26,7 @@ import time
 
 import torch
 
-from ..maps import uv_grid
+from ..core.maps import uv_grid
 
 STANDINS = {
     "paper256": {"channels": [128, 256, 256, 512, 512, 512], "depths": [2, 2, 2, 2, 4, 4],
@@ -38,7 +38,7 @@ STANDINS = {
 
 
 def standin_prior(name: str):
-    from .wildcap import ImportedPrior, config_from_kdiffusion
+    from ..core.prior.wildcap import ImportedPrior, config_from_kdiffusion
 
     s = STANDINS[name]
     raw = {"model": {"type": "image_v1", "input_channels": 7, "patch_size": 1, "augment_wrapper": True,
@@ -57,7 +57,7 @@ def run_one(args) -> dict:
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.prior:
-        from .checkpoint import load_prior
+        from ..core.prior.checkpoint import load_prior
 
         prior = load_prior(args.prior)
     else:
@@ -85,7 +85,7 @@ def run_one(args) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m dora_face.core.prior.import_benchmark", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m dora_face.benchmarks.import_benchmark", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--prior", default=None, help="a converted prior (default: a random-weight stand-in)")
     p.add_argument("--standin", choices=sorted(STANDINS), default="paper256")

@@ -1,7 +1,10 @@
 """Benchmarks that print numbers (never asserted in tests): `dora bench render`, `dora bench reconstruct`,
-`dora bench fidelity` (benchmarks/fidelity.py: the out-of-distribution fidelity table; source checkouts only).
+`dora bench fidelity` (benchmarks/fidelity.py: the out-of-distribution fidelity table).
 
-Each case runs in its own spawned process so that its peak resident memory
+Source checkouts only: benchmarks/ is outside the extension zip. core/cli.py finds `add_commands` here through
+the `dora_face.commands` entry point group (pyproject.toml), so core never imports benchmarks/.
+
+Each case runs in its own spawned process (benchmarks/cases.py) so that its peak resident memory
 (ru_maxrss) is its own.
 """
 
@@ -9,34 +12,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
-import resource
 import time
 from pathlib import Path
 
 import numpy as np
 
-from .settings import DEFAULT_ROUGHNESS
-
-
-def peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
-def best_time(fn, repeat: int = 3) -> float:
-    """Best of `repeat` wall times (s) after one warm-up call."""
-    fn()
-    best = float("inf")
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t)
-    return best
+from ..core.settings import DEFAULT_ROUGHNESS
+from .cases import best_time, peak_rss_mb, run_case
 
 
 def sweep_cameras(n: int, width: int = 960, height: int = 720, seed: int = 0):
-    from .mesh import load_template
-    from .synth import face_centre, phone_sweep
+    from ..core.mesh import load_template
+    from ..core.synth import face_centre, phone_sweep
 
     t = load_template()
     return t, phone_sweep(n, face_centre(t), np.random.default_rng(seed), width, height)
@@ -46,7 +33,7 @@ def sweep_cameras(n: int, width: int = 960, height: int = 720, seed: int = 0):
 
 
 def _case_raster(q, views: int):
-    from .raster import rasterize_view
+    from ..core.raster import rasterize_view
 
     t, cams = sweep_cameras(views)
     times = []
@@ -61,8 +48,8 @@ def _case_raster(q, views: int):
 def _views_pixelset(views: int, cached: bool = False):
     import torch
 
-    from .raster import default_cache_dir, rasterize_views
-    from .render import PixelSet
+    from ..core.raster import default_cache_dir, rasterize_views
+    from ..core.render import PixelSet
 
     t, cams = sweep_cameras(views)
     gbs = rasterize_views(t.mesh, cams, default_cache_dir() if cached else None)
@@ -70,7 +57,7 @@ def _views_pixelset(views: int, cached: bool = False):
 
 
 def _lights(torch):
-    from .render import Lights
+    from ..core.render import Lights
 
     sh = torch.zeros(9, 3)
     sh[0] = -0.3
@@ -90,7 +77,7 @@ def _case_full(q, views: int, resolution: int, threads: int | None):
     px, torch = _views_pixelset(views)
     if threads:
         torch.set_num_threads(threads)
-    from .render import MapRenderer
+    from ..core.render import MapRenderer
 
     lights = _lights(torch)
     t0 = time.perf_counter()
@@ -119,7 +106,7 @@ def _case_patch(q, views: int, resolution: int, patch: int, threads: int | None)
         torch.set_num_threads(threads)
     import torch.nn.functional as F
 
-    from .render import MapRenderer, Patch, PatchRenderer
+    from ..core.render import MapRenderer, Patch, PatchRenderer
 
     lights = _lights(torch)
     full_maps = _random_maps(torch, resolution)
@@ -178,9 +165,9 @@ def _case_step(q, views: int, resolution: int, threads: int | None, repeat: int)
     px, torch = _views_pixelset(views, cached=True)
     if threads:
         torch.set_num_threads(threads)
-    from .posterior import patch_grid, split_patches
-    from .render import PatchRenderer, mip_table, squared_error
-    from .settings import default_tiling
+    from ..core.posterior import patch_grid, split_patches
+    from ..core.render import PatchRenderer, mip_table, squared_error
+    from ..core.settings import default_tiling
 
     lights = _lights(torch)
     px.target = torch.rand(len(px), 3, generator=torch.Generator().manual_seed(1))
@@ -195,7 +182,7 @@ def _case_step(q, views: int, resolution: int, threads: int | None, repeat: int)
         for k in range(len(patches)):
             mats.append(pr.samplers[k].sample(mip_table(maps[k], pr.levels[k])))
 
-    from . import render as RD
+    from ..core import render as RD
 
     def use(renderer: str):  # "eager" (autograd through render.shade), "block" (the torch block), "compiled"
         pr.fused = renderer != "eager"
@@ -252,28 +239,6 @@ def print_step(r: dict) -> None:
           f"{r['compiled_s'] / r['floor_s']:.1f}x the floor (the torch block {r['block_s'] / r['floor_s']:.1f}x)")
 
 
-def run_case(fn, *args) -> dict:
-    """fn(q, *args) in a fresh process (so that its peak RSS is its own): what it puts on q. A case that dies
-    without a result ends the benchmark with its exit code (its traceback is on stderr), instead of a wait."""
-    import queue
-
-    ctx = mp.get_context("spawn")
-    q = ctx.Queue()
-    p = ctx.Process(target=fn, args=(q, *args))
-    p.start()
-    while True:
-        ended = not p.is_alive()  # before the wait: a result put before it ended is in the pipe by then
-        try:
-            out = q.get(timeout=1.0)
-            break
-        except queue.Empty:
-            if ended:
-                raise SystemExit(f"benchmark case {fn.__name__} ended without a result (exit code "
-                                 f"{p.exitcode}; its error is above)") from None
-    p.join()
-    return out
-
-
 def bench_render(views: int = 20, threads: int | None = None, big: bool = True) -> dict:
     res = {}
     print(f"the render's share of a DPS step: 1024x1024 map, CPU tiling, {views} views 960x720, each renderer")
@@ -315,7 +280,7 @@ def bench_capture(resolution: int, views: int = 20, width: int = 960, height: in
     """A synthetic capture for benchmarks, written once into the user cache."""
     import os
 
-    from .synth import SynthConfig, make_synthetic_capture
+    from ..core.synth import SynthConfig, make_synthetic_capture
 
     base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "dora_face"
     d = base / f"bench_capture_{views}x{width}x{height}_{min(resolution, 1024)}"
@@ -329,13 +294,13 @@ def _case_reconstruct(q, resolution: int, steps: int, prior_path, patch, pad, vi
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
-    from .capture import load_capture
-    from .posterior import Guide, build_context, dps_step, split_patches
-    from .raster import default_cache_dir, rasterize_views
-    from .reconstruct.pipeline import _bf16_helps, _load_checked_prior
-    from .settings import default_tiling, denoiser_batch
-    from .render import Lights, MapRenderer, PixelSet
-    from .sampling import initial_noise, karras_sigmas
+    from ..core.capture import load_capture
+    from ..core.posterior import Guide, build_context, dps_step, split_patches
+    from ..core.raster import default_cache_dir, rasterize_views
+    from ..core.reconstruct.pipeline import _bf16_helps, _load_checked_prior
+    from ..core.settings import default_tiling, denoiser_batch
+    from ..core.render import Lights, MapRenderer, PixelSet
+    from ..core.sampling import initial_noise, karras_sigmas
 
     t0 = time.perf_counter()
     cap = load_capture(bench_capture(resolution, views))
@@ -381,7 +346,7 @@ def _case_reconstruct(q, resolution: int, steps: int, prior_path, patch, pad, vi
     # Each step twice from the same state: as before the compiled kernel (the torch block's shading, batches
     # of 4 windows) and as today, alternately (so that a load change on the machine hits both); today's result
     # goes on.
-    from . import render as RD
+    from ..core import render as RD
 
     rows, block_rows = [], []
     for i in range(steps):
@@ -412,7 +377,7 @@ def _case_reconstruct(q, resolution: int, steps: int, prior_path, patch, pad, vi
         # the naive way to render one patch: pad it into a full map and render every pixel of every view
         import torch.nn.functional as F
 
-        from .posterior import material_from_model
+        from ..core.posterior import material_from_model
 
         k = max(range(n_patches), key=lambda j: len(dps.renderer.pixels(j)))
         qd = dps.patches[k]
@@ -442,7 +407,7 @@ def _case_reconstruct(q, resolution: int, steps: int, prior_path, patch, pad, vi
 
 
 def bench_reconstruct(args) -> dict:
-    from .settings import DEMO_PRIOR
+    from ..core.settings import DEMO_PRIOR
 
     res: dict = {}
     peak = run_case(_peak_case)
@@ -484,28 +449,11 @@ def _peak_case(q):
 # ----------------------------------------------------------------------------- CLI
 
 
-def _fidelity_module():
-    """benchmarks/fidelity.py, imported only when asked for: the extension zip leaves benchmarks/ out."""
-    import importlib
-    import importlib.util
-
-    from .errors import DoraError
-
-    name = __package__.rsplit(".", 1)[0] + ".benchmarks.fidelity"
-    try:
-        found = importlib.util.find_spec(name) is not None
-    except ModuleNotFoundError:
-        found = False
-    if not found:
-        raise DoraError("`dora bench fidelity` needs the benchmarks/ folder of a source checkout, which the "
-                        "extension zip leaves out. Fix: run it from a git clone of DoRA Face Capture "
-                        "(`pip install -e .` there).")
-    return importlib.import_module(name)
-
-
 def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "fidelity":
-        res = _fidelity_module().run(args)
+        from .fidelity import run as run_fidelity
+
+        res = run_fidelity(args)
     elif args.what == "render":
         res = bench_render(args.views, args.threads, big=not args.quick)
     else:
@@ -531,7 +479,7 @@ def add_commands(sub) -> None:
                    help="prior checkpoint (reconstruct: the timed one; fidelity: DPS's; default: the shipped one)")
     p.add_argument("--patch", type=int, default=None)
     p.add_argument("--pad", type=int, default=None)
-    # fidelity's own options (defined here, so the parser works without benchmarks/)
+    # fidelity's own options
     p.add_argument("--work", type=Path, default=Path("runs/fidelity"),
                    help="fidelity: folder for the subjects, reconstructions, pictures and JSON (all cached)")
     p.add_argument("--subjects", default=None,
