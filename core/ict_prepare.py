@@ -16,15 +16,23 @@ The input is the ICT-FaceKit repository as GitHub gives it
 FaceXModel/ folder. ICT-FaceKit is MIT-licensed; its LICENSE is copied along.
 The output is written into a staging folder and renamed into place, so a
 folder with face.obj is always complete.
+
+The output is byte-for-byte reproducible (the npz is written with a fixed
+timestamp), and `SHA256SUMS` lists the checksum of each file in the format of
+`sha256sum -c`. The copy that ships in core/data/ict/ was made this way from
+ICT-FaceKit's repository; tests/test_ict_prepare.py checks it against its sums.
 """
 
 from __future__ import annotations
 
+import hashlib
+import io
 import json
 import os
 import shutil
 import tempfile
 import threading
+import zipfile
 from pathlib import Path
 from typing import Callable
 
@@ -38,6 +46,7 @@ NEUTRAL = "generic_neutral_mesh.obj"
 N_IDENTITIES = 100
 N_LANDMARKS = 68
 OUTPUT_FILES = ("face.obj", "identities.npz", "landmarks.json")
+CHECKSUMS = "SHA256SUMS"
 _GET = f"Fix: download ICT-FaceKit ({FACEKIT_URL}, Code > Download ZIP), unpack it and pass that folder."
 
 
@@ -121,6 +130,35 @@ def _landmarks(model: Path) -> list[int]:
     return lm
 
 
+def write_npz(path: Path, **arrays: np.ndarray) -> None:
+    """np.savez_compressed with a fixed timestamp on every member, so the same arrays give the same bytes."""
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=9) as z:
+        for name, a in arrays.items():
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.ascontiguousarray(a), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED
+            z.writestr(info, buf.getvalue(), compresslevel=9)
+
+
+def sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def read_checksums(folder: Path) -> dict[str, str]:
+    """SHA256SUMS of a prepared folder: {file name: hex digest}."""
+    out = {}
+    for line in (Path(folder) / CHECKSUMS).read_text().splitlines():
+        if line.strip():
+            digest, name = line.split(maxsplit=1)
+            out[name.lstrip("*")] = digest
+    return out
+
+
 def prepare(src: str | Path, out: str | Path | None = None, force: bool = False,
             progress: Callable[[int, int, str], None] | None = None,
             cancel: threading.Event | None = None) -> Path:
@@ -163,21 +201,26 @@ def prepare(src: str | Path, out: str | Path | None = None, force: bool = False,
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
         staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.staging.", dir=out.parent))
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(staging, 0o777 & ~umask)  # mkdtemp makes it 0700; the template is an ordinary folder
     except OSError as e:
         raise TemplateError(f"{out}: cannot write there ({e.strerror or type(e).__name__}). "
                             "Fix: choose a folder you can write to.") from None
     try:
         (staging / "face.obj").write_text(face_text)
-        np.savez_compressed(staging / "identities.npz", deltas=deltas)
+        write_npz(staging / "identities.npz", deltas=deltas)
         (staging / "landmarks.json").write_text(json.dumps({"multi_pie_68": landmarks}))
         for lic in (model.parent / "LICENSE", model / "LICENSE"):
             if lic.is_file():
                 shutil.copyfile(lic, staging / "LICENSE")
                 break
         (staging / "README.md").write_text(
-            f"# ICT face template\n\nBuilt by `dora ict-prepare` from {model} (ICT-FaceKit, {FACEKIT_URL}, "
+            f"# ICT face template\n\nBuilt by `dora ict-prepare` from ICT-FaceKit's {model.name} folder ({FACEKIT_URL}, "
             "MIT License: see LICENSE).\nface.obj: the face region of the generic neutral mesh; identities.npz: "
-            "`deltas` float16 [100, 9409, 3]; landmarks.json: `multi_pie_68` vertex indices.\n")
+            "`deltas` float16 [100, 9409, 3]; landmarks.json: `multi_pie_68` vertex indices.\n"
+            f"{CHECKSUMS}: the files' SHA-256 (`sha256sum -c {CHECKSUMS}` checks them).\n")
+        (staging / CHECKSUMS).write_text("".join(f"{sha256(staging / f)}  {f}\n" for f in OUTPUT_FILES))
         if out.is_dir():  # --force: the old folder goes aside, then away, so `out` is never half-written
             aside = Path(tempfile.mkdtemp(prefix=f".{out.name}.old.", dir=out.parent))
             os.replace(out, aside / "old")

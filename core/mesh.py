@@ -423,20 +423,23 @@ def user_ict_dir() -> Path:
     return base / "dora_face" / "ict"
 
 
+def shipped_ict_dir() -> Path:
+    """The template that ships with the project (core/data/ict/, made by `dora ict-prepare`, MIT, see its LICENSE)."""
+    return Path(__file__).resolve().parent / "data" / "ict"
+
+
 def ict_dir(override: str | Path | None = None) -> Path:
-    """The ICT template folder: `override`, else $DORA_ICT_DIR, else user_ict_dir(), else ../shared/ict
-    next to a checkout. The error lists each folder searched once."""
+    """The ICT template folder: `override` (--ict-dir, the add-on preference), else $DORA_ICT_DIR, else
+    user_ict_dir() (where `dora ict-prepare` writes), else the shipped copy. An override or $DORA_ICT_DIR is
+    taken alone: a folder the user named that lacks the template is an error, not a silent fallback. The error
+    lists each folder searched once."""
     candidates: list[Path] = []
     if override:
         candidates.append(Path(override))
     elif os.environ.get("DORA_ICT_DIR"):
         candidates.append(Path(os.environ["DORA_ICT_DIR"]))
     else:
-        candidates.append(user_ict_dir())
-        root = Path(__file__).resolve().parents[1]
-        # Only folders that exist: in an installed extension these paths mean nothing to the user.
-        candidates += [c for c in (root.parent / "shared" / "ict", Path.cwd().parent / "shared" / "ict",
-                                   Path.cwd() / "shared" / "ict") if c.is_dir()]
+        candidates += [user_ict_dir(), shipped_ict_dir()]
     unique: list[Path] = []
     for c in candidates:
         if all(os.path.realpath(c) != os.path.realpath(u) for u in unique):

@@ -1,9 +1,11 @@
 """Add-on preferences: ICT template folder, default prior, device, CPU threads; dependency status and install.
 
-The ICT template is asked for only where the prior needs it (Reconstruct with
-the prior): empty, the folder is $DORA_ICT_DIR, else the extension's user
-folder `extension_path_user(<package>, path="ict")`, which survives updates and
-where Prepare ICT Template writes (from the official ICT-FaceKit download).
+The ICT template ships with the extension (core/data/ict, ICT-FaceKit's face
+region, MIT). The preference overrides it: empty, the folder is $DORA_ICT_DIR,
+else the extension's user folder `extension_path_user(<package>, path="ict")`
+when Prepare ICT Template has filled it (from the official ICT-FaceKit
+download; it survives updates), else the core's user folder, else the shipped
+copy.
 
 The prior row says which prior is active and its licence note, read from the
 file's safetensors header (core.prior.header, no torch); a downloaded WildCap
@@ -33,9 +35,9 @@ class DORA_AddonPreferences(bpy.types.AddonPreferences):
     bl_idname = ROOT_PACKAGE
 
     ict_dir: StringProperty(name="ICT Template Folder", subtype="DIR_PATH",
-                            description="Folder with face.obj, identities.npz and landmarks.json (only the prior "
-                                        "needs it); empty: $DORA_ICT_DIR, else the extension's user folder, where "
-                                        "Prepare ICT Template writes")
+                            description="Folder with face.obj, identities.npz and landmarks.json; empty: "
+                                        "$DORA_ICT_DIR, else a template Prepare ICT Template made, else the one "
+                                        "that ships with the extension")
     facekit_dir: StringProperty(name="ICT-FaceKit Download", subtype="DIR_PATH",
                                 description="The unpacked ICT-FaceKit download (github.com/ICT-VGL/ICT-FaceKit, "
                                             "Code > Download ZIP) that Prepare ICT Template reads")
@@ -131,7 +133,7 @@ class _Defaults:
 def draw_ict(prefs, col) -> None:
     """The ICT template section: folder, status, and Prepare ICT Template from an ICT-FaceKit download."""
     box = col.box()
-    box.label(text="ICT Face Template (only the prior needs it)", icon="MESH_MONKEY")
+    box.label(text="ICT Face Template (ships with the extension)", icon="MESH_MONKEY")
     box.prop(prefs, "ict_dir")
     ok, text = ict_status(prefs.ict_dir)
     box.label(text=text, icon="CHECKMARK" if ok else "INFO")
@@ -152,21 +154,17 @@ def extension_ict_dir(create: bool = False) -> Path | None:
 
 
 def resolve_ict_dir(override: str = "") -> Path | None:
-    """The folder the core gets: the preference, else None when $DORA_ICT_DIR is set (the core reads it), else the
-    extension's folder when it holds the template, else the core's user folder when that does, else the extension's
-    folder (so that the core's message names the one place Prepare ICT Template fills)."""
-    from ..core.mesh import user_ict_dir
-
+    """The folder the core gets: the preference, else the extension's folder when Prepare ICT Template filled it,
+    else None: the core then reads $DORA_ICT_DIR, else its user folder (`dora ict-prepare`), else the copy that
+    ships with the extension."""
     if override:
         return Path(bpy.path.abspath(override)).resolve()
     if os.environ.get("DORA_ICT_DIR"):
         return None
     ext = extension_ict_dir()
-    if ext is None:
-        return None
-    if not (ext / "face.obj").is_file() and (user_ict_dir() / "face.obj").is_file():
-        return user_ict_dir()
-    return ext
+    if ext is not None and (ext / "face.obj").is_file():
+        return ext
+    return None
 
 
 def get_prefs(context=None):
@@ -185,8 +183,8 @@ def ict_status(override: str = "") -> tuple[bool, str]:
         d = ict_dir(folder)
         return True, f"ICT template: {d}"
     except TemplateError:
-        return False, (f"No ICT template in {folder or os.environ.get('DORA_ICT_DIR')}: Import, Optimize and the "
-                       "demo work without it; for the prior, Prepare ICT Template from ICT-FaceKit")
+        return False, (f"No ICT template in {folder or os.environ.get('DORA_ICT_DIR') or 'the extension'}: clear the "
+                       "folder to use the one that ships, or Prepare ICT Template from ICT-FaceKit")
 
 
 def cuda_line() -> str:

@@ -3,8 +3,8 @@
 # device machine (Python 3.12 with a CUDA torch, numpy, Pillow, safetensors, tqdm; no network), and at any
 # machine with CUDA and this project installed.
 #
-# Here, once per session (the wheels and the ICT template travel with the working tree, git-ignored):
-#   bash scripts/gpu_check.sh --prepare        # .gpu/wheels (xatlas, OpenEXR, pypng for cp312) + .gpu/ict
+# Here, once per session (the wheels travel with the working tree, git-ignored; the ICT template ships in core/data/ict):
+#   bash scripts/gpu_check.sh --prepare        # .gpu/wheels (xatlas, OpenEXR, pypng for cp312)
 # Then on the device (well inside its 10-minute command limit; about 5 minutes expected on an H100):
 #   run(command="bash scripts/gpu_check.sh", carry=[".gpu"], timeout_s=540)
 # It writes $OUT/gpu_check.json (else runs/gpu_check/gpu_check.json) and prints a summary.
@@ -20,7 +20,6 @@ if [ "${1:-}" = "--prepare" ]; then
       --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 \
       --platform any -d .gpu/wheels "$spec"
   done
-  rm -rf .gpu/ict && cp -r "${DORA_ICT_DIR:-../shared/ict}" .gpu/ict
   du -sh .gpu
   exit 0
 fi
@@ -34,7 +33,6 @@ fi
 # the repository root is the package dora_face (pyproject's package-dir)
 mkdir -p /tmp/dora_pkg && ln -sfn "$PWD" /tmp/dora_pkg/dora_face
 export PYTHONPATH=/tmp/dora_pkg:${PYTHONPATH:-}
-[ -d .gpu/ict ] && export DORA_ICT_DIR=${DORA_ICT_DIR:-$PWD/.gpu/ict}
 export PYTHONUNBUFFERED=1 XDG_CACHE_HOME=${XDG_CACHE_HOME:-/tmp/dora_cache}
 command -v nvidia-smi >/dev/null && nvidia-smi -L || true
 exec "$PY" scripts/gpu_check.py --out "${OUT:-runs/gpu_check}" "$@"

@@ -29,14 +29,11 @@ MARKER = "@@DORA_CHILD_RESULT@@"
 BLOCK_ENV = "DORA_TEST_BLOCK_MODULES"
 
 
-def ict_dir() -> Path | None:
-    d = os.environ.get("DORA_ICT_DIR")
-    if d:
-        return Path(d)
-    for c in (REPO.parent / "shared" / "ict",):
-        if (c / "face.obj").is_file():
-            return c
-    return None
+def ict_dir() -> Path:
+    """The template the tests use: $DORA_ICT_DIR when set, else the core's own lookup (the shipped copy)."""
+    from dora_face.core.mesh import ict_dir as core_ict_dir
+
+    return core_ict_dir()
 
 
 def child_env(tmp: Path, block: list[str] | None = None) -> dict:
@@ -45,9 +42,6 @@ def child_env(tmp: Path, block: list[str] | None = None) -> dict:
         (tmp / sub).mkdir(parents=True, exist_ok=True)
     env.update(BLENDER_USER_RESOURCES=str(tmp / "user"), XDG_CACHE_HOME=str(tmp / "cache"), TMPDIR=str(tmp / "tmp"),
                PYTHONDONTWRITEBYTECODE="1", OMP_NUM_THREADS="1")
-    d = ict_dir()
-    if d is not None:
-        env.setdefault("DORA_ICT_DIR", str(d))
     if block:
         env[BLOCK_ENV] = ",".join(block)
     else:

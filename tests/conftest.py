@@ -13,6 +13,8 @@ _RUN_TMP = Path(tempfile.mkdtemp(prefix="dora-tests-"))
 # bpy writes to ~/.config/blender, ~/.cache and /tmp/blender_*: keep the machine clean (BLENDER_FACTS.md).
 os.environ.setdefault("BLENDER_USER_RESOURCES", str(_RUN_TMP / "blender_user"))
 os.environ.setdefault("XDG_CACHE_HOME", str(_RUN_TMP / "cache"))
+# The ICT template: the shipped copy (core/data/ict), not one a developer prepared in ~/.local/share.
+os.environ.setdefault("XDG_DATA_HOME", str(_RUN_TMP / "data"))
 
 
 @pytest.fixture(scope="session")

@@ -15,7 +15,6 @@ from test_blender_scene import make_capture  # noqa: E402
 
 from dora_face.core.settings import DEFAULT_POSTERIOR_SAMPLES  # noqa: E402
 
-pytestmark = pytest.mark.skipif(bs.ict_dir() is None, reason="the ICT template is needed for synthetic captures")
 BATCH = bs.REPO / "batch.py"
 
 

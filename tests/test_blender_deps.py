@@ -262,31 +262,34 @@ def test_preferences_default_to_automatic_torch_build():
 def child_ict_in_the_extension(zip_path: str, capture: str, facekit: str, demo_dir: str) -> dict:
     import bpy
 
-    os.environ.pop("DORA_ICT_DIR", None)  # a user's Blender: no template anywhere yet
+    os.environ.pop("DORA_ICT_DIR", None)  # a user's Blender: nothing prepared, no environment
     os.environ["XDG_DATA_HOME"] = str(Path(capture).parent / "no_data_home")
     bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True)
     prefs_mod = sys.modules[MODULE + ".dora_addon.preferences"]
-    r = {"ext_ict": str(prefs_mod.extension_ict_dir())}
+    import importlib
+
+    mesh_mod = importlib.import_module(MODULE + ".core.mesh")  # torch-free
+    r = {"ext_ict": str(prefs_mod.extension_ict_dir()), "shipped": str(mesh_mod.shipped_ict_dir())}
+    r["shipped_files"] = sorted(p.name for p in Path(r["shipped"]).iterdir()) if Path(r["shipped"]).is_dir() else []
     r["status"] = prefs_mod.ict_status("")
     s = bpy.context.scene.dora
     s.capture_dir = capture
     r["import_error"] = bs.op_error(bpy.ops.dora.import_capture)
     r["face"] = s.target.name if s.target else None
     r["n_vertices"] = len(s.target.data.vertices) if s.target else 0
-    s.output_dir = str(Path(capture).parent / "maps")
-    s.steps, s.views = 1, 2
-    r["reconstruct_error"] = bs.op_error(bpy.ops.dora.reconstruct_appearance)
-    r["job_message"] = bpy.context.window_manager.dora_job.message
-    r["prepare"] = bs.op_error(bpy.ops.dora.prepare_ict, directory=facekit)
-    r["ict_files"] = sorted(p.name for p in Path(r["ext_ict"]).iterdir()) if Path(r["ext_ict"]).is_dir() else []
-    r["status_after"] = prefs_mod.ict_status("")
+    out = Path(capture).parent / "maps"
+    s.output_dir = str(out)
+    s.method, s.steps, s.views, s.resolution = "dps", 1, 2, 64
+    r["reconstruct_error"] = bs.op_error(bpy.ops.dora.reconstruct_appearance)  # the prior, with the shipped copy
+    jobs = sys.modules[MODULE + ".dora_addon.jobs"]
+    r["reconstruct_state"] = [jobs.current().state, bpy.context.window_manager.dora_job.message]
+    r["maps"] = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
     r["demo"] = bs.op_error(bpy.ops.dora.demo_capture, directory=demo_dir, views=3, width=48, height=36,
                             map_resolution=32)
     r["demo_files"] = sorted(p.name for p in Path(demo_dir).iterdir()) if Path(demo_dir).is_dir() else []
     r["demo_capture_dir"] = s.capture_dir
     r["demo_face"] = [s.target.name, len(s.target.data.vertices)] if s.target else None
     r["cameras"] = len([o for o in bpy.data.objects if o.type == "CAMERA"])
-    jobs = sys.modules[MODULE + ".dora_addon.jobs"]
     last = jobs.current().last_progress
     r["demo_progress"] = [last.stage, last.step, last.total]
     # Cancel right after the start: the job stops at its next stage and removes the folder it began.
@@ -294,12 +297,14 @@ def child_ict_in_the_extension(zip_path: str, capture: str, facekit: str, demo_d
     bpy.ops.dora.demo_capture(directory=str(demo2), views=3, width=48, height=36, map_resolution=32, wait=False)
     bpy.ops.dora.cancel_job()
     r["cancelled"] = [jobs.current().wait(timeout=120), demo2.exists()]
+    # Prepare ICT Template (the full kit) still works, and its folder then comes before the shipped copy.
+    r["prepare"] = bs.op_error(bpy.ops.dora.prepare_ict, directory=facekit)
+    r["ict_files"] = sorted(p.name for p in Path(r["ext_ict"]).iterdir()) if Path(r["ext_ict"]).is_dir() else []
+    r["status_after"] = prefs_mod.ict_status("")
     return r
 
 
-def test_extension_imports_without_the_template_and_prepares_it_then_makes_the_demo(built_zip, tmp_path):
-    if bs.ict_dir() is None:
-        pytest.skip("the ICT template is needed to make the test's capture and fake ICT-FaceKit")
+def test_extension_ships_the_template_makes_the_demo_and_still_prepares_one(built_zip, tmp_path):
     from test_ict_prepare import make_fake_facekit
 
     from dora_face.core.synth import SynthConfig, make_synthetic_capture
@@ -311,17 +316,14 @@ def test_extension_imports_without_the_template_and_prepares_it_then_makes_the_d
                      capture=str(cap), facekit=str(facekit), demo_dir=str(tmp_path / "demo"))
     ext_ict = r["ext_ict"]
     assert ext_ict.endswith("/extensions/.user/user_default/dora_face/ict"), ext_ict
-    assert r["status"][0] is False and ext_ict in r["status"][1]
-    # Importing needs no template.
+    # The zip carries the template with its licence and checksums; with nothing prepared, it is the one in use.
+    assert "/extensions/user_default/dora_face/core/data/ict" in r["shipped"], r["shipped"]
+    assert {"face.obj", "identities.npz", "landmarks.json", "LICENSE", "SHA256SUMS"} <= set(r["shipped_files"])
+    assert r["status"][0] is True and r["shipped"] in r["status"][1], r["status"]
     assert r["import_error"] is None and r["face"] and r["n_vertices"] >= 9409
-    # The prior does: the message names the extension's folder once, and how to fill it.
-    msg = r["job_message"] or r["reconstruct_error"] or ""
-    assert "ICT template not found" in msg and msg.count(ext_ict) == 1, msg
-    assert "shared" not in msg.split("(looked in ")[1].split(")")[0]
-    assert "Prepare ICT Template" in msg and "dora ict-prepare" in msg
-    assert r["prepare"] is None
-    assert {"face.obj", "identities.npz", "landmarks.json", "LICENSE"} <= set(r["ict_files"])
-    assert r["status_after"][0] is True and ext_ict in r["status_after"][1]
+    # The prior runs before any Prepare ICT Template.
+    assert r["reconstruct_error"] is None and r["reconstruct_state"][0] == "done", r["reconstruct_state"]
+    assert {"diffuse_albedo.png", "specular_albedo.png", "normal.png"} <= set(r["maps"]), r["maps"]
     assert r["demo"] is None, r["demo"]
     assert {"transforms.json", "mesh.obj", "image", "gt", "lighting.json"} <= set(r["demo_files"])
     assert Path(r["demo_capture_dir"]) == tmp_path / "demo"
@@ -329,3 +331,6 @@ def test_extension_imports_without_the_template_and_prepares_it_then_makes_the_d
     assert r["cameras"] >= 3
     assert r["demo_progress"] == ["demo capture", 4, 4]
     assert r["cancelled"] == ["cancelled", False]
+    assert r["prepare"] is None
+    assert {"face.obj", "identities.npz", "landmarks.json", "LICENSE", "SHA256SUMS"} <= set(r["ict_files"])
+    assert r["status_after"][0] is True and ext_ict in r["status_after"][1]

@@ -16,7 +16,6 @@ import blender_support as bs  # noqa: E402
 from dora_face.core.settings import DEFAULT_POSTERIOR_SAMPLES  # noqa: E402
 from test_blender_scene import make_capture  # noqa: E402
 
-pytestmark = pytest.mark.skipif(bs.ict_dir() is None, reason="the ICT template is needed for synthetic captures")
 
 MAP_FILES = {"diffuse_albedo.png", "specular_albedo.png", "normal.png", "roughness.png", "diffuse_albedo.exr",
              "normal.exr"}

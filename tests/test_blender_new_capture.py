@@ -15,7 +15,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import blender_support as bs  # noqa: E402
 
 pytestmark = [
-    pytest.mark.skipif(bs.ict_dir() is None, reason="the ICT template is needed for synthetic captures"),
     pytest.mark.skipif(importlib.util.find_spec("av") is None or importlib.util.find_spec("mediapipe") is None,
                        reason="PyAV and MediaPipe are in the capture extra (pip install -e '.[capture]')"),
 ]

@@ -13,7 +13,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import blender_support as bs  # noqa: E402
 from test_blender_scene import make_capture  # noqa: E402
 
-pytestmark = pytest.mark.skipif(bs.ict_dir() is None, reason="the ICT template is needed for synthetic captures")
 
 
 @pytest.fixture(scope="module")

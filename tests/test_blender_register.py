@@ -8,12 +8,10 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import blender_support as bs  # noqa: E402
 
-pytestmark = pytest.mark.skipif(bs.ict_dir() is None, reason="the ICT template is needed for synthetic captures")
 
 
 def child_register(capture: str) -> dict:

@@ -13,7 +13,6 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import blender_support as bs  # noqa: E402
 
-pytestmark = pytest.mark.skipif(bs.ict_dir() is None, reason="the ICT template is needed for synthetic captures")
 
 
 def make_capture(out: Path, views: int = 3, width: int = 96, height: int = 72, res: int = 64, seed: int = 0) -> Path:

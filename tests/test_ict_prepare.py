@@ -61,7 +61,7 @@ def fake_facekit(tmp_path_factory):
 def test_prepare_builds_the_template_the_core_loads(fake_facekit, tmp_path, template):
     steps = []
     out = P.prepare(fake_facekit, tmp_path / "ict", progress=lambda i, n, m: steps.append((i, n)))
-    assert sorted(p.name for p in out.iterdir()) == ["LICENSE", "README.md", "face.obj", "identities.npz",
+    assert sorted(p.name for p in out.iterdir()) == ["LICENSE", "README.md", "SHA256SUMS", "face.obj", "identities.npz",
                                                      "landmarks.json"]
     assert steps[0] == (0, 101) and steps[-1] == (101, 101)
     t = M.load_template(out)
@@ -119,23 +119,70 @@ def test_cli_writes_to_the_user_folder_where_the_core_then_finds_it(fake_facekit
 
 
 def test_missing_template_message_lists_each_folder_once(tmp_path, monkeypatch):
+    """Without an override: the user folder, then the shipped copy; each named once in the message."""
     monkeypatch.delenv("DORA_ICT_DIR", raising=False)
     monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "data"))
-    monkeypatch.chdir(tmp_path)  # cwd/../shared/ict and cwd/shared/ict do not exist here
-    monkeypatch.setattr(M, "__file__", str(tmp_path / "ext" / "dora_face" / "core" / "mesh.py"))
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(M, "__file__", str(tmp_path / "ext" / "dora_face" / "core" / "mesh.py"))  # no shipped copy
     with pytest.raises(TemplateError) as e:
         M.ict_dir()
     msg = str(e.value)
     looked = msg[msg.index("(looked in ") + 11:msg.index(")")].split(", ")
-    assert looked == [str(tmp_path / "data" / "dora_face" / "ict")]
+    assert looked == [str(tmp_path / "data" / "dora_face" / "ict"), str(tmp_path / "ext/dora_face/core/data/ict")]
     assert "dora ict-prepare" in msg and "Prepare ICT Template" in msg and "shared" not in msg
-    # The same folder reached twice (via a symlink) is listed once.
-    (tmp_path / "shared").mkdir()
-    (tmp_path / "shared" / "ict").mkdir()
-    (tmp_path / "ext" / "shared").mkdir(parents=True)
-    (tmp_path / "ext" / "shared" / "ict").symlink_to(tmp_path / "shared" / "ict")
+    # The same folder reached twice (the shipped path a symlink to the user folder) is listed once.
+    (tmp_path / "data" / "dora_face" / "ict").mkdir(parents=True)
+    (tmp_path / "ext" / "dora_face" / "core" / "data").mkdir(parents=True)
+    (tmp_path / "ext" / "dora_face" / "core" / "data" / "ict").symlink_to(tmp_path / "data" / "dora_face" / "ict")
     with pytest.raises(TemplateError) as e:
         M.ict_dir()
     msg = str(e.value)
-    looked = msg[msg.index("(looked in ") + 11:msg.index(")")].split(", ")
-    assert len(looked) == 2 and looked[1] in (str(tmp_path / "shared" / "ict"), str(tmp_path / "ext/shared/ict"))
+    assert msg[msg.index("(looked in ") + 11:msg.index(")")].split(", ") == [str(tmp_path / "data/dora_face/ict")]
+
+
+def test_lookup_order_override_env_user_then_shipped(tmp_path, monkeypatch, fake_facekit):
+    """--ict-dir, then $DORA_ICT_DIR, then the user folder, then the shipped copy; a named folder without the
+    template is an error, never a silent fallback to the shipped one."""
+    monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "data"))
+    monkeypatch.delenv("DORA_ICT_DIR", raising=False)
+    assert M.ict_dir() == M.shipped_ict_dir()
+    user = P.prepare(fake_facekit)  # the default output: the user folder
+    assert user == M.user_ict_dir() and M.ict_dir() == user
+    other = P.prepare(fake_facekit, tmp_path / "other")
+    monkeypatch.setenv("DORA_ICT_DIR", str(other))
+    assert M.ict_dir() == other
+    assert M.ict_dir(M.shipped_ict_dir()) == M.shipped_ict_dir()
+    monkeypatch.setenv("DORA_ICT_DIR", str(tmp_path / "nowhere"))
+    with pytest.raises(TemplateError, match="nowhere"):
+        M.ict_dir()
+    with pytest.raises(TemplateError, match="elsewhere"):
+        M.ict_dir(tmp_path / "elsewhere")
+
+
+def test_shipped_template_matches_the_checksums_ict_prepare_wrote():
+    """core/data/ict is ict-prepare's output, unchanged: every file against SHA256SUMS, with ICT-FaceKit's LICENSE."""
+    d = M.shipped_ict_dir()
+    sums = P.read_checksums(d)
+    assert sorted(sums) == sorted(P.OUTPUT_FILES)
+    for name, digest in sums.items():
+        assert P.sha256(d / name) == digest, f"{d / name} differs from {P.CHECKSUMS}"
+    lic = (d / "LICENSE").read_text()
+    assert "MIT License" in lic and "USC Institute for Creative Technologies" in lic
+    t = M.load_template(d)
+    assert len(t.mesh.vertices) == M.ICT_FACE_VERTICES and t.mesh.n_polygons == M.ICT_FACE_POLYGONS
+    assert t.identities.shape == (P.N_IDENTITIES, M.ICT_FACE_VERTICES, 3) and len(t.landmarks) == P.N_LANDMARKS
+
+
+def test_prepare_is_reproducible_and_writes_checksums(tmp_path, fake_facekit):
+    """Two runs give the same bytes (the npz has a fixed timestamp), and SHA256SUMS matches what was written: so
+    anyone can rebuild the shipped copy from ICT-FaceKit and compare."""
+    a = P.prepare(fake_facekit, tmp_path / "a")
+    b = P.prepare(fake_facekit, tmp_path / "b")
+    assert (a / P.CHECKSUMS).read_text() == (b / P.CHECKSUMS).read_text()
+    for name, digest in P.read_checksums(a).items():
+        assert P.sha256(a / name) == digest == P.sha256(b / name)
+    # the fake kit is built from the shipped template (its OBJs print 6 significant digits, so a delta can move by
+    # one float16 step), so the outputs hold the same arrays and indices
+    np.testing.assert_allclose(np.load(a / "identities.npz")["deltas"].astype(np.float64),
+                               np.load(M.shipped_ict_dir() / "identities.npz")["deltas"].astype(np.float64), atol=1e-5)
+    assert (a / "landmarks.json").read_text() == (M.shipped_ict_dir() / "landmarks.json").read_text()
