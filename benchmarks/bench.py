@@ -156,7 +156,7 @@ def measured_bandwidth_gbs(mb: int = 512) -> float:
     return 2 * a.numel() * 4 / best_time(lambda: b.copy_(a), repeat=5) / 1e9
 
 
-RENDERERS = ("eager", "block", "compiled")  # autograd through render.shade; the torch block; core.render_numba
+RENDERERS = ("eager", "block", "compiled")  # autograd through render.shade; the torch block; render.numba_kernel
 
 
 def _case_step(q, views: int, resolution: int, threads: int | None, repeat: int):
@@ -182,7 +182,7 @@ def _case_step(q, views: int, resolution: int, threads: int | None, repeat: int)
         for k in range(len(patches)):
             mats.append(pr.samplers[k].sample(mip_table(maps[k], pr.levels[k])))
 
-    from ..core import render as RD
+    from ..core.render import fused as RD
 
     def use(renderer: str):  # "eager" (autograd through render.shade), "block" (the torch block), "compiled"
         pr.fused = renderer != "eager"
@@ -346,7 +346,7 @@ def _case_reconstruct(q, resolution: int, steps: int, prior_path, patch, pad, vi
     # Each step twice from the same state: as before the compiled kernel (the torch block's shading, batches
     # of 4 windows) and as today, alternately (so that a load change on the machine hits both); today's result
     # goes on.
-    from ..core import render as RD
+    from ..core.render import fused as RD
 
     rows, block_rows = [], []
     for i in range(steps):

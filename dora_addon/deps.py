@@ -66,7 +66,7 @@ REQUIREMENTS = [
     "pillow>=10.0",
     "OpenEXR>=3.2",
     "xatlas>=0.0.9",
-    "numba>=0.60",  # optional: the compiled shading kernel (core/render_numba.py), else the torch block
+    "numba>=0.60",  # optional: the compiled shading kernel (core/render/numba_kernel.py), else the torch block
 ]
 BUNDLED = ["safetensors", "pypng", "tqdm"]
 TORCH_CPU_INDEX = "https://download.pytorch.org/whl/cpu"

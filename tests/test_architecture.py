@@ -111,7 +111,7 @@ def test_the_graph_sees_relative_function_level_and_parent_imports():
     assert f"{PKG}.core.reconstruct.pipeline" in graph[f"{PKG}.core.api"]  # inside reconstruct(): lazy import
     assert f"{PKG}.core.reconstruct" in graph[f"{PKG}.core.api"]  # the package __init__ runs first
     assert f"{PKG}.core.settings" in graph[f"{PKG}.core.posterior"]  # `from .settings import ...`
-    assert "torch" in outside[f"{PKG}.core.render"]
+    assert "torch" in outside[f"{PKG}.core.render.model"]
     assert find_cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
 
 

@@ -6,6 +6,7 @@ import torch
 
 from dora_face.core import posterior as P
 from dora_face.core import render as RD
+from dora_face.core.render import fused as RDF  # the fused path's settings live there
 
 
 def random_pixels(k: int, dtype=torch.float64, seed: int = 0, facing: float = 0.5) -> RD.PixelSet:
@@ -137,7 +138,7 @@ def test_blocks_do_not_change_the_result(monkeypatch):
     px, mat = random_pixels(1000), random_material(1000)
     lt = lights()
     whole = grads(lambda m, l_: RD.shade_sse(m, px, l_, px.target), mat, lt)
-    monkeypatch.setattr(RD, "SHADE_BLOCK_CPU", 97)  # 11 blocks, the last one short
+    monkeypatch.setattr(RDF, "SHADE_BLOCK_CPU", 97)  # 11 blocks, the last one short
     blocked = grads(lambda m, l_: RD.shade_sse(m, px, l_, px.target), mat, lt)
     torch.testing.assert_close(blocked[0], whole[0], rtol=1e-12, atol=0)
     for a, b in zip(blocked[1], whole[1]):
@@ -155,7 +156,7 @@ def test_no_pixels_give_zero_loss_and_zero_gradient():
 
 # ---------------------------------------------------------------------------- the compiled kernel (numba)
 #
-# The sampler's and the refinement's hot path: L and dL/dmaterial with the lights fixed (core.render_numba).
+# The sampler's and the refinement's hot path: L and dL/dmaterial with the lights fixed (core.render.numba_kernel).
 # The tests above mostly ask for the lights' gradients too, which the torch block computes; these force the
 # compiled kernel and hold it to eager autograd through `shade`.
 
@@ -172,7 +173,7 @@ def material_grad(fn, material):
 
 @pytest.fixture
 def compiled(monkeypatch):
-    monkeypatch.setattr(RD, "SHADE_KERNEL", "numba")  # fails, not falls back, without numba
+    monkeypatch.setattr(RDF, "SHADE_KERNEL", "numba")  # fails, not falls back, without numba
     return RD.compiled_kernel()
 
 
@@ -217,7 +218,7 @@ def test_compiled_kernel_in_float32_agrees_with_the_torch_block(compiled, monkey
     px, mat = random_pixels(20000, dtype=torch.float32), random_material(20000, dtype=torch.float32)
     lt = lights(dtype=torch.float32)
     v_k, g_k = material_grad(lambda m: RD.shade_sse(m, px, lt, px.target), mat)
-    monkeypatch.setattr(RD, "SHADE_KERNEL", "torch")
+    monkeypatch.setattr(RDF, "SHADE_KERNEL", "torch")
     v_t, g_t = material_grad(lambda m: RD.shade_sse(m, px, lt, px.target), mat)
     torch.testing.assert_close(v_k, v_t, rtol=1e-5, atol=0)
     torch.testing.assert_close(g_k, g_t, rtol=1e-4, atol=5e-5 * float(g_t.abs().max()))
@@ -229,7 +230,7 @@ def test_compiled_kernel_result_does_not_depend_on_blocks_or_threads(compiled, m
     lt = lights()
     runs = []
     for threads in (1, 2):
-        monkeypatch.setattr(RD, "SHADE_THREADS", threads)
+        monkeypatch.setattr(RDF, "SHADE_THREADS", threads)
         runs.append(material_grad(lambda m: RD.shade_sse(m, px, lt, px.target), mat))
     assert torch.equal(runs[0][0], runs[1][0]) and torch.equal(runs[0][1], runs[1][1])
     v_e, g_e = material_grad(lambda m: ((RD.shade(m, px, lt) - px.target) ** 2).sum(), mat)
@@ -291,7 +292,7 @@ def test_dps_steps_and_refinement_are_the_same_fused_and_eager(tiny, monkeypatch
     sigmas = karras_sigmas(5, SIGMA_MIN, 5.0, RHO)
     results = {}
     for fused in (False, True):
-        monkeypatch.setattr(RD, "FUSED", fused)
+        monkeypatch.setattr(RDF, "FUSED", fused)
         ctx = P.build_context(px, lt, 64, 32, 8, batch=4, bf16=False)
         x = P.sample_dps(den, initial_noise((7, 64, 64), float(sigmas[0]), 0), sigmas, ctx=ctx, guide=P.Guide())
         rough = float(gt.roughness.mean())
@@ -324,7 +325,7 @@ def test_a_short_reconstruction_fused_is_within_a_tenth_of_a_db_of_eager(tiny_ca
     save_prior(Prior(get_config("tiny", map_resolution=64)), prior)
     metrics = {}
     for fused in (False, True):
-        monkeypatch.setattr(RD, "FUSED", fused)
+        monkeypatch.setattr(RDF, "FUSED", fused)
         out = tmp_path / f"fused_{fused}"
         api.reconstruct(api.ReconstructConfig(capture=tiny_capture_dir, out=out, prior=prior, views=5, holdout=2,
                                               steps=4, patch=32, pad=8, refine=10, seed=0))

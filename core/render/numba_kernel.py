@@ -1,7 +1,7 @@
 """The fused shading as one compiled, vectorised loop (numba): the CPU kernel behind `render.shade_fused` and
 `render.shade_sse` when numba is installed.
 
-The model and its backward are `render._shade_block`'s, term for term, written per pixel: the torch block
+The model and its backward are `render.fused._shade_block`'s, term for term, written per pixel: the torch block
 makes some 180 passes over its [C, 8192] rows, each an op dispatched from Python under the GIL; this is one
 loop that LLVM vectorises (8 pixels per AVX-512 instruction), in float64 whatever the input's dtype. exp and
 log are written out below (a libm call would keep the loop scalar: 7x slower per call, measured) and are
@@ -21,7 +21,7 @@ import numpy as np
 from numba.core import types
 from numba.extending import intrinsic
 
-BLOCK = 8192  # pixels per block (render.SHADE_BLOCK_CPU): the row stride of every array, known to LLVM
+BLOCK = 8192  # pixels per block (render.fused.SHADE_BLOCK_CPU): the row stride of every array, known to LLVM
 INV_PI = 1.0 / math.pi
 SPEC_K = 0.08 / math.pi
 
@@ -105,7 +105,7 @@ def vlog1p(x):
 
 @numba.njit(**_INLINE)
 def _sh_z(q, lin, k0, j, nx, ny, nz):
-    """Colour j's SH irradiance form n^T Q n + l . n + k0 (render._BlockLights)."""
+    """Colour j's SH irradiance form n^T Q n + l . n + k0 (render.fused._BlockLights)."""
     return (k0[j] + lin[3 * j + 0] * nx + lin[3 * j + 1] * ny + lin[3 * j + 2] * nz
             + nx * (q[9 * j + 0] * nx + q[9 * j + 1] * ny + q[9 * j + 2] * nz)
             + ny * (q[9 * j + 3] * nx + q[9 * j + 4] * ny + q[9 * j + 5] * nz)
@@ -185,7 +185,7 @@ def shade_block(m, geo, tgt, n, flash, q, lin, k0, beta, amb, tf, ut, out):
         fd = 1.0 + rr * om5
         dif = fd * fd * INV_PI
         # GGX D * Smith G1^2 * F0 / (4 n.v^2) = s A, A = 0.08 / pi * a2 / (q (n.v + u))^2, u = sqrt(n.v^2 (1 - a2)
-        # + a2), q = 1 - n.v^2 (1 - a2) written without cancellation near n.v = 1 (render._shade_block)
+        # + a2), q = 1 - n.v^2 (1 - a2) written without cancellation near n.v = 1 (render.fused._shade_block)
         r2 = r * r
         a2 = r2 * r2
         ndv2 = ndv * ndv
@@ -258,7 +258,7 @@ def shade_block(m, geo, tgt, n, flash, q, lin, k0, beta, amb, tf, ut, out):
 def shade_rows(m, tgt, geo, i0, n, flash, q, lin, k0, beta, amb, tf, ut, gm):
     """`shade_block` on pixels i0 .. i0 + n (n <= BLOCK) of the arrays as autograd and the renderer have them:
     m [K, 8], tgt [K, 3], gm [K, 8] (written: dL/dm) row-major, geo [13, K] channel-major
-    (render.shading_geometry). The block's rows are copied into channel-major buffers of stride BLOCK and back
+    (render.fused.shading_geometry). The block's rows are copied into channel-major buffers of stride BLOCK and back
     (a pass in cache), so that the caller makes no copies and keeps no second layout of the geometry."""
     mt = np.empty(8 * BLOCK, dtype=m.dtype)
     tt = np.empty(3 * BLOCK, dtype=m.dtype)
