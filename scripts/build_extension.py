@@ -11,9 +11,11 @@ Which builder runs (--tool auto tries them in this order):
    pattern forms we use), walks the tree in the same order and writes the
    same ZIP_DEFLATED level-9 entries, so it makes the same zip.
 
-What goes in: the manifest's `paths_exclude_pattern` leaves out tests/, docs/images/ (the docs travel),
-scripts/ and benchmarks/ (`dora bench`, the fidelity benchmark and its skin model are
-development tools; `dora bench` says in one line that they need a source checkout).
+What goes in: the manifest's `paths_exclude_pattern` leaves out tests/,
+scripts/, training/ and benchmarks/ (`dora bench`, the fidelity benchmark and its skin model are
+development tools; `dora bench` says in one line that they need a source checkout). The README
+and docs/ travel with their pictures, so every relative link in them resolves inside the zip
+(tests/test_blender_extension.py).
 
 Before building, the manifest's `wheels` (small pure or abi3 wheels that
 Blender installs with the extension) are fetched into wheels/ with `pip

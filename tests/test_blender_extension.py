@@ -4,6 +4,8 @@ registers and unregisters twice without leftovers, registers with torch missing;
 from __future__ import annotations
 
 import ast
+import posixpath
+import re
 import subprocess
 import sys
 import zipfile
@@ -44,11 +46,44 @@ def test_zip_holds_the_extension_and_the_core_but_no_dev_files(built_zip):
                      "README.md", "docs/capture_format.md", "docs/blender.md"):
         assert required in names, required
     for n in names:
-        assert not n.startswith(("tests/", "docs/images/", ".venv/", ".git/", ".ci/", "scripts/", "dist/")), n
+        assert not n.startswith(("tests/", ".venv/", ".git/", ".ci/", "scripts/", "dist/", "benchmarks/")), n
         assert "__pycache__" not in n and not n.endswith(".pyc"), n
     assert "pyproject.toml" not in names
     weights = {p.relative_to(bs.REPO).as_posix() for p in (bs.REPO / "core/prior/weights").glob("*.safetensors")}
     assert weights <= names  # the shipped demo prior travels with the extension
+
+
+def markdown_links(text: str) -> list[str]:
+    """The relative link targets of a Markdown text ([text](target) and ![alt](target)), outside code."""
+    text = re.sub(r"```.*?```", "", text, flags=re.S)
+    text = re.sub(r"`[^`\n]*`", "", text)
+    out = []
+    for target in re.findall(r"\]\(([^)\s]+)(?:\s+\"[^\"]*\")?\)", text):
+        if re.match(r"^[a-zA-Z][a-zA-Z0-9+.-]*:", target) or target.startswith("#"):
+            continue  # a URL, a mailto:, an anchor in the same page
+        out.append(target.split("#")[0])
+    return [t for t in out if t]
+
+
+def test_every_relative_link_in_the_zips_docs_resolves_inside_the_zip(built_zip):
+    """README.md and docs/*.md travel in the zip; each picture or page they link is in the zip too."""
+    with zipfile.ZipFile(built_zip) as z:
+        names = set(z.namelist())
+        docs = [n for n in names if n.endswith(".md") and (n == "README.md" or n.startswith("docs/"))]
+        assert "README.md" in docs and "docs/capture.md" in docs
+        broken, checked = [], 0
+        for md in docs:
+            for target in markdown_links(z.read(md).decode()):
+                resolved = posixpath.normpath(posixpath.join(posixpath.dirname(md), target))
+                checked += 1
+                if resolved not in names and not any(n.startswith(resolved.rstrip("/") + "/") for n in names):
+                    broken.append(f"{md} -> {target}")
+    assert checked > 10 and not broken, broken
+
+
+def test_markdown_links_reads_links_not_code():
+    text = "see [a](docs/a.md#x), ![p](images/p.png \"t\") and [w](https://x.org/y)\n`f(x)[1](2)`\n```\n[c](d)\n```"
+    assert markdown_links(text) == ["docs/a.md", "images/p.png"]
 
 
 def test_manifest_validates_with_blenders_tool():
