@@ -10,6 +10,9 @@
         the filming guide's picture: frames along the sweep, and the path of the phone around the head seen from
         above (yaw) and from the front (yaw against height), from the capture's transforms.json
 
+    python scripts/make_figures.py row OUT.jpg IMAGE[:LABEL] ...
+        pictures side by side, each labelled (the README's picture: batch.py renders of the truth and the result)
+
     python scripts/make_figures.py normal-error OUT.png CAPTURE DIR[:LABEL] ... [--max-deg 3]
         one row per folder (a flat map first): the normal's angle error to the truth, as is and both blurred at
         16 texels (the low-frequency tilt), black 0 to white --max-deg, unobserved texels blue
@@ -187,6 +190,16 @@ def sweep_figure(out: Path, capture: Path, n_frames: int = 6, tile: int = 200) -
     Image.fromarray(np.concatenate([strip, np.asarray(panel)], 0)).save(out, quality=85)
 
 
+def row_figure(out: Path, images: list[str]) -> None:
+    tiles = []
+    for entry in images:
+        path, label = _entry(entry)
+        tiles.append(_label(np.asarray(Image.open(path).convert("RGB")), label if ":" in entry else ""))
+    h = min(t.shape[0] for t in tiles)
+    tiles = [t[:h] for t in tiles]
+    Image.fromarray(np.concatenate(tiles, 1)).save(out, quality=90)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     sub = ap.add_subparsers(dest="what", required=True)
@@ -209,8 +222,13 @@ def main() -> None:
     e.add_argument("out", type=Path)
     e.add_argument("capture", type=Path)
     e.add_argument("--frames", type=int, default=6)
+    g = sub.add_parser("row")
+    g.add_argument("out", type=Path)
+    g.add_argument("images", nargs="+")
     args = ap.parse_args()
-    if args.what == "sweep":
+    if args.what == "row":
+        row_figure(args.out, args.images)
+    elif args.what == "sweep":
         sweep_figure(args.out, args.capture, args.frames)
     elif args.what == "normal-error":
         normal_error_figure(args.out, args.capture, args.dirs, args.max_deg)

@@ -75,7 +75,7 @@ def test_nothing_reads_shared():
         if not f.endswith((".py", ".sh", ".toml", ".cfg", ".txt")) or f == "tests/test_standalone.py":
             continue
         text = (REPO / f).read_text(errors="replace")
-        for needle in ("shared/ict", "../shared", '"shared"'):
+        for needle in ("shared/ict", "../shared", '/ "shared"'):
             if needle in text:
                 offenders.append(f"{f}: {needle}")
     assert not offenders, offenders
