@@ -200,7 +200,7 @@ def map_references(gt, obs: np.ndarray, settings: dict) -> dict:
       floor for any band-limited estimate."""
     from ..core.evaluate import normal_angle_deg
     from ..core.maps import maps_to_model, model_to_maps
-    from ..core.posterior import band_limit_normals
+    from ..core.consistency import band_limit_normals
 
     s = gt.specular[0].numpy()[obs]
     level_only = -10 * np.log10(float(np.mean((s - s.mean()) ** 2)) + 1e-12)

@@ -61,7 +61,8 @@ def main() -> None:
         from dora_face.core.registration.landmarks import Detector
 
         det = Detector()
-    from dora_face.core.registration.refine import RefineSettings, flipped_faces, refine_mesh
+    from dora_face.core.registration.offset_field import flipped_faces
+    from dora_face.core.registration.refine import RefineSettings, refine_mesh
 
     rows = {lam: [] for lam in a.identity_weight}
     refined = {lam: [] for lam in a.identity_weight}

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-from dora_face.core import posterior as P
+from dora_face.core import consistency as C
 from dora_face.core.evaluate import normal_angle_map
 from dora_face.core.fileio import linear_to_srgb
 from dora_face.core.maps import maps_to_model, model_to_maps, read_maps
@@ -33,7 +33,7 @@ def main() -> None:
     gt = read_maps(f"{a.subject}/gt", resolution=n)
     stack = torch.stack(xs)
     cands = {f"sample {k + 1}": x for k, x in enumerate(xs)}
-    cands |= {"plain mean": stack.mean(0), "consensus": P.consensus_mean(stack), "truth": None}
+    cands |= {"plain mean": stack.mean(0), "consensus": C.consensus_mean(stack), "truth": None}
     crop = lambda t: t[..., y0:y0 + s, x0:x0 + s]
     to8 = lambda t: (np.clip(t, 0, 1) * 255 + 0.5).astype(np.uint8)
     truth_srgb = linear_to_srgb(gt.diffuse)

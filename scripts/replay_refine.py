@@ -36,6 +36,7 @@ from dora_face.core.render import PixelSet, Lights, MapRenderer, observed_texels
 from dora_face.core.maps import read_maps, maps_to_model, model_to_maps, write_maps
 from dora_face.core.fileio import read_json, linear_to_srgb
 from dora_face.core import posterior as P
+from dora_face.core import consistency as C
 from dora_face.core.evaluate import evaluate, normal_angle_map
 
 def main() -> None:
@@ -81,7 +82,7 @@ def main() -> None:
             chi = float(mr.sse(P.material_from_model(x, r), lights)) / (nval * sig**2)
         ps = lambda a, b: -10 * np.log10(float(((a - b) ** 2)[..., o].mean()))
         ang = normal_angle_map(m.normal, gt.normal)[o].mean()
-        lo = lambda s: normal_angle_map(P.gaussian_blur(m.normal, s), P.gaussian_blur(gt.normal, s))[o].mean()
+        lo = lambda s: normal_angle_map(C.gaussian_blur(m.normal, s), C.gaussian_blur(gt.normal, s))[o].mean()
         return (f"chi2 {chi:.3f} diff {ps(linear_to_srgb(m.diffuse), linear_to_srgb(gt.diffuse)):.2f} "
                 f"spec {ps(m.specular, gt.specular):.2f} "
                 f"(mean {m.specular[0][o].mean():.3f} vs {gt.specular[0][o].mean():.3f}) "
@@ -90,33 +91,33 @@ def main() -> None:
     xs = [maps_to_model(read_maps(d)) for d in recs]
     if a.consensus:
         lv, _, win = a.consensus.partition("/")
-        anchor = P.consensus_mean(torch.stack(xs), levels=int(lv), window=float(win or 4))
+        anchor = C.consensus_mean(torch.stack(xs), levels=int(lv), window=float(win or 4))
     else:
         anchor = torch.stack(xs).mean(0)
     xg = maps_to_model(gt)  # the truth in model units
     for ch in filter(None, a.truth_anchor.split(",")):
-        sl = {"diffuse": P.DIFFUSE, "specular": P.SPECULAR, "normal": P.NORMAL}[ch]
+        sl = {"diffuse": C.DIFFUSE, "specular": C.SPECULAR, "normal": C.NORMAL}[ch]
         anchor[sl] = xg[sl]
     print(f"== {a.label} {cap_dir.name} samples {len(recs)}", flush=True)
     print("dps  :", metrics(anchor), flush=True)
-    conf = P.confidence_map(sub, n)
+    conf = C.confidence_map(sub, n)
     if a.oracle:
         t0 = time.time()
         start, tau = xg.clone(), [1e-4, 1e-4, 1e-4]
         if a.oracle == "specular":  # from specular albedo 0.3, no anchor (or only a free field of C cells)
-            start[P.SPECULAR], tau[1] = 2 * 0.3 - 1, (1e-4 if a.oracle_cells else 10.0)
+            start[C.SPECULAR], tau[1] = 2 * 0.3 - 1, (1e-4 if a.oracle_cells else 10.0)
         else:
-            start[P.NORMAL], tau[2] = torch.tensor([0.0, 0.0, 1.0]).view(3, 1, 1), 10.0  # from the flat map
-        R = P.Refine(iters=200, lr=0.02, tau=tuple(tau), smooth=0, coarse=0, coarse_specular=a.oracle_cells,
+            start[C.NORMAL], tau[2] = torch.tensor([0.0, 0.0, 1.0]).view(3, 1, 1), 10.0  # from the flat map
+        R = C.Refine(iters=200, lr=0.02, tau=tuple(tau), smooth=0, coarse=0, coarse_specular=a.oracle_cells,
                      coarse_lr=0.03, tilt=0)
-        x = P.refine_maps(start, px, lights, r, R, sig**2, None, renderer=mr)
-        fp = P.pixel_footprint(px, n)
+        x = C.refine_maps(start, px, lights, r, R, sig**2, None, renderer=mr)
+        fp = C.pixel_footprint(px, n)
         print("truth:", metrics(xg), flush=True)
         print(f"truth, normals band-limited at 0.5 x footprint {fp:.2f}:",
-              metrics(P.band_limit_normals(xg, fp, 0.5)), flush=True)
+              metrics(C.band_limit_normals(xg, fp, 0.5)), flush=True)
         print(f"oracle {a.oracle}:", metrics(x), f"{time.time()-t0:.0f}s", flush=True)
         if a.oracle == "normal":
-            print("oracle normal, band-limited:", metrics(P.band_limit_normals(x, fp, 0.5)), flush=True)
+            print("oracle normal, band-limited:", metrics(C.band_limit_normals(x, fp, 0.5)), flush=True)
         return
     base = dict(iters=a.iters, coarse=a.coarse, coarse_specular=a.coarse_spec)
     for kv in a.set:
@@ -129,10 +130,10 @@ def main() -> None:
         runs = [(f"tilt {t}", {**base, "tilt": float(t)}) for t in a.tilt.split(",")]
     for label, kw in runs:
         t0 = time.time()
-        R = P.Refine(**kw)
-        x = P.refine_maps(anchor, px, lights, r, R, sig**2, conf, renderer=mr)
-        x = P.smooth_unobserved(x, conf, c0=0.2)
-        x = P.band_limit_normals(x, P.pixel_footprint(px, n), 0.5)
+        R = C.Refine(**kw)
+        x = C.refine_maps(anchor, px, lights, r, R, sig**2, conf, renderer=mr)
+        x = C.smooth_unobserved(x, conf, c0=0.2)
+        x = C.band_limit_normals(x, C.pixel_footprint(px, n), 0.5)
         print(f"{label}:", metrics(x), f"{time.time()-t0:.0f}s", flush=True)
         if a.out:
             out = Path(f"{a.out}_{label.replace(' ', '').replace('=', '')}"); out.mkdir(parents=True, exist_ok=True)
@@ -144,7 +145,7 @@ def main() -> None:
 
 def parse_field(field: str, value: str):
     """A Refine field's value from text: a tuple's items joined by ':', else the field's own type."""
-    default = getattr(P.Refine(), field)
+    default = getattr(C.Refine(), field)
     if isinstance(default, tuple):
         return tuple(float(v) for v in value.split(":"))
     return type(default)(value)

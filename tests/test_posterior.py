@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from dora_face.core import posterior as P
+from dora_face.core import consistency as C
 from dora_face.core.capture import load_capture
 from dora_face.core.errors import Cancelled, SettingsError
 from dora_face.core.maps import maps_to_model, read_maps
@@ -280,11 +281,11 @@ def test_refinement_fits_the_frames_and_leaves_unseen_texels_to_the_anchor(tiny)
     g = torch.Generator().manual_seed(0)
     start = truth + 0.3 * torch.nn.functional.avg_pool2d(torch.randn(1, 7, 64, 64, generator=g), 5, 1, 2)[0]
     rough = float(gt.roughness.mean())
-    nv = P.residual_stats(truth, px, lights, rough)["residual_ms"]
-    chi_start = P.residual_stats(start, px, lights, rough)["residual_ms"] / nv
-    conf = P.confidence_map(px, 64)
-    out = P.refine_maps(start, px, lights, rough, P.Refine(iters=60, lr=0.01, smooth=0.0, **NO_FIELDS), nv, conf)
-    chi_end = P.residual_stats(out, px, lights, rough)["residual_ms"] / nv
+    nv = C.residual_stats(truth, px, lights, rough)["residual_ms"]
+    chi_start = C.residual_stats(start, px, lights, rough)["residual_ms"] / nv
+    conf = C.confidence_map(px, 64)
+    out = C.refine_maps(start, px, lights, rough, C.Refine(iters=60, lr=0.01, smooth=0.0, **NO_FIELDS), nv, conf)
+    chi_end = C.residual_stats(out, px, lights, rough)["residual_ms"] / nv
     assert chi_start > 5 and chi_end < 0.5 * chi_start
     # the diffuse channels moved towards the truth where the frames see them
     seen = conf > 0.5
@@ -294,7 +295,7 @@ def test_refinement_fits_the_frames_and_leaves_unseen_texels_to_the_anchor(tiny)
     # capture sees every texel a little, so keep only the pixels on the left 40 % of the UV tile); without the
     # coarse field, whose cells reach across the tile
     left = px.subset(torch.nonzero(px.X < 0.4).reshape(-1))
-    out_l = P.refine_maps(start, left, lights, rough, P.Refine(iters=10, lr=0.01, smooth=0.0, **NO_FIELDS), nv)
+    out_l = C.refine_maps(start, left, lights, rough, C.Refine(iters=10, lr=0.01, smooth=0.0, **NO_FIELDS), nv)
     assert float((out_l[:, :, :20] - start[:, :, :20]).abs().max()) > 1e-3  # the seen part moved
     torch.testing.assert_close(out_l[:, :, 36:], start[:, :, 36:], rtol=0, atol=0)
 
@@ -308,15 +309,15 @@ def test_coarse_field_recovers_a_specular_level_the_texel_anchor_holds(tiny):
     start = truth.clone()
     start[3] -= 0.3  # specular albedo 0.15 below the truth everywhere
     rough = float(gt.roughness.mean())
-    nv = P.residual_stats(truth, px, lights, rough)["residual_ms"]
-    conf = P.confidence_map(px, 64)
+    nv = C.residual_stats(truth, px, lights, rough)["residual_ms"]
+    conf = C.confidence_map(px, 64)
     seen = conf > 0.5
     level = lambda t: float((t[3] - truth[3])[seen].mean())
-    anchored = P.refine_maps(start, px, lights, rough, P.Refine(iters=30, **NO_FIELDS), nv, conf)
-    free = P.refine_maps(start, px, lights, rough, P.Refine(iters=30, coarse=0, coarse_specular=4), nv, conf)
+    anchored = C.refine_maps(start, px, lights, rough, C.Refine(iters=30, **NO_FIELDS), nv, conf)
+    free = C.refine_maps(start, px, lights, rough, C.Refine(iters=30, coarse=0, coarse_specular=4), nv, conf)
     assert level(anchored) < -0.25  # the anchor (tau 0.02) keeps the wrong level (measured -0.29, free -0.08)
     assert abs(level(free)) < 0.5 * abs(level(anchored))
-    chi2 = lambda t: P.residual_stats(t, px, lights, rough)["residual_ms"] / nv
+    chi2 = lambda t: C.residual_stats(t, px, lights, rough)["residual_ms"] / nv
     assert chi2(free) < chi2(anchored)
     # the diffuse, right from the start, stays right (its own field has nothing to correct)
     assert float((free[:3] - start[:3]).abs().mean()) < 0.05
@@ -337,17 +338,17 @@ def test_coarse_field_removes_a_low_frequency_normal_tilt_the_texel_anchor_holds
     truth = maps_to_model(gt)
     start = _with_ramp(truth, 4.0)  # model normals are the unit vector's components
     rough = float(gt.roughness.mean())
-    nv = P.residual_stats(truth, px, lights, rough)["residual_ms"]
-    conf = P.confidence_map(px, 64)
+    nv = C.residual_stats(truth, px, lights, rough)["residual_ms"]
+    conf = C.confidence_map(px, 64)
     seen = conf > 0.5
     unit = lambda t: t[4:7] / t[4:7].norm(dim=0, keepdim=True)
     tilt = lambda t: float(torch.rad2deg(torch.acos((unit(t) * unit(truth)).sum(0).clamp(-1, 1)))[seen].mean())
-    anchored = P.refine_maps(start, px, lights, rough, P.Refine(iters=30, **NO_FIELDS), nv, conf)
-    free = P.refine_maps(start, px, lights, rough, P.Refine(iters=30, coarse=8, coarse_specular=0), nv, conf)
+    anchored = C.refine_maps(start, px, lights, rough, C.Refine(iters=30, **NO_FIELDS), nv, conf)
+    free = C.refine_maps(start, px, lights, rough, C.Refine(iters=30, coarse=8, coarse_specular=0), nv, conf)
     assert tilt(start) > 1.5
     assert tilt(anchored) > 0.5 * tilt(start)  # measured 2.00 -> 1.24; with the field 0.44
     assert tilt(free) < 0.5 * tilt(anchored)
-    chi2 = lambda t: P.residual_stats(t, px, lights, rough)["residual_ms"] / nv
+    chi2 = lambda t: C.residual_stats(t, px, lights, rough)["residual_ms"] / nv
     assert chi2(free) < chi2(anchored)
 
 
@@ -364,13 +365,13 @@ def test_tilt_prior_flattens_a_tilt_no_frame_tells_and_keeps_the_detail(tiny):
     truth = maps_to_model(gt)
     start = _with_ramp(truth, 4.0)
     rough = float(gt.roughness.mean())
-    nv = P.residual_stats(truth, px, lights, rough)["residual_ms"]
+    nv = C.residual_stats(truth, px, lights, rough)["residual_ms"]
     left = px.subset(torch.nonzero(px.X < 0.4).reshape(-1))
     cell = 64 // 8
     unseen = (slice(None), slice(None), slice(5, None))  # cells from texel 40 on: no pixel's lookup reaches them
     size = lambda t: float(_cell_tilt(t, cell)[unseen].norm(dim=0).mean())
-    off = P.refine_maps(start, left, lights, rough, P.Refine(iters=30, coarse=8, coarse_specular=0, tilt=0.0), nv)
-    on = P.refine_maps(start, left, lights, rough, P.Refine(iters=30, coarse=8, coarse_specular=0, tilt=0.005), nv)
+    off = C.refine_maps(start, left, lights, rough, C.Refine(iters=30, coarse=8, coarse_specular=0, tilt=0.0), nv)
+    on = C.refine_maps(start, left, lights, rough, C.Refine(iters=30, coarse=8, coarse_specular=0, tilt=0.005), nv)
     assert size(start) > math.radians(2.0)
     assert size(off) > 0.9 * size(start)  # nothing else removes it
     assert size(on) < 0.3 * size(start)
@@ -393,12 +394,12 @@ def test_tilt_prior_gives_way_to_a_tilt_the_frames_show(tiny):
     with torch.no_grad():
         shown = MapRenderer(sub, 64).render(P.material_from_model(tilted, rough), lights)
     sub = dataclasses.replace(sub, target=shown.reshape(sub.target.shape))
-    conf = P.confidence_map(px, 64)
+    conf = C.confidence_map(px, 64)
     cell = 64 // 8
     want = (_cell_tilt(tilted, cell) - _cell_tilt(truth, cell))[0]
 
     def gain(tilt: float) -> float:  # the fraction of the ramp's cell tilts the phase recovers
-        out = P.refine_maps(truth, sub, lights, rough, P.Refine(iters=30, coarse=8, coarse_specular=0, tilt=tilt),
+        out = C.refine_maps(truth, sub, lights, rough, C.Refine(iters=30, coarse=8, coarse_specular=0, tilt=tilt),
                             0.01**2, conf)
         return float(((_cell_tilt(out, cell) - _cell_tilt(truth, cell))[0] * want).sum() / (want**2).sum())
 
@@ -410,11 +411,11 @@ def test_tilt_prior_gives_way_to_a_tilt_the_frames_show(tiny):
 
 def test_coarse_field_is_bilinear_and_flat_for_a_constant():
     g = torch.full((1, 4, 4), 0.2)
-    f = P.coarse_field(g, 32)
+    f = C.coarse_field(g, 32)
     assert f.shape == (1, 32, 32)
     torch.testing.assert_close(f, torch.full((1, 32, 32), 0.2))
     g[0, 0, 0] = 1.0
-    f = P.coarse_field(g, 32)
+    f = C.coarse_field(g, 32)
     assert float(f[0, 0, 0]) == pytest.approx(1.0) and float(f[0, 31, 31]) == pytest.approx(0.2)
 
 
@@ -427,7 +428,7 @@ def test_normal_band_limit_removes_detail_finer_than_the_pixels_and_keeps_the_re
     tilt = 0.1 * torch.sin(2 * math.pi * j / 32)[None, :].expand(n, n)  # a wavelength of 32 texels
     x[4] = fine + tilt
     x[6] = 1.0
-    out = P.band_limit_normals(x, footprint=2.0, factor=0.5)
+    out = C.band_limit_normals(x, footprint=2.0, factor=0.5)
     torch.testing.assert_close(out[:4], x[:4], rtol=0, atol=0)  # diffuse and specular untouched
     inner = (slice(8, -8), slice(8, -8))
     resid_fine = float((out[4][inner] - tilt[inner]).abs().max())
@@ -435,23 +436,23 @@ def test_normal_band_limit_removes_detail_finer_than_the_pixels_and_keeps_the_re
     kept = float((out[4][inner] * tilt[inner]).sum() / (tilt[inner] ** 2).sum())
     assert kept > 0.9  # the tilt stays (a 1-texel Gaussian keeps 96 % of a 32-texel wave)
     torch.testing.assert_close(out[6], x[6])  # a constant channel is unchanged
-    assert P.band_limit_normals(x, 2.0, 0.0) is x  # 0: off
+    assert C.band_limit_normals(x, 2.0, 0.0) is x  # 0: off
 
 
 def test_pixel_footprint_is_the_median_of_each_texels_finest_view(tiny):
     c, px, lights, gt, mu = tiny
-    fp = P.pixel_footprint(px, 64)
+    fp = C.pixel_footprint(px, 64)
     assert 0 < fp <= float((px.rho[px.mask] * 64).max())
     closer = px.subset(torch.arange(len(px)))
     closer.rho = px.rho * 0.5  # every view twice as sharp: half the footprint
-    assert P.pixel_footprint(closer, 64) == pytest.approx(fp * 0.5, rel=1e-5)
+    assert C.pixel_footprint(closer, 64) == pytest.approx(fp * 0.5, rel=1e-5)
 
 
 def test_confidence_is_zero_where_unseen_and_grows_with_views(tiny):
     c, px, lights, gt, mu = tiny
-    full = P.confidence_map(px, 64)
+    full = C.confidence_map(px, 64)
     assert full.shape == (64, 64) and float(full.min()) >= 0 and float(full.max()) <= 1
-    few = P.confidence_map(px.subset(torch.nonzero(px.view < 3).reshape(-1)), 64)
+    few = C.confidence_map(px.subset(torch.nonzero(px.view < 3).reshape(-1)), 64)
     assert bool((few <= full + 1e-6).all()) and float(full.sum()) > 1.2 * float(few.sum())
     assert float(full.max()) > 0.9 and float(full.min()) < 0.25  # the tile's edges are barely seen
 
@@ -462,7 +463,7 @@ def test_smooth_unobserved_keeps_observed_texels_and_removes_speckle():
     x = 0.3 + 0.2 * torch.randn(7, n, n, generator=g)  # speckle everywhere
     conf = torch.zeros(n, n)
     conf[:, : n // 2] = 1.0
-    out = P.smooth_unobserved(x, conf)
+    out = C.smooth_unobserved(x, conf)
     torch.testing.assert_close(out[:, :, : n // 2], x[:, :, : n // 2], rtol=0, atol=0)
     right = out[:, :, n // 2 + 8:]
     assert float(right.std()) < 0.35 * float(x[:, :, n // 2 + 8:].std())  # measured 0.29 (blur sigma N/128)
@@ -471,15 +472,15 @@ def test_smooth_unobserved_keeps_observed_texels_and_removes_speckle():
 
 def _smooth_field(c: int, n: int, seed: int) -> torch.Tensor:
     g = torch.Generator().manual_seed(seed)
-    return P.gaussian_blur(torch.randn(c, n, n, generator=g), 6.0) * 10
+    return C.gaussian_blur(torch.randn(c, n, n, generator=g), 6.0) * 10
 
 
 def test_consensus_mean_keeps_what_the_samples_agree_on():
     """Identical samples: no spread, gain 1 in every band, the sample itself back (the bands sum to it)."""
     x = _smooth_field(7, 64, 0) + 0.1 * torch.randn(7, 64, 64, generator=torch.Generator().manual_seed(1))
-    out = P.consensus_mean(torch.stack([x, x, x]))
+    out = C.consensus_mean(torch.stack([x, x, x]))
     assert torch.allclose(out, x, atol=1e-5)
-    assert torch.equal(P.consensus_mean(x[None]), x)  # one sample: itself
+    assert torch.equal(C.consensus_mean(x[None]), x)  # one sample: itself
 
 
 def test_consensus_mean_removes_detail_the_samples_disagree_on():
@@ -492,7 +493,7 @@ def test_consensus_mean_removes_detail_the_samples_disagree_on():
     truth = shared + shared_detail
     g = torch.Generator().manual_seed(4)
     xs = torch.stack([truth + 0.3 * torch.randn(c, n, n, generator=g) for _ in range(2)])
-    mean, cons = xs.mean(0), P.consensus_mean(xs)
+    mean, cons = xs.mean(0), C.consensus_mean(xs)
     err = lambda y, sl: float((y - truth)[..., sl].square().mean())
     left, right = slice(8, n // 2 - 8), slice(n // 2 + 8, n - 8)
     assert err(cons, left) < 0.4 * err(mean, left)  # invented detail, nothing shared: mostly removed

@@ -193,7 +193,7 @@ def test_refinement_brings_chi2_down(tiny_capture_dir, tiny_prior, tmp_path):
 
 
 def test_posterior_mean_is_the_consensus_of_the_samples(tiny_capture_dir, tiny_prior, tmp_path):
-    from dora_face.core import posterior as P
+    from dora_face.core import consistency as C
     from dora_face.core.fileio import linear_to_srgb
     from dora_face.core.maps import maps_to_model, model_to_maps
 
@@ -205,7 +205,7 @@ def test_posterior_mean_is_the_consensus_of_the_samples(tiny_capture_dir, tiny_p
     da, db, dm = d(a), d(b), d(m)
     # the diffuse channels' consensus depends on the diffuse channels only (the band limit touches the normals)
     xs = torch.stack([maps_to_model(read_maps(r.out_dir)) for r in (a, b)])
-    dc = linear_to_srgb(model_to_maps(P.consensus_mean(xs)).diffuse)
+    dc = linear_to_srgb(model_to_maps(C.consensus_mean(xs)).diffuse)
     inside = ((da > 0.01) & (da < 0.99) & (db > 0.01) & (db < 0.99))  # no clamping at the ends
     torch.testing.assert_close(dm[inside], dc[inside], rtol=0, atol=2e-3)
     assert float((dm - (da + db) / 2)[inside].abs().max()) > 0.02  # not the plain mean: detail was shrunk

@@ -1,4 +1,5 @@
-"""The refinement beyond the identity model (core/registration/refine.py) on a small synthetic sweep with the
+"""The refinement beyond the identity model (core/registration/refine.py and the outline, photo and offset field
+modules it fits with) on a small synthetic sweep with the
 true cameras: frames rendered by the project's renderer (a flash-lit face on black), landmarks biased as a
 whole (those of a different face), so the identity fit starts millimetres off, as with MediaPipe."""
 
@@ -13,8 +14,8 @@ import torch
 from dora_face.core.errors import Cancelled
 from dora_face.core.registration.correspondence import load_table
 from dora_face.core.registration.fit import FitResult, FitSettings, _rodrigues, fit_identity
-from dora_face.core.registration.refine import (BrightBackground, RefineSettings, flipped_faces, interior_edges,
-                                                offset_basis, refine_mesh, surface_distances)
+from dora_face.core.registration.offset_field import flipped_faces, interior_edges, offset_basis, surface_distances
+from dora_face.core.registration.refine import BrightBackground, RefineSettings, refine_mesh
 from dora_face.core.synth import face_centre, ground_truth_maps, phone_sweep, random_lighting, render_capture_images
 
 FAST = RefineSettings()
@@ -188,7 +189,7 @@ def test_refinement_is_cancellable_and_reports_progress(template, table, sweep):
 def test_photo_sweep_finds_the_surface_along_the_normal(template, tris, sweep):
     """The plane sweep (RefineSettings.photo, on by default): vertices of a mesh pushed 1.2 mm out along its
     normals are placed back near the true surface by where nearby views' patches agree."""
-    from dora_face.core.registration.refine import photo_matches
+    from dora_face.core.registration.photo import photo_matches
 
     truth, cams, images, _, _ = sweep
     nrm = np.zeros_like(truth)

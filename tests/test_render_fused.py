@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from dora_face.core import posterior as P
+from dora_face.core import consistency as C
 from dora_face.core import render as RD
 from dora_face.core.render import fused as RDF  # the fused path's settings live there
 
@@ -296,14 +297,14 @@ def test_dps_steps_and_refinement_are_the_same_fused_and_eager(tiny, monkeypatch
         ctx = P.build_context(px, lt, 64, 32, 8, batch=4, bf16=False)
         x = P.sample_dps(den, initial_noise((7, 64, 64), float(sigmas[0]), 0), sigmas, ctx=ctx, guide=P.Guide())
         rough = float(gt.roughness.mean())
-        nv = P.residual_stats(truth, px, lt, rough)["residual_ms"]
-        conf = P.confidence_map(px, 64)
+        nv = C.residual_stats(truth, px, lt, rough)["residual_ms"]
+        conf = C.confidence_map(px, 64)
         # texel by texel (no coarse field): the maps themselves must agree
-        ref = P.refine_maps(x, px, lt, rough, P.Refine(iters=8, lr=0.01, coarse=0, coarse_specular=0), nv, conf)
+        ref = C.refine_maps(x, px, lt, rough, C.Refine(iters=8, lr=0.01, coarse=0, coarse_specular=0), nv, conf)
         # with the coarse field (the default): Adam turns a cell's near-zero gradient into a full step of either
         # sign, so float rounding moves such cells by up to the field's step; the fit must still agree
-        ref_c = P.refine_maps(x, px, lt, rough, P.Refine(iters=8, lr=0.01), nv, conf)
-        chi = lambda t: P.residual_stats(t, px, lt, rough)["residual_ms"] / nv
+        ref_c = C.refine_maps(x, px, lt, rough, C.Refine(iters=8, lr=0.01), nv, conf)
+        chi = lambda t: C.residual_stats(t, px, lt, rough)["residual_ms"] / nv
         results[fused] = (x, ref, chi(ref), chi(ref_c))
     (x_e, r_e, chi_e, chic_e), (x_f, r_f, chi_f, chic_f) = results[False], results[True]
     assert float((x_e - x_f).abs().max()) < 1e-3

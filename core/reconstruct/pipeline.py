@@ -156,7 +156,7 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
         else:
             run = _run_optimize(cfg, px, lights, resolution, lighting.roughness, emit=emit, clock=clock,
                                 cancel=cancel)
-            from ..posterior import confidence_map
+            from ..consistency import confidence_map
 
             run.confidence = confidence_map(px, resolution)
             run.fit = _fit_stats(run.x, px, lights, lighting.roughness, noise)
@@ -258,6 +258,7 @@ def _load_checked_prior(path: Path | None, device: torch.device):
 def _run_dps(cfg, prior, px, lights, resolution, roughness, noise, *, emit, clock, cancel, device) -> SampleRun:
     """Sampling (one or several posterior samples, from noise or a warm start), the data-consistency phase and
     the fill of unobserved texels."""
+    from .. import consistency as C
     from .. import posterior as P
     from ..sampling import RHO, SIGMA_MAX, SIGMA_MIN, initial_noise, karras_sigmas
 
@@ -277,9 +278,9 @@ def _run_dps(cfg, prior, px, lights, resolution, roughness, noise, *, emit, cloc
                           layout=layout, space=space)
     guide = P.Guide(zeta=cfg.zeta, mode=cfg.guidance, taper_sigma=cfg.zeta_taper)
     noise_var = noise["sigma"] ** 2
-    confidence = P.confidence_map(px, resolution).to(device)
+    confidence = C.confidence_map(px, resolution).to(device)
     samples = max(1, cfg.posterior_samples)
-    refine = P.Refine(iters=cfg.refine, coarse=cfg.refine_coarse, coarse_specular=cfg.refine_coarse_specular,
+    refine = C.Refine(iters=cfg.refine, coarse=cfg.refine_coarse, coarse_specular=cfg.refine_coarse_specular,
                       tilt=cfg.refine_tilt)
     total = samples * steps
     losses: list[float] = []
@@ -320,24 +321,24 @@ def _run_dps(cfg, prior, px, lights, resolution, roughness, noise, *, emit, cloc
     n_patches, patch_size, coverage, bf16 = len(ctx.patches), ctx.patches[0].size, ctx.pixel_coverage, ctx.bf16
     del ctx  # the per-patch pixel tables: free them before the full-map renderer is built (peak memory)
     # the posterior mean of `samples` samples, with the detail they disagree on shrunk away (one: the sample)
-    x = P.consensus_mean(torch.stack(xs))
+    x = C.consensus_mean(torch.stack(xs))
     mr = MapRenderer(px.subset(torch.nonzero(px.mask).reshape(-1)), resolution)
     fit = {"noise_sigma": noise["sigma"], "noise_source": noise["source"]}
-    after_dps = P.residual_stats(x, px, lights, roughness, mr, layout)
+    after_dps = C.residual_stats(x, px, lights, roughness, mr, layout)
     fit["chi2_dps"] = after_dps["residual_ms"] / noise_var
     if samples > 1:
         fit["sample_spread"] = float(torch.stack(xs).std(0).mean())
     del xs
     if refine.iters:
         t = time.perf_counter()
-        x = P.refine_maps(x, px, lights, roughness, refine, noise_var, confidence, cancel,
+        x = C.refine_maps(x, px, lights, roughness, refine, noise_var, confidence, cancel,
                           callback=on_refine, renderer=mr, layout=layout)
         clock.mark("refine", t)
     if cfg.fill_below > 0:
-        x = P.smooth_unobserved(x, confidence, c0=cfg.fill_below)
-    footprint = P.pixel_footprint(px, resolution)
-    x = P.band_limit_normals(x, footprint, cfg.normal_band)
-    final = P.residual_stats(x, px, lights, roughness, mr, layout)
+        x = C.smooth_unobserved(x, confidence, c0=cfg.fill_below)
+    footprint = C.pixel_footprint(px, resolution)
+    x = C.band_limit_normals(x, footprint, cfg.normal_band)
+    final = C.residual_stats(x, px, lights, roughness, mr, layout)
     fit |= {"residual_ms": final["residual_ms"], "n_values": final["n_values"],
             "chi2": final["residual_ms"] / noise_var}
     used = {"p": p, "p_pad": 0 if cfg.no_overlap else pad, "steps": steps, "n_patches": n_patches,
@@ -364,7 +365,7 @@ def _frame_noise(capture, train_idx, images, masks) -> dict:
 
 
 def _fit_stats(x, px, lights, roughness, noise) -> dict:
-    from ..posterior import residual_stats
+    from ..consistency import residual_stats
 
     r = residual_stats(x, px, lights, roughness)
     return {"noise_sigma": noise["sigma"], "noise_source": noise["source"], "residual_ms": r["residual_ms"],

@@ -1,4 +1,4 @@
-"""The differentiable texture-space renderer R of the paper (Sec. 4.2, 5.2), a file a concern:
+"""The differentiable texture-space renderer R of the paper (Sec. 5.1-5.2), a file a concern:
 
     pixels.py        PixelSet: the covered pixels of many views, stacked (from core.raster's G-buffers, once)
     model.py         the image formation model (Eq. light_model): flash + Disney BRDF + ambient SH, transfer

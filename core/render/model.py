@@ -1,4 +1,4 @@
-"""The image formation model (paper Sec. 4.1, Eq. light_model; docs/capture_format.md, "The image formation
+"""The image formation model (paper Sec. 5.1, Eq. light_model; docs/capture_format.md, "The image formation
 model"): the co-located flash with the Disney BRDF and the ambient SH in SoftPlus space, and the transfer
 function to code values.
 
