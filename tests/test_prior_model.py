@@ -162,3 +162,19 @@ def test_config_round_trips_and_rejects_bad_values():
         get_config("tiny", cond="xyz")
     with pytest.raises(ValueError, match="unknown prior preset"):
         get_config("huge")
+
+
+def test_the_unet_in_either_memory_format_gives_the_same_denoiser():
+    cfg = get_config("tiny")
+    p = randomized(cfg)
+    x, uv = batch(cfg, b=2)
+    sigma = torch.tensor([0.3, 4.0])
+    with torch.no_grad():
+        last = p(x, sigma, uv)
+        w4 = [t for t in p.parameters() if t.ndim == 4 and t.shape[-1] > 1]  # the 3x3 convolutions
+        assert w4 and all(t.is_contiguous(memory_format=torch.channels_last) for t in w4)  # the default
+        p.set_memory_format(torch.contiguous_format)
+        assert all(t.is_contiguous() for t in w4)
+        contiguous = p(x, sigma, uv)
+    assert p.memory_format == torch.contiguous_format
+    torch.testing.assert_close(contiguous, last, rtol=1e-5, atol=1e-5)

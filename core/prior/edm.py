@@ -38,8 +38,18 @@ class Prior(nn.Module):
         self.config = config
         self.cond_channels = cond_channels(config.cond, config.pe_octaves)
         self.inner = UNet(config, config.channels + self.cond_channels, config.channels)
-        # channels_last: oneDNN's bf16 convolutions run about 2x faster on it (CPU); also what CUDA prefers
-        self.inner.to(memory_format=torch.channels_last)
+        # channels_last: oneDNN's bf16 convolutions run about 2x faster on it (CPU); also what CUDA prefers.
+        # fp32 on a CPU without bf16 may prefer the other: `set_memory_format` (the pipeline's choice, measured
+        # by `dora bench denoiser`)
+        self.memory_format = torch.channels_last
+        self.inner.to(memory_format=self.memory_format)
+
+    def set_memory_format(self, memory_format: torch.memory_format) -> "Prior":
+        """The U-Net's weights and inputs in `memory_format` (torch.channels_last or torch.contiguous_format);
+        the outputs are the same numbers up to float rounding."""
+        self.memory_format = memory_format
+        self.inner.to(memory_format=memory_format)
+        return self
 
     @property
     def sigma_data(self) -> float:
@@ -86,7 +96,7 @@ class Prior(nn.Module):
         if self.config.cond_scale != 1.0:
             cond = cond * self.config.cond_scale
         net_in = torch.cat([x_in, cond], dim=1)
-        net_in = net_in.contiguous(memory_format=torch.channels_last)
+        net_in = net_in.contiguous(memory_format=self.memory_format)
         return self.inner(net_in, sigma.log() / 4).float()
 
     def loss(self, x0: torch.Tensor, uv: torch.Tensor, sigma: torch.Tensor | None = None,
