@@ -1,5 +1,6 @@
 """Benchmarks that print numbers (never asserted in tests): `dora bench render`, `dora bench reconstruct`,
-`dora bench fidelity` (benchmarks/fidelity.py: the out-of-distribution fidelity table).
+`dora bench fidelity` (benchmarks/fidelity.py: the out-of-distribution fidelity table), `dora bench ui`
+(benchmarks/ui_latency.py: the Blender side's draw-time calls).
 
 Source checkouts only: benchmarks/ is outside the extension zip. core/cli.py finds `add_commands` here through
 the `dora_face.commands` entry point group (pyproject.toml), so core never imports benchmarks/.
@@ -454,6 +455,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from .fidelity import run as run_fidelity
 
         res = run_fidelity(args)
+    elif args.what == "ui":
+        from .ui_latency import bench_ui
+
+        res = bench_ui()
     elif args.what == "render":
         res = bench_render(args.views, args.threads, big=not args.quick)
     else:
@@ -466,7 +471,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 def add_commands(sub) -> None:
     p = sub.add_parser("bench", help="print speed and memory numbers for this machine",
                        description="Benchmarks (numbers, not pass/fail).")
-    p.add_argument("what", choices=["render", "reconstruct", "fidelity"])
+    p.add_argument("what", choices=["render", "reconstruct", "fidelity", "ui"])
     p.add_argument("--views", type=int, default=20)
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--quick", action="store_true", help="skip the largest cases")

@@ -63,7 +63,7 @@ def child_cuda_probe() -> dict:
     import time
 
     import bpy  # noqa: F401
-    import torch  # noqa: F401 - loaded, as after a job: the case that used to ask torch on this thread
+    import torch  # loaded, as after a job: the case that used to ask torch on this thread
 
     import dora_face
     from dora_face.dora_addon import deps, preferences
@@ -79,11 +79,15 @@ def child_cuda_probe() -> dict:
 
         s = bpy.context.scene.dora
         s.capture_dir = str(Path(bpy.app.tempdir or "/tmp"))  # no transforms.json: build_config stops early
+        # the probe's answer waits until the first draw has returned: that the draw does not wait for it is then
+        # seen in what it shows, not in how long it took (that is a benchmark's number: `dora bench ui`)
+        gate = threading.Event()
+        real = torch.cuda.is_available
+        torch.cuda.is_available = lambda: gate.wait(120) and real()
         with TorchCallWatch() as watch:
-            t0 = time.perf_counter()
             r["first_line"] = preferences.cuda_line()  # what the preferences' draw shows
-            r["first_line_s"] = time.perf_counter() - t0
             r["states_seen"] = [deps.cuda_state()[0]]
+            gate.set()
             try:
                 reconstruct_appearance.build_config(s, Prefs())
             except Exception as e:  # noqa: BLE001 - any report; what matters is where torch ran
@@ -105,8 +109,8 @@ def child_cuda_probe() -> dict:
 
 def test_cuda_probe_runs_once_in_the_background_and_draw_shows_checking(tmp_path):
     r = bs.run_child(__file__, "child_cuda_probe", tmp_path, clean_exit=True, timeout=240)
-    # The first draw starts the probe and returns at once; with torch loaded the probe may already have answered.
-    assert r["first_line"] in ("checking ...", r["final_line"]) and r["first_line_s"] < 0.5, r
+    # The first draw starts the probe and returns while the probe still waits for its answer.
+    assert r["first_line"] == "checking ..." and r["states_seen"][0] == "probing", r
     assert r["states_seen"][1] in ("yes", "no"), r
     assert r["final_line"].startswith(("available", "not available"))
     assert r["torch_calls_main"] == 0, "torch was called on the UI thread"

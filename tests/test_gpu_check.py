@@ -24,7 +24,10 @@ def test_gpu_check_dry_run_writes_its_numbers(tmp_path):
     assert eq["ok"] and eq["devices"] == ["cpu", "cpu"]
     assert eq["diffuse_psnr"] == float("inf") and eq["normal_max_angle_deg"] < 1e-3  # same device: bit-identical
     (row,) = res["timing"]
-    assert row["resolution"] == 64 and row["step_s"] > 0 and row["extrapolated_50_steps_min"] > 0
+    # the extrapolation is its own arithmetic on the measured parts (timings are not asserted: a benchmark's job)
+    assert row["resolution"] == 64 and row["steps_timed"] >= 1
+    assert row["extrapolated_50_steps_min"] == pytest.approx((row["setup_s"] + 50 * row["step_s"]) / 60, rel=1e-12)
+    assert row["setup_s"] <= row["stage_s"]["total"] and row["step_s"] * row["steps_timed"] <= row["stage_s"]["sample"]
     assert "equivalence cpu vs cpu" in proc.stdout and "per DPS step" in proc.stdout
 
 

@@ -84,7 +84,10 @@ def test_eval_prior_cli_prints_the_evidence_and_writes_the_grid(tmp_path, capsys
 
     res = json.loads((tmp_path / "none.json").read_text())
     assert res["effect"]["redness"]["samples"][0] == 0.0
-    assert res["regions"]["lip"]["psd_real_vs_real"] >= 0
+    # the floor the samples are judged against: two halves of the real patches are closer in spectrum than the
+    # random-weight prior's samples are to them
+    lip = res["regions"]["lip"]
+    assert 0 <= lip["psd_real_vs_real"] < lip["psd_sample_vs_real"], lip
 
 
 def test_sample_grid_layout():

@@ -1,4 +1,5 @@
 import json
+import resource
 import threading
 
 import numpy as np
@@ -44,7 +45,14 @@ def test_dps_writes_exactly_the_contract_files(tiny_capture_dir, tiny_prior, tmp
     rep = json.loads((tmp_path / "out" / "report.json").read_text())
     assert len(rep["loss_curve"]) == 3 and rep["settings"]["p"] == 32 and rep["views"]["holdout"]
     assert set(rep["views"]["train"]).isdisjoint(rep["views"]["holdout"])
-    assert rep["peak_rss_gb"] > 0 and rep["timings_s"]["total"] > 0
+    # the report's peak is this process's (the run is in-process): torch's own size at least, and no more than
+    # the peak now; the stages are disjoint parts of the run (warm start and refinement are parts of sampling)
+    now_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0**2
+    assert 0.1 < rep["peak_rss_gb"] <= now_gb, (rep["peak_rss_gb"], now_gb)
+    t = rep["timings_s"]
+    stages = ("load", "raster", "lighting", "sample", "write")
+    assert set(t) <= {*stages, "warm_start", "refine", "total"} and {"load", "sample", "write"} <= set(t), t
+    assert 0 < sum(t[k] for k in stages if k in t) <= t["total"] and t.get("refine", 0.0) <= t["sample"], t
     stages = [e.stage for e in events]
     assert stages[0] == "load" and stages[-1] == "done" and stages.count("sample") == 3
     assert any(e.preview is not None and e.preview.dtype == np.uint8 for e in events)

@@ -62,7 +62,9 @@ def errors_vs_truth(cap_dir, truth_dir):
 @needs_pycolmap
 def test_sfm_cameras_on_a_backdrop_sweep_meet_the_target(backdrop_sweep, tmp_path, capsys):
     d = frames_only(backdrop_sweep, tmp_path / "cap")
-    assert dora(["cameras", "calibrate", str(d), "--method", "sfm"]) == 0
+    # one extraction thread: with all cores their order moves a few features and the result from run to run (it
+    # failed 1 run in 5); with one every run repeats to the bit (matching and mapping run on one already)
+    assert dora(["cameras", "calibrate", str(d), "--method", "sfm", "--threads", "1"]) == 0
     out = capsys.readouterr().out
     assert "24/24 frames posed by SfM" in out and f"next: `dora register {d}`" in out
     cap, rot, ctr, f_err = errors_vs_truth(d, backdrop_sweep)

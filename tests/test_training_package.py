@@ -1,14 +1,16 @@
-"""The training wing apart from the shipped model (issue 13.4): the generator split by feature gives the same maps
-bit for bit as the one-file generator it replaced; the extension zip holds core/skin but not training/, and there
+"""The training wing apart from the shipped model (issue 13.4): the generator split by feature gives the maps of
+the one-file generator it replaced (their stored output); the extension zip holds core/skin but not training/, and there
 the training commands fail with a one-line message; nothing shipped imports training/."""
 
 from __future__ import annotations
 
-import importlib.util
+import json
 import subprocess
 import sys
 import zipfile
+from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -16,40 +18,25 @@ import blender_support as bs
 from dora_face.core import skin
 from dora_face.core.mesh import load_template
 
-# The last commit with the one-file generator, core/prior/procedural.py.
-BEFORE_SPLIT = "39ff889ded10fee2afe8ccd2cc496336e4f8e644"
-
-
-def _old_generator():
-    """core/prior/procedural.py as it was at BEFORE_SPLIT, imported from git history as a module of
-    dora_face.core.prior (its relative imports of errors, fileio, maps and mesh resolve to today's core)."""
-    try:
-        src = subprocess.run(["git", "-C", str(bs.REPO), "show", f"{BEFORE_SPLIT}:core/prior/procedural.py"],
-                             capture_output=True, text=True, check=True).stdout
-    except (OSError, subprocess.CalledProcessError) as e:
-        pytest.skip(f"the pre-split generator is not in this checkout's git history ({e}); "
-                    "the check needs a clone of the repository")
-    name = "dora_face.core.prior._procedural_before_split"
-    spec = importlib.util.spec_from_loader(name, loader=None)
-    mod = importlib.util.module_from_spec(spec)
-    mod.__package__ = "dora_face.core.prior"
-    sys.modules[name] = mod  # its dataclasses look their module up there
-    exec(compile(src, f"{BEFORE_SPLIT[:7]}:core/prior/procedural.py", "exec"), mod.__dict__)
-    return mod
+# The one-file generator's output (core/prior/procedural.py at 39ff889, the last commit before the split by
+# feature), stored once: fixtures/skin_generator_<seed>_<res>.npz holds its maps, height, melanin and blood and
+# its parameters as JSON. When they were stored the split generator gave the same arrays bit for bit (on this
+# project's AMD EPYC, AVX2); the tolerance below is for another CPU's float rounding, far below any feature.
+FIXTURES = Path(__file__).resolve().parent / "fixtures"
 
 
 # seed 34: stubble, freckles, age spots, marionette lines (wrinkles 1.0); seed 7: no stubble, freckles, 4 moles
 @pytest.mark.parametrize("seed,res", [(34, 96), (7, 64)])
-def test_split_generator_is_bit_identical_to_the_one_file_generator(seed, res):
-    old = _old_generator()
-    template = load_template()
-    a, b = old.generate(seed, res, template), skin.generate(seed, res, template)
-    assert a.params.to_json() == b.params.to_json()
-    for field in ("diffuse", "specular", "normal", "roughness"):
-        x, y = getattr(a.maps, field), getattr(b.maps, field)
-        assert x.dtype == y.dtype and torch.equal(x, y), field
-    for field in ("height", "melanin", "blood"):
-        assert torch.equal(getattr(a, field), getattr(b, field)), field
+def test_split_generator_gives_the_one_file_generators_stored_output(seed, res):
+    ref = np.load(FIXTURES / f"skin_generator_{seed}_{res}.npz")
+    b = skin.generate(seed, res, load_template())
+    assert json.dumps(b.params.to_json(), sort_keys=True) == str(ref["params_json"])
+    got = {f: getattr(b.maps, f) for f in ("diffuse", "specular", "normal", "roughness")}
+    got |= {f: getattr(b, f) for f in ("height", "melanin", "blood")}
+    for field, y in got.items():
+        x = torch.from_numpy(ref[field])
+        assert x.dtype == y.dtype and x.shape == y.shape, field
+        torch.testing.assert_close(y, x, rtol=0, atol=1e-6, msg=field)
 
 
 def test_nothing_shipped_imports_training():

@@ -68,6 +68,8 @@ class CalibrateConfig:
     method: str = "auto"
     min_registered: float = 0.5
     camera_model: str = "SIMPLE_PINHOLE"  # SfM's shared camera; SIMPLE_RADIAL fits k1 and undistorts (sfm.py)
+    # SfM's feature extraction threads (SfmSettings.threads; -1: all cores): with 1 a run repeats to the bit
+    sfm_threads: int = -1
     force: bool = False  # replace a transforms.json that another tool (or the user) wrote
     ict_dir: Path | None = None
 
@@ -320,7 +322,8 @@ def calibrate(cfg: CalibrateConfig, log=print, progress=None, cancel=None) -> di
         need = max(MIN_FRAMES, math.ceil(cfg.min_registered * len(names)))
         try:
             # --focal is for the landmark path: SfM fits its own (sfm.py's docstring says why)
-            res = run_sfm(folder, names, width, height, SfmSettings(camera_model=cfg.camera_model, min_frames=need),
+            res = run_sfm(folder, names, width, height, SfmSettings(camera_model=cfg.camera_model, min_frames=need,
+                                                                  threads=cfg.sfm_threads),
                           progress=progress, cancel=cancel, log=log)
         except SfmUnavailable as e:
             if cfg.method == "sfm":

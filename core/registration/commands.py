@@ -43,7 +43,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     with _StageBars() as bars:
         rep = calibrate(CalibrateConfig(capture=args.capture, landmarks=args.landmarks, focal=args.focal,
                                         method=args.method, camera_model=args.camera_model, force=args.force,
-                                        ict_dir=args.ict_dir),
+                                        ict_dir=args.ict_dir, sfm_threads=args.threads),
                         log=bars.write, progress=lambda st, i, n: bars.update(st, i, n))
     t = rep["timings"]
     how = "by SfM" if rep["method"] == "sfm" else f"from the face landmarks ({rep['sfm']})"
@@ -207,6 +207,9 @@ def add_commands(sub) -> None:
                         "is) or SIMPLE_RADIAL (fits k1, then undistorts the frames; the originals go to "
                         "image_distorted/)")
     k.add_argument("--force", action="store_true", help="replace a transforms.json written by another tool")
+    k.add_argument("--threads", type=int, default=-1,
+                   help="SfM's feature extraction threads (default -1: all cores; 1: a run repeats to the bit, "
+                        "matching and mapping always run on one)")
     k.add_argument("--ict-dir", type=Path, default=None, help="ICT template folder (default: $DORA_ICT_DIR)")
     k.set_defaults(func=_cmd_calibrate)
 
