@@ -19,11 +19,10 @@ import threading
 from .errors import Cancelled, DoraError, Interrupted
 
 COMMAND_MODULES = [
-    "synth",
-    "reconstruct",
+    "job_commands",
+    "reconstruct.command",
     "evaluate",
     "ict_prepare",
-    "prior.import_prior",
     "registration.commands",
 ]
 # The training wing (dora_face.training, outside core: absent from the extension zip): make-dataset,

@@ -15,9 +15,7 @@ lighting.json) with gt/ maps and a contact sheet of all frames
 
 from __future__ import annotations
 
-import argparse
 import math
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -259,37 +257,3 @@ def contact_sheet(images: list[np.ndarray], path: Path, thumb_width: int = 240) 
         r, c = divmod(k, cols)
         sheet[r * th:(r + 1) * th, c * tw:(c + 1) * tw] = np.asarray(im, dtype=np.float32) / 255
     write_image_8bit(path, sheet)
-
-
-# ============================================================================ CLI
-
-
-def _cmd_synth(args: argparse.Namespace) -> int:
-    cfg = SynthConfig(seed=args.seed, views=args.views, width=args.width, height=args.height,
-                      map_resolution=args.map_resolution, noise=args.noise,
-                      write_lighting=not args.no_lighting, backdrop=args.backdrop, torso=args.torso)
-    t0 = time.perf_counter()
-    out = make_synthetic_capture(args.out, cfg, force=args.force)
-    scene = " + backdrop" * cfg.backdrop + " + torso" * cfg.torso
-    print(f"wrote {out} ({cfg.views} views {cfg.width}x{cfg.height}{scene}, {cfg.map_resolution}^2 maps) "
-          f"in {time.perf_counter() - t0:.1f} s")
-    return 0
-
-
-def add_commands(sub) -> None:
-    p = sub.add_parser("synth", help="write a synthetic capture with ground-truth maps",
-                       description="Write a synthetic capture folder (docs/capture_format.md) with gt/ maps.")
-    p.add_argument("out", type=Path, help="output capture folder")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--views", type=int, default=30)
-    p.add_argument("--width", type=int, default=960)
-    p.add_argument("--height", type=int, default=720)
-    p.add_argument("--map-resolution", type=int, default=1024)
-    p.add_argument("--noise", type=float, default=0.01, help="sensor noise std (linear, at full signal)")
-    p.add_argument("--no-lighting", action="store_true", help="omit flash_intensity and sh from lighting.json")
-    p.add_argument("--backdrop", action="store_true",
-                   help="a textured wall around the scene (flash-lit), so SfM finds features; face pixels and masks "
-                        "are unchanged")
-    p.add_argument("--torso", action="store_true", help="a textured torso under the neck")
-    p.add_argument("--force", action="store_true", help="overwrite a non-empty output folder")
-    p.set_defaults(func=_cmd_synth)

@@ -9,8 +9,9 @@ copy.
 
 The prior row says which prior is active and its licence note, read from the
 file's safetensors header (core.prior.header, no torch); a downloaded WildCap
-prior folder can be converted there (`dora import-prior` in a worker thread,
-polled by a modal operator's timer, so torch never runs on the UI thread).
+prior folder can be converted there (core.api.import_prior as a dora_addon/jobs.Job,
+the one background runner: cancellable, torch never on the UI thread; a
+modal operator's timer makes the result the default prior).
 
 The status rows (`status_rows`) are computed without importing torch: the
 versions come from package metadata, CUDA from a probe subprocess on a thread.
@@ -21,14 +22,14 @@ reconstruction needs it.
 from __future__ import annotations
 
 import os
-import threading
 from pathlib import Path
 
 import bpy
 from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 
+from ..core.errors import DoraError
 from ..core.settings import DEMO_PRIOR  # torch-free: the preferences stay light
-from . import ROOT_PACKAGE, deps
+from . import ROOT_PACKAGE, deps, jobs
 
 
 class DORA_AddonPreferences(bpy.types.AddonPreferences):
@@ -71,10 +72,13 @@ class DORA_AddonPreferences(bpy.types.AddonPreferences):
             col.label(text=line)
         job = _IMPORT["job"]
         if job is not None and not job.finished:
-            col.progress(factor=job.progress, text=f"converting: {job.message}")
+            p = job.last_progress
+            row = col.row()
+            row.progress(factor=p.fraction if p else 0.0, text=f"converting: {p.message if p else 'starting'}")
+            row.operator("dora.cancel_job", text="", icon="CANCEL")
         else:
             if job is not None:
-                col.label(text=job.message, icon="CHECKMARK" if job.error is None else "ERROR")
+                col.label(text=job.message, icon="CHECKMARK" if job.state == "done" else "ERROR")
             col.operator("dora.import_prior", icon="IMPORT")
         row = col.row()
         row.prop(self, "device")
@@ -250,33 +254,18 @@ def _wrap(text: str, width: int) -> list[str]:
     return lines + ([cur] if cur else [])
 
 
-class ImportJob:
-    """`dora import-prior SRC --out OUT` in a daemon thread; progress, message and error for the UI."""
+def import_prior_job(src: Path, out: Path) -> jobs.Job:
+    """`dora import-prior SRC --out OUT` (core.api.import_prior) on the one background runner (dora_addon/jobs.py):
+    its progress on the job's bar, cancellable like every job; the operator makes the result the default."""
+    def work(progress, cancel):
+        from ..core import api
 
-    def __init__(self, src: Path, out: Path):
-        self.src, self.out = src, out
-        self.progress, self.message, self.error = 0.0, "starting", None
-        self.finished = False
-        self.thread = threading.Thread(target=self._run, name="dora-import-prior", daemon=True)
+        return api.import_prior(api.ImportPriorConfig(src, out), progress, cancel).path
 
-    def start(self) -> "ImportJob":
-        self.thread.start()
-        return self
+    def done(job, path):
+        job.message = f"converted to {path}"
 
-    def _run(self) -> None:
-        try:
-            from ..core.prior.import_prior import import_prior
-
-            def progress(stage: str, frac: float) -> None:
-                self.progress, self.message = frac, stage
-
-            import_prior(self.src, self.out, progress=progress)
-            self.message = f"converted to {self.out}"
-        except Exception as e:  # DoraError: the user's one-line message; anything else: shown, not raised
-            self.error = str(e)
-            self.message = f"conversion failed: {e}"
-        finally:
-            self.finished = True
+    return jobs.Job("Convert Prior", work, on_done=done)
 
 
 _IMPORT: dict = {"job": None}
@@ -294,8 +283,7 @@ class DORA_OT_import_prior(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        job = _IMPORT["job"]
-        return deps.torch_available() and (job is None or job.finished)
+        return deps.torch_available() and not jobs.is_running()
 
     def invoke(self, context, event):
         context.window_manager.fileselect_add(self)
@@ -306,7 +294,11 @@ class DORA_OT_import_prior(bpy.types.Operator):
         if not (src / "config.json").is_file() or not (src / "ckpt.pth").is_file():
             self.report({"ERROR"}, f"{src}: needs config.json and ckpt.pth (the folder from WildCap's ENV.md link)")
             return {"CANCELLED"}
-        _IMPORT["job"] = ImportJob(src, src.parent / f"{src.name}.safetensors").start()
+        try:
+            _IMPORT["job"] = jobs.start(import_prior_job(src, src.parent / f"{src.name}.safetensors"))
+        except DoraError as e:  # another job is running
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
         self._timer = context.window_manager.event_timer_add(0.5, window=context.window)
         context.window_manager.modal_handler_add(self)
         return {"RUNNING_MODAL"}
@@ -320,10 +312,10 @@ class DORA_OT_import_prior(bpy.types.Operator):
         if not job.finished:
             return {"PASS_THROUGH"}
         context.window_manager.event_timer_remove(self._timer)
-        if job.error is not None:
-            self.report({"ERROR"}, job.error)
+        if job.state != "done":
+            self.report({"ERROR"} if job.state == "failed" else {"INFO"}, job.message)
             return {"CANCELLED"}
-        get_prefs(context).prior = str(job.out)
+        get_prefs(context).prior = str(job.result)
         self.report({"INFO"}, job.message)
         return {"FINISHED"}
 

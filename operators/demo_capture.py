@@ -20,18 +20,16 @@ def synth_work(out: Path, ict: Path | None, views: int, width: int, height: int,
     def work(progress, cancel):
         import shutil
 
-        from ..core.api import Progress
-        from ..core.mesh import load_template
-        from ..core.synth import SynthConfig, make_synthetic_capture
+        from ..core import api
+        from ..core.synth import SynthConfig
 
-        def show(i, n, msg):  # progress() raises Cancelled after Cancel: the work stops at the next stage
-            progress(Progress(stage="demo capture", step=i, total=n, message=msg))
+        def show(p):  # progress() raises Cancelled after Cancel: the work stops at the next stage
+            progress(api.Progress(stage="demo capture", step=p.step, total=p.total, message=p.message))
 
-        template = load_template(ict)
         cfg = SynthConfig(seed=seed, views=views, width=width, height=height, map_resolution=map_resolution)
         created = not out.exists()
         try:
-            return make_synthetic_capture(out, cfg, template=template, force=force, progress=show)
+            return api.synth(api.SynthJobConfig(out, cfg, force=force, ict_dir=ict), show, cancel).out
         except BaseException:
             if created:  # a half-written folder of ours (no transforms.json yet): remove it
                 shutil.rmtree(out, ignore_errors=True)

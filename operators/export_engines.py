@@ -30,45 +30,9 @@ from pathlib import Path
 import bpy
 
 from ..core.errors import DoraError
+from ..dora_addon.builders.materials import dora_material, engine_copy
 from ._common import core_error
 from ._glb import patch_glb_specular
-PRINCIPLED = "DoRA Principled"
-SPEC_MAPPING = "DoRA specular mapping"
-
-
-def _dora_material(obj):
-    for slot in obj.material_slots:
-        m = slot.material
-        if m is not None and m.use_nodes and PRINCIPLED in m.node_tree.nodes:
-            return m
-    return None
-
-
-def _engine_copy(mat) -> tuple[bpy.types.Material, float]:
-    """A copy of `mat` that the exporter maps correctly; returns it and k (Specular IOR Level per unit of s)."""
-    m = mat.copy()
-    nt = m.node_tree
-    bsdf = nt.nodes[PRINCIPLED]
-    sock = bsdf.inputs["Specular IOR Level"]
-    if not sock.is_linked:
-        raise DoraError(f"{mat.name}: Specular IOR Level has no map. Fix: Build Material from a folder of maps.")
-    src = sock.links[0].from_node
-    k = 1.0
-    if src.bl_idname == "ShaderNodeMath":  # our "DoRA specular mapping": L = k * s
-        if src.operation != "MULTIPLY" or not src.inputs[0].is_linked:
-            raise DoraError(f"{mat.name}: the specular mapping node was edited (not a multiply of the map). "
-                            "Fix: Build Material again.")
-        k = float(src.inputs[1].default_value)
-        src = src.inputs[0].links[0].from_node
-    if src.bl_idname != "ShaderNodeTexImage" or src.image is None:
-        raise DoraError(f"{mat.name}: Specular IOR Level is not fed by the specular map image. "
-                        "Fix: Build Material again.")
-    sep = nt.nodes.new("ShaderNodeSeparateColor")
-    sep.name = "DoRA glTF specular channel"
-    nt.links.new(src.outputs["Color"], sep.inputs["Color"])
-    nt.links.new(sep.outputs["Red"], sock)  # the exporter writes the linked channel into the texture's alpha
-    bsdf.inputs["Specular Tint"].default_value = (1.0, 1.0, 1.0, 1.0)
-    return m, k
 
 
 def export_for_engines(context, obj, filepath: str | Path) -> dict:
@@ -76,12 +40,12 @@ def export_for_engines(context, obj, filepath: str | Path) -> dict:
     path = Path(bpy.path.abspath(str(filepath)))
     if path.suffix.lower() != ".glb":
         path = path.with_suffix(".glb")
-    mat = _dora_material(obj)
+    mat = dora_material(obj)
     if mat is None:
         raise DoraError(f"{obj.name} has no DoRA material. Fix: Reconstruct Appearance or Build Material first.")
     if not path.parent.is_dir():
         raise DoraError(f"{path.parent}: the folder does not exist. Fix: choose an existing folder.")
-    copy, k = _engine_copy(mat)
+    copy, k = engine_copy(mat)
     name = mat.name  # the glTF material keeps the user's name: the copy takes it for the export
     mat.name = name + " (kept)"
     copy.name = name

@@ -14,15 +14,16 @@ JOB_NAME = "New Capture"
 
 
 def capture_work(video, out, ict_dir, count: int, flash: float | None, force: bool):
-    """The worker's callable (off the main thread, no bpy): the core's capture_from_video with these settings."""
+    """The worker's callable (off the main thread, no bpy): core.api.capture with these settings."""
 
     def work(progress, cancel):
-        from ..core.registration.pipeline import CaptureConfig, capture_from_video
+        from ..core import api
+        from ..core.registration.pipeline import CaptureConfig
 
         cfg = CaptureConfig(video=video, out=out, count=count, flash=flash, force=force, ict_dir=ict_dir)
         # progress: jobs' callback, which raises Cancelled once Cancel is pressed (checked at every frame, landmark
         # detection and bundle-adjustment iteration; the template fit itself, seconds, runs to its end)
-        return capture_from_video(cfg, progress=progress, cancel=cancel, log=lambda m: print(f"DoRA: {m}"))
+        return api.capture(cfg, progress, cancel, log=lambda m: print(f"DoRA: {m}")).report
 
     return work
 

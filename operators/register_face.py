@@ -15,8 +15,9 @@ def register_work(capture_dir, ict_dir, ipd_mm: float | None, keep_scale: bool):
     """The worker's callable (off the main thread, no bpy): `dora register` with these settings."""
 
     def work(progress, cancel):
+        from ..core import api
         from ..core.errors import Cancelled
-        from ..core.registration.register import RegisterConfig, check_capture_frames, register
+        from ..core.registration.register import RegisterConfig, check_capture_frames
 
         check_capture_frames(capture_dir)
 
@@ -26,11 +27,11 @@ def register_work(capture_dir, ict_dir, ipd_mm: float | None, keep_scale: bool):
             if cancel.is_set():  # between stages and frames; the fit itself (seconds) is not interrupted
                 raise Cancelled("Register Face")
 
-        def show(stage, i, n):  # the refinement's rounds and the masks' frames
-            progress(Progress(stage="register face", step=i, total=n, message=stage))
+        def show(p):  # the refinement's rounds and the masks' frames
+            progress(Progress(stage="register face", step=p.step, total=p.total, message=p.stage))
 
-        return register(RegisterConfig(capture=capture_dir, ict_dir=ict_dir, ipd_mm=ipd_mm, keep_scale=keep_scale),
-                        log=log, progress=show, cancel=cancel)
+        return api.register(RegisterConfig(capture=capture_dir, ict_dir=ict_dir, ipd_mm=ipd_mm, keep_scale=keep_scale),
+                            show, cancel, log=log).report
 
     return work
 

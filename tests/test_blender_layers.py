@@ -56,6 +56,16 @@ def test_imports_point_down_only():
     assert {"cameras", "meshes", "materials", "worlds", "lights", "renders", "importer"} <= builders
 
 
+def test_operators_leave_node_building_to_the_builders():
+    """Every material, world and node graph is built in dora_addon/builders (Export for Engines included)."""
+    bad = [f"{p.relative_to(bs.REPO)}:{i}" for folder in ("operators", "panels")
+           for p in sorted((bs.REPO / folder).rglob("*.py"))
+           for i, line in enumerate(p.read_text().splitlines(), 1) if "nodes.new(" in line or "links.new(" in line]
+    assert bad == []
+    src = (bs.REPO / "dora_addon" / "builders" / "materials.py").read_text()
+    assert "def engine_copy(" in src and "ShaderNodeSeparateColor" in src
+
+
 # ----------------------------------------------------------------------------- the CUDA probe
 
 

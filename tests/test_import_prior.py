@@ -355,16 +355,22 @@ def child_preferences_show_and_convert(src: str, converted: str) -> dict:
     import bpy
 
     import dora_face
-    from dora_face.dora_addon import preferences
+    from dora_face.dora_addon import jobs, preferences
 
     dora_face.register()
     try:
         r = {"operator": hasattr(bpy.types, "DORA_OT_import_prior"), "demo": preferences.prior_info(""),
              "converted": preferences.prior_info(converted),
              "missing": preferences.prior_info("/nonexistent/p.safetensors")}
-        job = preferences.ImportJob(Path(src), Path(src).parent / "bg.safetensors").start()
-        job.thread.join(120)
-        r["job"] = [job.finished, job.error, job.progress, (Path(src).parent / "bg.safetensors").is_file()]
+        out = Path(src).parent / "bg.safetensors"
+        job = jobs.start(preferences.import_prior_job(Path(src), out), interactive=False)  # the one runner
+        job.wait(120)
+        r["job"] = [job.state, job.message, job.last_progress.fraction, out.is_file()]
+        # cancellable like every job: cancelled at its first report, before anything is written
+        job = preferences.import_prior_job(Path(src), Path(src).parent / "never.safetensors")
+        job.cancel()
+        jobs.start(job, interactive=False).wait(120)
+        r["cancelled"] = [job.state, (Path(src).parent / "never.safetensors").exists()]
         return r
     finally:
         dora_face.unregister()
@@ -387,7 +393,8 @@ def test_blender_preferences_show_the_active_prior_and_convert_in_the_background
     assert ok and "k-diffusion image_v1" in summary and "1024^2" in summary and "GauFace" in licence
     assert r["demo"][0] and "demo prior" in r["demo"][1]
     assert not r["missing"][0] and "not found" in r["missing"][1]
-    assert r["job"] == [True, None, 1.0, True]
+    assert r["job"] == ["done", f"converted to {src.parent / 'bg.safetensors'}", 1.0, True]
+    assert r["cancelled"] == ["cancelled", False]
 
 
 def test_checkpointing_and_bf16_weights_keep_the_dps_gradient(K, tmp_path):

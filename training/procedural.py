@@ -31,8 +31,11 @@ __all__ = ["write_dataset", "make_dataset", "contact_sheet", "closeups", "write_
 
 
 def write_dataset(out_dir: str | Path, n: int, resolution: int = 1024, seed: int = 0, force: bool = False,
-                  template: Template | None = None, progress: bool = True, variant: str = "demo") -> list[Path]:
+                  template: Template | None = None, progress: bool = True, variant: str = "demo",
+                  on_subject=None) -> list[Path]:
     """Write `n` subjects as scan folders `out_dir/subject_000/` .. and `out_dir/dataset.json`; returns the folders.
+    on_subject(k, n) before subject k (core.api.make_dataset's progress); raising from it (Cancelled) stops the
+    run there, leaving the subjects before k whole.
 
     Each folder holds the contract's 16-bit PNG maps (diffuse_albedo, specular_albedo,
     normal, roughness) and params.json (the sampled parameters); subject k uses
@@ -68,6 +71,8 @@ def write_dataset(out_dir: str | Path, n: int, resolution: int = 1024, seed: int
     width = max(3, len(str(n - 1)))
     folders = []
     for k in tqdm(range(n), desc="procedural subjects", unit="subject", disable=not progress):
+        if on_subject is not None:
+            on_subject(k, n)
         folder = out / f"subject_{k:0{width}d}"
         tmp = out / f".{folder.name}.tmp"
         if tmp.exists():

@@ -14,7 +14,6 @@ describes itself, taken by `--prior`, batch.py and the Blender preferences.
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import pickle
@@ -24,7 +23,7 @@ from typing import Any, Callable
 import torch
 
 from ..errors import DoraError, SettingsError
-from .wildcap import ImportedPrior, ImportedPriorConfig, config_from_kdiffusion, load_strict
+from .wildcap import ImportedPrior, config_from_kdiffusion, load_strict
 
 ProgressFn = Callable[[str, float], None]
 
@@ -117,41 +116,3 @@ def _plain(v: Any) -> Any:
     if torch.is_tensor(v) and v.numel() == 1:
         return v.item()
     return v if isinstance(v, (int, float, str, type(None))) else str(v)
-
-
-# ----------------------------------------------------------------------------- CLI
-
-
-def _cmd_import(args: argparse.Namespace) -> int:
-    from .checkpoint import read_metadata
-
-    def progress(stage: str, frac: float) -> None:
-        print(f"[{frac * 100:3.0f} %] {stage}", flush=True)
-
-    out = import_prior(args.src, args.out, map_resolution=args.map_resolution, window=args.window,
-                       normal_flip_y=args.normal_flip_y, progress=progress)
-    info = read_metadata(out)
-    c: ImportedPriorConfig = info["config"]
-    m = c.model
-    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB): k-diffusion {m['type']}, channels {m['channels']}, "
-          f"depths {m['depths']}, condition {c.cond} (L={c.pe_octaves}), maps {c.map_resolution}^2, window "
-          f"{c.window}^2, {info['training'].get('parameters', 0):,} parameters")
-    print(f"licence: {c.licence}")
-    return 0
-
-
-def add_commands(sub) -> None:
-    p = sub.add_parser("import-prior", help="convert a downloaded WildCap prior (config.json + ckpt.pth) once",
-                       description="Convert WildCap's published k-diffusion image_v1 prior into a self-describing "
-                                   "safetensors checkpoint for --prior (docs/prior.md, 'Imported priors'). "
-                                   "ckpt.pth is read with weights_only=True: nothing in it is executed.")
-    p.add_argument("src", type=Path, help="the downloaded folder with config.json and ckpt.pth")
-    p.add_argument("--out", type=Path, required=True, help="the checkpoint to write (.safetensors)")
-    p.add_argument("--map-resolution", type=int, default=1024,
-                   help="map resolution N the prior is for (WildCap: 4096 // uv_ds, uv_ds = 4: 1024)")
-    p.add_argument("--window", type=int, default=None,
-                   help="its native sampling window (default 3/4 of N: WildCap's 768^2 crop at 1K)")
-    p.add_argument("--normal-flip-y", action="store_true",
-                   help="the prior's tangent-space normal y points along -v (DirectX); default +v (OpenGL)")
-    p.set_defaults(func=_cmd_import)
-

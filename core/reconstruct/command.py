@@ -1,15 +1,15 @@
-"""`dora reconstruct`: the command line over core.api.reconstruct; its options are generated from
-core/settings.py's ReconstructConfig fields."""
+"""`dora reconstruct`: the command line over core.api.reconstruct (the one job contract); its options are
+generated from core/settings.py's ReconstructConfig fields. Outside the engine's package __init__ (core/cli.py
+loads it by name), so that this front end may import core.api, which imports the engine."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
+from .. import api
 from ..results import Progress, ReconstructResult
-from ..settings import ReconstructConfig
-from .pipeline import reconstruct
-from ..settings import add_config_arguments, config_from_args
+from ..settings import ReconstructConfig, add_config_arguments, config_from_args
 
 
 class ConsoleProgress:
@@ -40,7 +40,7 @@ def run_in_console(cfg: ReconstructConfig) -> ReconstructResult:
     """core.api.reconstruct with a console progress display, then a one-line summary."""
     show = ConsoleProgress(cfg.method)
     try:
-        res = reconstruct(cfg, show)
+        res = api.reconstruct(cfg, show)
     finally:
         show.close()
     print(summary(res))

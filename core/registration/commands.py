@@ -38,13 +38,14 @@ def _cmd_frames(args: argparse.Namespace) -> int:
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
-    from .calibrate import CalibrateConfig, calibrate
+    from .. import api
+    from .calibrate import CalibrateConfig
 
     with _StageBars() as bars:
-        rep = calibrate(CalibrateConfig(capture=args.capture, landmarks=args.landmarks, focal=args.focal,
-                                        method=args.method, camera_model=args.camera_model, force=args.force,
-                                        ict_dir=args.ict_dir, sfm_threads=args.threads),
-                        log=bars.write, progress=lambda st, i, n: bars.update(st, i, n))
+        rep = api.cameras(CalibrateConfig(capture=args.capture, landmarks=args.landmarks, focal=args.focal,
+                                          method=args.method, camera_model=args.camera_model, force=args.force,
+                                          ict_dir=args.ict_dir, sfm_threads=args.threads),
+                          bars.progress, log=bars.write).report
     t = rep["timings"]
     how = "by SfM" if rep["method"] == "sfm" else f"from the face landmarks ({rep['sfm']})"
     print(f"wrote {args.capture / 'transforms.json'}: {rep['frames_posed']}/{rep['frames']} frames posed {how}, "
@@ -59,12 +60,13 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def _cmd_capture(args: argparse.Namespace) -> int:
-    from .pipeline import CaptureConfig, capture_from_video
+    from .. import api
+    from .pipeline import CaptureConfig
 
     cfg = CaptureConfig(video=args.video, out=args.out, count=args.count, force=args.force, flash=args.flash,
                         focal=args.focal, ipd_mm=args.ipd, ict_dir=args.ict_dir)
     with _StageBars() as bars:
-        rep = capture_from_video(cfg, progress=lambda p: bars.update(p.stage, p.step, p.total), log=bars.write)
+        rep = api.capture(cfg, bars.progress, log=bars.write).report
     t = rep["timings"]
     how = "by SfM" if rep["cameras"] == "sfm" else "from the face landmarks"
     print(f"wrote {args.out}: {rep['frames_kept']} frames of {rep['video_frames']}, {rep['frames_posed']} posed {how} "
@@ -98,6 +100,10 @@ class _StageBars:
             self.bar.n = i
             self.bar.refresh()
 
+    def progress(self, p) -> None:
+        """A job's progress (core.api's contract: a core.results.Progress) as the bars."""
+        self.update(p.stage, p.step, p.total)
+
     def write(self, msg: str) -> None:
         from tqdm import tqdm
 
@@ -116,14 +122,15 @@ class _StageBars:
 
 
 def _cmd_register(args: argparse.Namespace) -> int:
-    from .register import RegisterConfig, check_capture_frames, register
+    from .. import api
+    from .register import RegisterConfig, check_capture_frames
 
     check_capture_frames(args.capture)
     cfg = RegisterConfig(capture=args.capture, landmarks=args.landmarks, ipd_mm=args.ipd, keep_scale=args.keep_scale,
                          masks=not args.no_masks, refine=not args.no_refine, identity_weight=args.identity_weight,
                          ict_dir=args.ict_dir)
     with _StageBars() as bars:
-        rep = register(cfg, log=bars.write, progress=bars.update)
+        rep = api.register(cfg, bars.progress, log=bars.write).report
     t = rep["timings"]
     print(f"registered {args.capture / 'mesh.obj'}: {rep['frames'] - len(rep['frames_without_face'])}/{rep['frames']} "
           f"frames with a face, {rep['frames_used']} used (face within 45 deg), {rep['observations_used']} landmark "

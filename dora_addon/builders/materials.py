@@ -41,6 +41,8 @@ MAP_ROLES = {role: (MAP_FILES[role][0], cs) for role, cs in COLORSPACES.items()}
 CONFIDENCE = ("confidence", "Non-Color")
 LINEAR_COLORSPACE = "Linear Rec.709"
 OUTPUT_NODE = "Material Output"  # the name tests and users look for
+PRINCIPLED = "DoRA Principled"
+SPEC_MAPPING = "DoRA specular mapping"
 CONFIDENCE_OUTPUT_NODE = "DoRA confidence output"
 
 
@@ -115,7 +117,7 @@ def build_material(obj: bpy.types.Object, maps_dir: str | Path, roughness: float
     out.name = OUTPUT_NODE
     out.location = (600, 0)
     bsdf = nt.nodes.new("ShaderNodeBsdfPrincipled")
-    bsdf.name = bsdf.label = "DoRA Principled"
+    bsdf.name = bsdf.label = PRINCIPLED
     bsdf.location = (250, 0)
     bsdf.distribution = "GGX"  # single-scattering GGX, as the contract's f_pbr
     bsdf.inputs["IOR"].default_value = SPECULAR_IOR
@@ -140,7 +142,7 @@ def build_material(obj: bpy.types.Object, maps_dir: str | Path, roughness: float
     nt.links.new(image_node("diffuse", 300).outputs["Color"], bsdf.inputs["Base Color"])
     spec = image_node("specular", 0)
     scale = nt.nodes.new("ShaderNodeMath")
-    scale.name = "DoRA specular mapping"
+    scale.name = SPEC_MAPPING
     scale.label = "F0 = 0.08 s (IOR 1.5)"
     scale.operation = "MULTIPLY"
     scale.use_clamp = True
@@ -208,3 +210,45 @@ def show_confidence(mat: bpy.types.Material, show: bool) -> bool:
 
 def confidence_shown(mat: bpy.types.Material | None) -> bool:
     return has_confidence(mat) and mat.node_tree.nodes[CONFIDENCE_OUTPUT_NODE].is_active_output
+
+
+# ----------------------------------------------------------------------------- the copy Export for Engines writes
+
+
+def dora_material(obj) -> bpy.types.Material | None:
+    """The first of obj's materials that build_material made (it has our Principled node), if any."""
+    for slot in obj.material_slots:
+        m = slot.material
+        if m is not None and m.use_nodes and PRINCIPLED in m.node_tree.nodes:
+            return m
+    return None
+
+
+# [DoRA specular Image] -> [Separate Color] -Red-> [DoRA Principled] Specular IOR Level
+def engine_copy(mat) -> tuple[bpy.types.Material, float]:
+    """A copy of `mat` that Blender's glTF exporter maps correctly (operators/export_engines.py says why: the
+    exporter writes the linked channel into the specular texture's alpha); returns it and k (Specular IOR Level
+    per unit of s)."""
+    m = mat.copy()
+    nt = m.node_tree
+    bsdf = nt.nodes[PRINCIPLED]
+    sock = bsdf.inputs["Specular IOR Level"]
+    if not sock.is_linked:
+        raise DoraError(f"{mat.name}: Specular IOR Level has no map. Fix: Build Material from a folder of maps.")
+    src = sock.links[0].from_node
+    k = 1.0
+    if src.bl_idname == "ShaderNodeMath":  # our "DoRA specular mapping": L = k * s
+        if src.operation != "MULTIPLY" or not src.inputs[0].is_linked:
+            raise DoraError(f"{mat.name}: the specular mapping node was edited (not a multiply of the map). "
+                            "Fix: Build Material again.")
+        k = float(src.inputs[1].default_value)
+        src = src.inputs[0].links[0].from_node
+    if src.bl_idname != "ShaderNodeTexImage" or src.image is None:
+        raise DoraError(f"{mat.name}: Specular IOR Level is not fed by the specular map image. "
+                        "Fix: Build Material again.")
+    sep = nt.nodes.new("ShaderNodeSeparateColor")
+    sep.name = "DoRA glTF specular channel"
+    nt.links.new(src.outputs["Color"], sep.inputs["Color"])
+    nt.links.new(sep.outputs["Red"], sock)  # the exporter writes the linked channel into the texture's alpha
+    bsdf.inputs["Specular Tint"].default_value = (1.0, 1.0, 1.0, 1.0)
+    return m, k
