@@ -6,6 +6,9 @@
 The face carries the add-on's material built from the true maps, the flash is the add-on's point light at
 each camera (the contract's intensity), and the ambient is one of Blender's studio HDRIs, dimmed. Direct
 light only (max_bounces 0), pixel-centre sampling (filter width 0.01) as the core's rasterizer does.
+"subsurface" (optional: {"weight", "radius": [r, g, b], "scale"}) makes the Principled BSDF's diffuse
+subsurface-scattered (Cycles' random walk; radius x scale is the mean free path per channel in scene units,
+the capture's cm), so the frames show translucent skin, which the contract's model is not.
 Writes linear EXRs named like the frames and exits with os._exit (bpy can hang at interpreter exit).
 """
 
@@ -17,7 +20,8 @@ import sys
 from pathlib import Path
 
 
-def render_all(capture: str, maps: str, out: str, samples: int, hdri: str, strength: float, rotation: float) -> int:
+def render_all(capture: str, maps: str, out: str, samples: int, hdri: str, strength: float, rotation: float,
+               subsurface: dict | None = None) -> int:
     import bpy
 
     from ..core.capture import load_capture
@@ -28,7 +32,13 @@ def render_all(capture: str, maps: str, out: str, samples: int, hdri: str, stren
         bpy.data.objects.remove(ob)
     cap = load_capture(capture, require_ict=False)
     res = importer.import_capture(bpy.context, cap)
-    materials.build_material(res.face, maps, roughness=cap.lighting.roughness)
+    mat = materials.build_material(res.face, maps, roughness=cap.lighting.roughness)
+    if subsurface:
+        bsdf = next(n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeBsdfPrincipled")
+        bsdf.subsurface_method = "RANDOM_WALK"
+        bsdf.inputs["Subsurface Weight"].default_value = float(subsurface["weight"])
+        bsdf.inputs["Subsurface Radius"].default_value = [float(x) for x in subsurface["radius"]]
+        bsdf.inputs["Subsurface Scale"].default_value = float(subsurface["scale"])
     worlds.setup_world(sc, worlds.studio_hdri(hdri), strength=strength, rotation=rotation, up=res.up)
     for fr, cam in zip(cap.frames, res.cameras):
         lights.setup_flash(sc, cam, cap.lighting.flash_intensity)

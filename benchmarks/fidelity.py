@@ -1,9 +1,10 @@
 """`dora bench fidelity`: the out-of-distribution fidelity benchmark (issue 9), the first measure of any change
 to reconstruction. Nothing may be trained or tuned on its subjects (tune on subjects.DEV_SEEDS).
 
-For each subject (subjects.SUBJECT_NAMES: the in-distribution demo subject, then OOD subjects from
-benchmarks/ood_skin.py, one of them rendered by Cycles with an unknown ambient) it makes the capture once
-(cached under --work; truth maps at --map-resolution, default 1024), reconstructs at the defaults with DPS and, unless --no-optimize, with the prior-free
+For each subject (subjects.ALL_SUBJECT_NAMES: the in-distribution demo subject, then OOD subjects of three
+skin families (benchmarks/families.py: ood_skin.py's colorimetric one, skin_biophysical.py, skin_measured.py),
+one rendered by Cycles with an unknown ambient and one by Cycles with subsurface scattering) it makes the
+capture once (cached under --work; truth maps at --map-resolution, default 1024), reconstructs at the defaults with DPS and, unless --no-optimize, with the prior-free
 `--method optimize` (each in its own process, so wall time and peak RSS are its own; results are cached
 too, --rerun redoes them; `--prior CKPT` samples DPS with that prior instead of the shipped one), and prints
 one table, a row per subject and method:
@@ -15,7 +16,11 @@ one table, a row per subject and method:
   the texels the training views observe;
 - chi^2 per observed value on the training views, L_pho / (n sigma^2) (core.evaluate.chi2_of_maps, sigma
   from the capture's known noise);
-- wall time and peak RSS of the reconstruction.
+- wall time and peak RSS of the reconstruction;
+
+and a second table, the round-2 figures (benchmarks/ood_metrics.py: held-out PSNR against the noise-free
+frames, chi^2 on the held-out views, the specular's mean and spread, a relit view under a side light, and
+their references), the Cycles-rendered subjects apart.
 
 It writes fidelity.json and, per row, error pictures into --work/pictures: a held-out frame, its
 re-render, the true maps' re-render and 4x the error; the maps next to the truth.
@@ -30,7 +35,7 @@ import numpy as np
 
 from ..core.errors import SettingsError
 from ..core.fileio import read_json, write_json
-from .subjects import SUBJECT_NAMES, ensure_subject
+from .subjects import ALL_SUBJECT_NAMES, ensure_subject
 
 HOLDOUT = 4
 
@@ -168,7 +173,11 @@ def evaluate_row(work: Path, name: str, method: str, cap_dir: Path, rec_dir: Pat
     ref = truth_reference(cap, cap.gt_dir, true_lt, held, n)
     pics = error_pictures(work, f"{name}_{method}", cap, maps, gt, lighting, true_lt, held[0] if held else train[0])
     refs = map_references(gt, obs, report["settings"])
+    from .ood_metrics import round2_row
+
+    round2 = round2_row(cap, maps, lighting, read_maps(cap.gt_dir), true_lt, train, held, obs)
     return {
+        "family": family_of(name), "round2": round2,
         "subject": name, "method": method, "resolution": n, "steps": report["settings"].get("steps"),
         "views": len(train), "holdout": held,
         "heldout_psnr": m["psnr"], "heldout_ssim": m["ssim"],
@@ -225,12 +234,26 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def family_of(name: str) -> str:
+    """The skin family of a subject (benchmarks/families.py), "(Cycles...)" where Cycles rendered it."""
+    from .families import SSS_SUBJECT, bench_subjects
+    from .subjects import BENCH_SUBJECTS
+
+    if name == "demo":
+        return "in-distribution"
+    if name in SSS_SUBJECT:
+        return f"{SSS_SUBJECT[name][0]} (Cycles, subsurface)"
+    if name in BENCH_SUBJECTS and BENCH_SUBJECTS[name][3] == "cycles":
+        return "colorimetric (Cycles)"
+    return bench_subjects()[name][0]
+
+
 def run(args) -> dict:
     work = Path(args.work)
-    names = [s.strip() for s in args.subjects.split(",")] if args.subjects else list(SUBJECT_NAMES)
+    names = [s.strip() for s in args.subjects.split(",")] if args.subjects else list(ALL_SUBJECT_NAMES)
     for s in names:
-        if s not in SUBJECT_NAMES:
-            raise SettingsError(f"--subjects: unknown subject {s!r}; choose from {', '.join(SUBJECT_NAMES)}.")
+        if s not in ALL_SUBJECT_NAMES:
+            raise SettingsError(f"--subjects: unknown subject {s!r}; choose from {', '.join(ALL_SUBJECT_NAMES)}.")
     n = args.resolution
     if n < 16 or n & (n - 1):
         raise SettingsError(f"--resolution must be a power of two >= 16 (got {n}).")
@@ -257,4 +280,17 @@ def run(args) -> dict:
           f"true maps at N); truth at N/2: held-out PSNR of the true maps at half resolution; specular's level "
           f"only: a constant map at the truth's mean; truth band-limited: the true normals through the run's band "
           f"limit. JSON: {out_json}; pictures: {work / 'pictures'}")
+    from .ood_metrics import format_round2
+
+    model = [r for r in rows if "Cycles" not in r["family"]]
+    cycles = [r for r in rows if "Cycles" in r["family"]]
+    print("\nRound 2 (docs/reconstruction.md, \"The OOD benchmark, round 2\"): the model-rendered subjects")
+    print(format_round2(model))
+    if cycles:
+        print("\nRendered by Cycles (another renderer, an unknown ambient; with subsurface scattering where named): "
+              "the truth's own chi^2 in brackets is the floor")
+        print(format_round2(cycles))
+    print("\nheld-out noise-free: against gt/clean (the truth's frames without noise; n/a where a capture has "
+          "none); relit: a held-out camera's view under a point light 25 cm right and 15 cm up of it, no ambient, "
+          "against the true maps under the same light; truth N/2: the true maps at half resolution")
     return {"rows": rows}

@@ -231,3 +231,33 @@ def test_block_mean_and_specular_stats():
     assert torch.allclose(b[0, :4, :4], x[0, :4, :4].mean().expand(4, 4)) and b.shape == x.shape
     st = specular_stats(torch.linspace(0, 1, 101).reshape(1, 1, 101), np.ones((1, 101), bool))
     assert st["mean"] == pytest.approx(0.5) and st["p5"] == pytest.approx(0.05) and st["p95"] == pytest.approx(0.95)
+
+
+def test_bench_fidelity_knows_every_familys_subjects():
+    from dora_face.benchmarks.fidelity import family_of
+    from dora_face.benchmarks.subjects import ALL_SUBJECT_NAMES, SUBJECT_NAMES
+
+    for name, (family, _, _) in FM.bench_subjects().items():
+        assert name in ALL_SUBJECT_NAMES and family_of(name) == family
+    assert set(SUBJECT_NAMES) <= set(ALL_SUBJECT_NAMES) and len(set(ALL_SUBJECT_NAMES)) == len(ALL_SUBJECT_NAMES)
+    assert "subsurface" in family_of("bio-sss") and family_of("ood-cycles") == "colorimetric (Cycles)"
+    assert family_of("demo") == "in-distribution"
+
+
+def test_a_tiny_subsurface_cycles_render_differs_from_the_opaque_one(tmp_path, template):
+    """Real bpy (a child process): the SSS subject's material scatters under the surface; gt/clean holds the
+    renders before the noise."""
+    from dora_face.benchmarks.subjects import SSS_CYCLES, rerender_with_cycles
+    from dora_face.core.capture import load_capture
+
+    frames = {}
+    for tag, sss in (("opaque", None), ("sss", SSS_CYCLES)):
+        out = FM.make_family_capture(tmp_path / tag, "biophysical", 9204, FM.SSS_SUBJECT["bio-sss"][2], views=1,
+                                     width=64, height=48, map_resolution=64, template=template, clean=False)
+        rerender_with_cycles(out, 0.01, 9204, samples=4, subsurface=sss)
+        cap = load_capture(out)
+        frames[tag] = FM.clean_frame(cap, 0)
+        assert frames[tag] is not None and cap.lighting.sh is None
+    assert cap.meta["dora_synthetic"]["cycles"]["subsurface"] == SSS_CYCLES
+    m = cap.load_mask(0)
+    assert np.abs(frames["sss"] - frames["opaque"])[m].mean() > 0.01
