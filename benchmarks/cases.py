@@ -1,15 +1,16 @@
-"""Running a benchmark case: in a fresh spawned process, so that its peak resident memory (ru_maxrss) is its own,
+"""Running a benchmark case: in a fresh spawned process, so that its peak resident memory (VmHWM: core.resources.peak_rss_bytes) is its own,
 and the best of a few wall times. Used by bench.py, fidelity.py and training/benchmark.py."""
 
 from __future__ import annotations
 
 import multiprocessing as mp
-import resource
 import time
 
 
 def peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    from ..core.resources import peak_rss_bytes
+
+    return peak_rss_bytes() / 1024.0**2
 
 
 def best_time(fn, repeat: int = 3) -> float:

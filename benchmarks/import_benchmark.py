@@ -4,7 +4,7 @@
 One DPS step's denoiser work on one window: forward under bf16 autocast and
 the backward to the input only (weights frozen), with and without
 activation checkpointing, each in a fresh process so that its peak RSS
-(ru_maxrss) is its own. WildCap's real config.json is not public here, so
+(VmHWM) is its own. WildCap's real config.json is not public here, so
 without `--prior` a stand-in with random weights is used:
 
 - `paper256`: image_v1 at the sizes of a 256^2 k-diffusion UNet (this project's `paper`
@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import subprocess
 import sys
 import time
@@ -27,6 +26,7 @@ import time
 import torch
 
 from ..core.maps import uv_grid
+from ..core.resources import peak_rss_bytes
 
 STANDINS = {
     "paper256": {"channels": [128, 256, 256, 512, 512, 512], "depths": [2, 2, 2, 2, 4, 4],
@@ -81,7 +81,7 @@ def run_one(args) -> dict:
     return {"prior": args.prior or args.standin, "size": n, "mode": args.mode, "bf16": bool(args.bf16),
             "checkpointing": bool(args.checkpointing), "params_M": round(prior.n_params() / 1e6, 1),
             "seconds": [round(t, 2) for t in times], "peak_rss_gb": round(
-                resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2, 2), "threads": torch.get_num_threads()}
+                peak_rss_bytes() / 1024**3, 2), "threads": torch.get_num_threads()}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -41,6 +41,29 @@ class TemplateError(DoraError, FileNotFoundError):
     """The ICT face template is missing or broken."""
 
 
+class WriteError(DoraError, OSError):
+    """A file that could not be written: a full disk (ENOSPC, EDQUOT), an I/O error (EIO), a read-only or
+    vanished folder. Names the file and the system's reason in one line. Also an OSError (with its errno), so
+    code that treats a failed write as an OSError (the rasterization cache) still does."""
+
+    def __init__(self, path: str | Path, e: BaseException, message: str | None = None):
+        code = getattr(e, "errno", None)
+        OSError.__init__(self, code, os_reason(e), str(path))
+        self.path = Path(path)
+        self.message = message or f"{path}: could not be written ({os_reason(e)})."
+
+    def __str__(self) -> str:
+        return self.message
+
+
+def os_reason(e: BaseException) -> str:
+    """'No space left on device (ENOSPC)': the system's words and the errno's name, once."""
+    code = getattr(e, "errno", None)
+    text = (e.strerror if isinstance(e, OSError) and e.strerror else str(e)).strip() or type(e).__name__
+    name = errno.errorcode.get(code) if isinstance(code, int) else None
+    return f"{text} ({name})" if name and name not in text else text
+
+
 class Cancelled(DoraError):
     """Raised from a progress callback when the user cancelled a job."""
 
@@ -85,4 +108,4 @@ def os_error(path: str | Path, e: OSError, what: str = "file") -> CaptureError:
         return CaptureError(path, f"is a folder, not {a} {what}.", f"replace it with the {what}, or remove it.")
     if isinstance(e, FileNotFoundError):
         return CaptureError(path, f"the {what} does not exist.", "check the path.")
-    return CaptureError(path, f"cannot read the {what} ({describe(e)}).", "check the disk and the file.")
+    return CaptureError(path, f"cannot read the {what} ({os_reason(e)}).", "check the disk and the file.")

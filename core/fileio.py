@@ -13,6 +13,7 @@ so an interrupted job never leaves a half-written file under a final name.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import tempfile
@@ -21,26 +22,37 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from .errors import CaptureError, DoraError, describe, os_error
+from .errors import CaptureError, DoraError, WriteError, describe, os_error
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".exr", ".tif", ".tiff")
 
 
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
-    """Yield a temporary path next to `path`; rename it to `path` on success."""
+    """Yield a temporary path next to `path`; rename it to `path` on success.
+
+    Any OSError on the way (a full disk, an I/O error, the folder gone) becomes a WriteError naming `path`
+    (still an OSError, with the errno); the temporary file is removed in every case."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix + ".tmp", dir=path.parent)
-    os.close(fd)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix + ".tmp", dir=path.parent)
+        os.close(fd)
+    except OSError as e:
+        raise (e if isinstance(e, WriteError) else WriteError(path, e)) from None
     tmp = Path(tmp)
     try:
         yield tmp
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; final files get the usual permissions
         os.replace(tmp, path)
+    except WriteError:
+        raise
+    except OSError as e:
+        raise WriteError(path, e) from None
     finally:
-        if tmp.exists():
-            tmp.unlink()
+        with contextlib.suppress(OSError):  # an I/O error here must not hide the one above
+            if tmp.exists():
+                tmp.unlink()
 
 
 def _umask() -> int:
@@ -113,7 +125,9 @@ def read_image(path: str | Path) -> np.ndarray:
     except DoraError:
         raise
     except OSError as e:
-        if isinstance(e, (PermissionError, IsADirectoryError, FileNotFoundError)):
+        # the system's errors (permission, EIO from a failing disk) are the disk's, not the file's; decoders
+        # raise OSErrors without an errno ("image file is truncated")
+        if e.errno is not None or isinstance(e, (PermissionError, IsADirectoryError, FileNotFoundError)):
             raise os_error(path, e, "image") from None
         raise _damaged(path, e) from None
     except Exception as e:  # decoder errors of every kind: one clear message
@@ -215,7 +229,23 @@ def write_exr(path: str | Path, image: np.ndarray) -> None:
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     with atomic_path(path) as tmp:
         with OpenEXR.File(header, {name: a}) as f:
-            f.write(str(tmp))
+            try:
+                _exr_write(f, str(tmp))
+            except RuntimeError as e:  # OpenEXR reports a failed write (a full disk) as a RuntimeError
+                raise _exr_os_error(e) from None
+
+
+def _exr_write(f, path: str) -> None:
+    f.write(path)
+
+
+def _exr_os_error(e: RuntimeError) -> OSError:
+    """OpenEXR's RuntimeError ('Failed to write ... No space left on device.') as the OSError it stands for."""
+    text = str(e)
+    for code in (errno.ENOSPC, errno.EDQUOT, errno.EIO, errno.EFBIG, errno.EROFS, errno.EACCES):
+        if os.strerror(code) in text:
+            return OSError(code, os.strerror(code))
+    return OSError(errno.EIO, f"OpenEXR could not write the file: {text}")
 
 
 def write_image_8bit(path: str | Path, image: np.ndarray, quality: int = 92) -> None:

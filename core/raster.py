@@ -17,6 +17,7 @@ Conventions
 from __future__ import annotations
 
 import hashlib
+import io
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -277,17 +278,26 @@ def default_cache_dir(capture_folder: Path | None = None, root: str | Path | Non
     return cache_dir("gbuffers", root)
 
 
+def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    # the archive is built in memory, then written at once: a write that fails (a full disk) leaves no half-built
+    # zipfile behind whose finalizer would try again at exit
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    with open(path, "wb") as f:
+        f.write(buf.getbuffer())
+
+
 def rasterize_views(mesh: Mesh, cameras: list, cache_dir: Path | None = None,
                     progress=None, max_cache_bytes: int | None = None) -> list[GBuffer]:
     """G-buffers for many views, cached on disk (keyed by a hash of mesh and camera) when cache_dir is set.
     After writing new entries the cache is pruned to max_cache_bytes (default cache.DEFAULT_MAX_BYTES), least
     recently used first, never dropping this call's entries."""
     from . import cache
-    from .fileio import atomic_path
 
     mh = _mesh_hash(mesh) if cache_dir is not None else ""
     out = []
     used: set[Path] = set()
+    store = cache.Store(Path(cache_dir), used, "gbuffer_*.npz") if cache_dir is not None else None
     wrote = False
     for i, cam in enumerate(cameras):
         gb = None
@@ -304,14 +314,10 @@ def rasterize_views(mesh: Mesh, cameras: list, cache_dir: Path | None = None,
                     gb = None  # a damaged (or concurrently pruned) cache file is simply rebuilt
         if gb is None:
             gb = rasterize_view(mesh, cam)
-            if path is not None:
-                try:
-                    with atomic_path(path) as tmp:
-                        with open(tmp, "wb") as f:
-                            np.savez(f, **gb.to_arrays())
-                    wrote = True
-                except OSError:
-                    pass  # a full or vanished cache costs speed, never the job
+            if path is not None:  # a full or failing cache costs speed, never the job (cache.Store)
+                arrays = gb.to_arrays()
+                need = sum(a.nbytes for a in arrays.values()) * (len(cameras) - i)  # this job's entries to come
+                wrote |= store.save(path, lambda tmp: _save_npz(tmp, arrays), need)
         out.append(gb)
         if progress is not None:
             progress(i + 1, len(cameras))

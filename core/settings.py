@@ -197,6 +197,8 @@ class ReconstructConfig:
     device: str = _opt("cpu", "torch device", choices=DEVICES)
     threads: int | None = _opt(None, "CPU threads for torch (default: torch's)")
     force: bool = _opt(False, "replace the result files in a non-empty --out")
+    force_memory: bool = _opt(False, "run even where the estimated peak memory exceeds the memory available "
+                                     "(core/resources.py; the run may then be stopped by the system)")
     ict_dir: Path | None = _opt(None, "ICT template folder (default: $DORA_ICT_DIR, else where dora ict-prepare writes)")
     preview_every: int = _opt(5, "steps between live previews (0: none)", cli=False)
     cache_dir: Path | None = _opt(None, "folder for the rasterization cache (default: $DORA_CACHE_DIR, else "

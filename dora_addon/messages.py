@@ -29,6 +29,7 @@ FIELD_LABELS: dict[str, tuple[str, str]] = {
     "views": ("Views", "panel"),
     "seed": ("Seed", "panel"),
     "force": ("Overwrite", "panel"),
+    "force_memory": ("Ignore Memory Estimate", "panel"),
     "device": ("Device", "preferences"),
     "threads": ("CPU Threads", "preferences"),
     "ict_dir": ("ICT Template Folder", "preferences"),

@@ -75,6 +75,9 @@ class DORA_PG_settings(bpy.types.PropertyGroup):
     seed: IntProperty(name="Seed", default=_default("seed"), min=0)
     overwrite: BoolProperty(name="Overwrite", default=True,
                             description="Replace earlier maps in the output folder (the images update in place)")
+    force_memory: BoolProperty(name="Ignore Memory Estimate", default=_default("force_memory"),
+                               description="Run even where the estimated peak memory exceeds the memory "
+                                           "available (the system may then stop Blender)")
 
     hdri: EnumProperty(name="HDRI", default="forest",
                        items=[(n, n.capitalize(), f"Blender's studio HDRI '{n}'") for n in STUDIO_HDRIS]
@@ -100,6 +103,7 @@ class DORA_PG_settings(bpy.types.PropertyGroup):
             device=device,
             threads=threads or None,
             force=self.overwrite,
+            force_memory=self.force_memory,
             ict_dir=ict_dir,
         )
 
@@ -118,6 +122,9 @@ class DORA_PG_job(bpy.types.PropertyGroup):
     loss: FloatProperty(name="Loss", default=-1.0)
     message: StringProperty(name="Message")
     preview_image: StringProperty(name="Preview Image")
+    estimate: StringProperty(name="Estimate", description="Peak memory and time of the last Reconstruct, "
+                                                          "estimated before it started (core/resources.py)")
+    memory_refused: BoolProperty(name="Refused for Memory")
     output_dir: StringProperty(name="Last Output", subtype="DIR_PATH")
 
 

@@ -90,17 +90,44 @@ def apply_result(target_name: str, roughness_default: float = DEFAULT_ROUGHNESS)
     return on_done
 
 
+def check_resources(cfg, state=None):
+    """Before the job starts, on the UI thread and without torch (core/resources.py: transforms.json, mesh.obj and
+    the prior file's header are read, no frame is decoded): the output folder's writer lock (another run into the
+    same folder is refused at once, naming it) and the estimate of peak memory and time, shown in the panel and
+    refused where it exceeds the memory available, unless 'Ignore Memory Estimate' is on."""
+    from ..core import outdir, resources
+
+    busy = outdir.busy(cfg.out)
+    if busy:
+        raise outdir.OutputBusy(busy)
+    try:
+        est = resources.estimate(resources.job_for_config(cfg))
+    except DoraError:
+        return None  # a bad capture or prior: the core reports it, from the worker, in its own words
+    if state is not None:
+        state.estimate = est.line()
+        state.memory_refused = not est.fits and not cfg.force_memory
+    resources.check(est, cfg.force_memory)
+    return est
+
+
 def start_job(context, work=None, wait: bool | None = None) -> jobs.Job:
     """Start a reconstruction for the scene settings (the operator and tests use this)."""
+    from ..core import outdir
+
     s = context.scene.dora
     cfg = build_config(s, preferences.get_prefs(context))
     if s.target is None:
         raise SettingsError("No face object. Fix: Import Capture (or pick the face as Target).")
+    est = check_resources(cfg, getattr(context.window_manager, "dora_job", None))
     interactive = not bpy.app.background
+    outdir.set_holder_name(f"Blender {bpy.app.version_string}, Reconstruct Appearance"
+                           + (f" in {Path(bpy.data.filepath).name}" if bpy.data.filepath else ""))
 
     job = jobs.Job("Reconstruct", work or reconstruct_work(cfg), on_done=apply_result(s.target.name),
                    on_finish=finish_reporter("Reconstruct Appearance", interactive), translate=messages.for_blender)
     job.config = cfg
+    job.estimate = est
     return jobs.start(job, interactive=interactive)
 
 
@@ -136,6 +163,8 @@ class DORA_OT_reconstruct_appearance(bpy.types.Operator):
         except DoraError as e:
             self.report({"ERROR"}, core_error(e))
             return {"CANCELLED"}
+        if job.estimate is not None:  # before the work: what the run will take (also in the panel)
+            self.report({"INFO"}, job.estimate.line())
         return job_answer(self, "Reconstruct Appearance", job, self.wait,
                           f"Reconstruction started; maps go to {job.config.out}")
 

@@ -58,6 +58,11 @@ class DORA_PT_reconstruct(_DoraPanel, bpy.types.Panel):
         col.prop(s, "overwrite")
 
         st = context.window_manager.dora_job
+        if st.estimate:  # the last Reconstruct's estimate (core/resources.py), made before it started
+            col.label(text=st.estimate.removeprefix("estimate: ").capitalize(),
+                      icon="ERROR" if st.memory_refused else "MEMORY")
+        if st.memory_refused or s.force_memory:
+            col.prop(s, "force_memory")
         if jobs.is_running():
             layout.progress(factor=st.factor, text=jobs.progress_text(st))
             layout.operator("dora.cancel_job", icon="CANCEL")

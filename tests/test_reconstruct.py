@@ -1,5 +1,5 @@
 import json
-import resource
+from dora_face.core import resources
 import threading
 
 import numpy as np
@@ -47,7 +47,7 @@ def test_dps_writes_exactly_the_contract_files(tiny_capture_dir, tiny_prior, tmp
     assert set(rep["views"]["train"]).isdisjoint(rep["views"]["holdout"])
     # the report's peak is this process's (the run is in-process): torch's own size at least, and no more than
     # the peak now; the stages are disjoint parts of the run (warm start and refinement are parts of sampling)
-    now_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0**2
+    now_gb = resources.peak_rss_bytes() / 1024.0**3
     assert 0.1 < rep["peak_rss_gb"] <= now_gb, (rep["peak_rss_gb"], now_gb)
     t = rep["timings_s"]
     stages = ("load", "raster", "lighting", "sample", "write")

@@ -15,7 +15,6 @@ one, never a mix, whatever stops the run.
 from __future__ import annotations
 
 import platform
-import resource
 import threading
 import time
 from dataclasses import asdict, dataclass, field
@@ -35,6 +34,7 @@ from ..results import Progress, ProgressFn, ReconstructResult
 from ..settings import (DEFAULT_DPS_STEPS, DEFAULT_OPTIMIZE_STEPS, OUTPUT_FILES, ReconstructConfig, denoiser_batch,
                         resolve_tiling)
 from .baseline import LR, SMOOTHNESS, optimize_maps, quick_fit
+from .. import resources
 from .lighting import estimate_lighting
 from .preview import _diffuse_preview, write_preview
 from . import publish
@@ -69,7 +69,7 @@ class _Clock:
 
 
 def _peak_rss_gb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0**2
+    return resources.peak_rss_bytes() / 1024.0**3
 
 
 def _check_settings(cfg: ReconstructConfig) -> None:
@@ -91,6 +91,12 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
     Cancelled when `cancel` is set; in both cases nothing is left in the output folder but what was there."""
     _check_settings(cfg)
     publish.check_target(cfg.out, cfg.capture, cfg.force, OUTPUT_FILES)
+    # one writer per result folder, from here (or from creating OUT) to the end of publishing (core/outdir.py)
+    with publish.Writer(cfg.out) as writer:
+        return _reconstruct(cfg, writer, progress, cancel)
+
+
+def _reconstruct(cfg: ReconstructConfig, writer, progress, cancel) -> ReconstructResult:
     clock = _Clock()
     emit = progress or (lambda p: None)
 
@@ -113,6 +119,10 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
         resolve_tiling(resolution, device.type, cfg.patch, cfg.pad, prior.config, multiple=_size_multiple(prior),
                        no_overlap=cfg.no_overlap)
     train_idx, held_idx = capture.select_views(cfg.views, cfg.holdout)
+    # peak memory and time, before anything is decoded; refused (one line, what would fit) beyond the machine
+    estimate = resources.check(resources.job_of(cfg, capture, train_idx, resolution, prior, device.type),
+                               cfg.force_memory)
+    report_stage("estimate", estimate.line())
     cache = default_cache_dir(root=cfg.cache_dir)
     # every frame and mask is decoded here, before anything is written: a damaged file fails now
     images = [capture.load_image(i) for i in train_idx]
@@ -165,7 +175,7 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
 
         report_stage("write", f"writing maps to {cfg.out}")
         t = time.perf_counter()
-        staging = publish.prepare(cfg.out)
+        staging = publish.prepare(cfg.out, writer, resources.result_bytes(resolution))
         maps = model_to_maps(x.cpu(), lighting.roughness, getattr(prior, "layout", None))
         write_maps(staging.path, maps)
         write_png(staging.path / "confidence.png", run.confidence.cpu().numpy(), bits=16)
@@ -190,6 +200,7 @@ def reconstruct(cfg: ReconstructConfig, progress: ProgressFn | None = None,
             "step_timings_s": _mean_timings(step_times),
             "timings_s": clock.marks | {"total": clock.elapsed},
             "peak_rss_gb": _peak_rss_gb(),
+            "estimate": estimate.to_json(),
             "peak_cuda_gb": (torch.cuda.max_memory_allocated() / 1024**3) if device.type == "cuda" else None,
             "machine": {"torch": torch.__version__, "threads": torch.get_num_threads(), "device": str(device),
                         "cpu": platform.processor() or platform.machine()},
