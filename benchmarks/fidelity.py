@@ -56,9 +56,9 @@ def _case_reconstruct(q, kwargs: dict):
 
 
 def run_reconstruction(capture: Path, out: Path, method: str, resolution: int, steps: int | None, views: int,
-                       rerun: bool, prior: Path | None = None) -> dict:
+                       rerun: bool, prior: Path | None = None, guidance: str = "dps", seed: int = 0) -> dict:
     """report.json of the reconstruction, made in a spawned process unless a matching one is cached
-    (prior: a checkpoint for DPS; None: the shipped demo prior)."""
+    (prior: a checkpoint for DPS; None: the shipped demo prior; guidance: DPS's, --guidance)."""
     from .cases import run_case
 
     rp = out / "report.json"
@@ -70,10 +70,11 @@ def run_reconstruction(capture: Path, out: Path, method: str, resolution: int, s
         same_code = stamp.is_file() and stamp.read_text().strip() == code
         if same_code and st.get("method") == method and rep.get("resolution") == resolution and \
                 st.get("views") == views and st.get("steps") == (steps or st.get("steps")) and \
+                st.get("guidance", "dps") == guidance and st.get("seed", 0) == seed and \
                 (rep.get("prior") or {}).get("path", "demo") == str(prior or "demo"):
             return rep
     kw = dict(capture=capture, out=out, method=method, resolution=resolution, steps=steps, views=views,
-              holdout=HOLDOUT, force=True, seed=0, preview_every=0, prior=prior)
+              holdout=HOLDOUT, force=True, seed=seed, preview_every=0, prior=prior, guidance=guidance)
     run_case(_case_reconstruct, kw)
     stamp.write_text(code + "\n")
     return read_json(rp)
@@ -257,21 +258,25 @@ def run(args) -> dict:
     n = args.resolution
     if n < 16 or n & (n - 1):
         raise SettingsError(f"--resolution must be a power of two >= 16 (got {n}).")
-    methods = ["dps"] if args.no_optimize else ["dps", "optimize"]
+    guidances = [g.strip() for g in (getattr(args, "guidance", None) or "dps").split(",")]
+    seeds = [int(x) for x in str(getattr(args, "seeds", None) or "0").split(",")]
+    # (row name, method, guidance, seed): DPS's sampler under each guidance and seed, then the prior-free fit
+    methods = [(g if s == 0 else f"{g}-s{s}", "dps", g, s) for g in guidances for s in seeds]
+    methods += [] if args.no_optimize else [("optimize", "optimize", "dps", 0)]
     rows = []
     out_json = Path(args.json) if args.json else work / "fidelity.json"
     for name in names:
         t0 = time.perf_counter()
         cap = ensure_subject(name, work, getattr(args, "map_resolution", None) or 1024, args.views + HOLDOUT)
         print(f"[fidelity] {name}: capture {cap} ({time.perf_counter() - t0:.0f} s)", flush=True)
-        for method in methods:
-            rec = work / "recon" / f"{name}_{method}_{n}_{args.steps or 'default'}_{args.views}"
+        for label, method, guidance, seed in methods:
+            rec = work / "recon" / f"{name}_{label}_{n}_{args.steps or 'default'}_{args.views}"
             t0 = time.perf_counter()
             rep = run_reconstruction(cap, rec, method, n, args.steps, args.views, args.rerun,
-                                     args.prior if method == "dps" else None)
-            row = evaluate_row(work, name, method, cap, rec, rep)
+                                     args.prior if method == "dps" else None, guidance, seed)
+            row = evaluate_row(work, name, label, cap, rec, rep)
             rows.append(row)
-            print(f"[fidelity] {name} {method}: held-out {row['heldout_psnr']:.2f} dB, chi^2 {row['chi2']:.2f} "
+            print(f"[fidelity] {name} {label}: held-out {row['heldout_psnr']:.2f} dB, chi^2 {row['chi2']:.2f} "
                   f"({time.perf_counter() - t0:.0f} s with evaluation)", flush=True)
             write_json(out_json, {"rows": rows})
     print()

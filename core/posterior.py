@@ -46,7 +46,7 @@ from .errors import SettingsError, check_cancel
 from .maps import ModelSpace, get_layout, maps_to_model, model_to_maps, uv_grid
 from .render import Lights, Patch, PatchRenderer, PixelSet
 from .sampling import ddim_step
-from .settings import DEFAULT_ROUGHNESS, DEFAULT_ZETA
+from .settings import DEFAULT_ROUGHNESS, DEFAULT_ZETA, GUIDANCES
 
 
 # ============================================================================ tiling
@@ -233,12 +233,19 @@ class Guide:
     (zeta_t * sigma / taper_sigma) lets the steps shrink with the noise level. 0: no taper (the paper)."""
 
     zeta: float = DEFAULT_ZETA
-    mode: str = "dps"  # "dps" (grad w.r.t. x_t, through the denoiser) | "x0" (grad w.r.t. x0_hat)
+    # "dps" (grad w.r.t. x_t, through the denoiser) | "x0" (grad w.r.t. x0_hat) | "prox" (core/guidance.py: a
+    # proximal data step on x0_hat, the denoiser forward only)
+    mode: str = "dps"
     taper_sigma: float = 0.0
+    prox: Any = None  # core.guidance.Prox for mode "prox" (None: its defaults)
 
     def __post_init__(self):
-        if self.mode not in ("dps", "x0"):
-            raise SettingsError(f"guidance must be 'dps' or 'x0' (got {self.mode!r}).")
+        if self.mode not in GUIDANCES:
+            raise SettingsError(f"guidance must be one of {', '.join(GUIDANCES)} (got {self.mode!r}).")
+        if self.mode == "prox" and self.prox is None:
+            from .guidance import Prox
+
+            self.prox = Prox()
 
     def zeta_at(self, sigma: float) -> float:
         if self.taper_sigma > 0 and sigma < self.taper_sigma:
@@ -333,7 +340,13 @@ def sample_dps(denoiser: Callable, x: torch.Tensor, sigmas: torch.Tensor, extra_
     for i in range(steps):
         sigma, sigma_next = float(sigmas[i]), float(sigmas[i + 1])
         want = x0_every > 0 and (i % x0_every == 0 or i == steps - 1)
-        r = dps_step(denoiser, x, sigma, sigma_next, ctx, guide, want, cancel, extra_args)
+        if guide.mode == "prox":
+            from .guidance import prox_step
+
+            r = prox_step(denoiser, x, sigma, sigma_next, ctx, guide.zeta_at(sigma), guide.prox, want, cancel,
+                          extra_args)
+        else:
+            r = dps_step(denoiser, x, sigma, sigma_next, ctx, guide, want, cancel, extra_args)
         x = r["x"]
         if callback is not None:
             d = r["denoised"]

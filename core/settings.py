@@ -79,7 +79,7 @@ MAP_OUTPUT_FILES = tuple(f for name, (stem, _) in MAP_FILES.items()
 OUTPUT_FILES = MAP_OUTPUT_FILES + ("confidence.png", "lighting.json", "report.json", "preview.png")
 
 METHODS = ("dps", "optimize")
-GUIDANCES = ("dps", "x0")
+GUIDANCES = ("dps", "x0", "prox")
 BLENDS = ("feather", "mean")
 DEVICES = ("cpu", "cuda")
 
@@ -182,7 +182,8 @@ class ReconstructConfig:
     resolution: int | None = _opt(None, "map resolution N (default: the prior's)")
     method: str = _opt("dps", "dps: posterior sampling with the prior; optimize: the prior-free baseline",
                        choices=METHODS)
-    guidance: str = _opt("dps", "dps: gradient through the denoiser; x0: w.r.t. x0_hat only", choices=GUIDANCES)
+    guidance: str = _opt("dps", "dps: gradient through the denoiser; x0: w.r.t. x0_hat only; prox: a proximal data "
+                                "step on x0_hat, the denoiser forward only (core/guidance.py)", choices=GUIDANCES)
     steps: int | None = _opt(None, f"sampling steps (dps, default {DEFAULT_DPS_STEPS} per posterior sample) or "
                                    f"iterations (optimize, default {DEFAULT_OPTIMIZE_STEPS})")
     patch: int | None = _opt(None, "tile size p (default on CPU: 256, N/4 for smaller maps; CUDA: 448)")
@@ -218,6 +219,9 @@ class ReconstructConfig:
     normal_band: float = _opt(DEFAULT_NORMAL_BAND, "low-pass the normal map's detail finer than the frames "
                                                    "resolve: Gaussian std = this x the pixel footprint in texels "
                                                    "(0: keep the prior's detail)")
+    prox_iters: int = _opt(2, "--guidance prox: forward-backward steps of its data step per sampler step")
+    prox_r: float = _opt(1.0, "--guidance prox: the anchor's width r_t = this x sigma_t (0: no anchor)")
+    prox_eta: float = _opt(0.0, "--guidance prox: share of fresh noise in the re-noising (0: DDIM, 1: DAPS')")
     fill_below: float = _opt(DEFAULT_FILL_BELOW, "low-pass the prior's fill where the confidence is below this "
                                                  "(0: off)")
 
@@ -227,7 +231,10 @@ class ReconstructConfig:
         if self.method not in METHODS:
             raise SettingsError(f"--method must be 'dps' or 'optimize' (got {self.method!r}).")
         if self.guidance not in GUIDANCES:
-            raise SettingsError(f"--guidance must be 'dps' or 'x0' (got {self.guidance!r}).")
+            raise SettingsError(f"--guidance must be one of {', '.join(GUIDANCES)} (got {self.guidance!r}).")
+        if self.prox_iters < 1 or not 0.0 <= self.prox_eta <= 1.0:
+            raise SettingsError(f"--prox-iters must be at least 1 and --prox-eta in [0, 1] (got {self.prox_iters}, "
+                                f"{self.prox_eta}).")
         if self.blend not in BLENDS:
             raise SettingsError(f"--blend must be 'feather' or 'mean' (got {self.blend!r}).")
         if self.steps is not None and self.steps < 1:

@@ -62,6 +62,7 @@ class DORA_PG_settings(bpy.types.PropertyGroup):
     guidance: EnumProperty(name="Guidance", default=_default("guidance"), items=[
         ("dps", "Through denoiser", "Gradient through the denoiser (DPS)"),
         ("x0", "x0 only", "Gradient with respect to x0_hat only (cheaper)"),
+        ("prox", "Proximal", "A proximal data step on x0_hat; the denoiser runs forward only (cheaper)"),
     ])
     resolution: IntProperty(name="Resolution", default=0, min=0, soft_max=2048,
                             description="Map resolution N; 0: the prior's")

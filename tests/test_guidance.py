@@ -189,3 +189,36 @@ def test_bad_prox_settings_say_what_is_wrong():
         G.Prox(iters=0)
     with pytest.raises(SettingsError, match="eta"):
         G.Prox(eta=1.5)
+
+
+def test_the_sampler_runs_the_proximal_step_when_the_guide_says_prox(tiny):
+    """sample_dps with Guide(mode="prox") is prox_step step by step (same start, same sigmas: the same map)."""
+    ctx, mu = tiny
+    sigmas = karras_sigmas(4, SIGMA_MIN, 2.0, RHO)
+    x0 = initial_noise((7, 64, 64), float(sigmas[0]), seed=3)
+    prox = G.Prox(iters=2, r=1.0)
+    den = GaussianDenoiser(mu)
+    got = P.sample_dps(den, x0.clone(), sigmas, ctx=ctx, guide=P.Guide(zeta=0.5, mode="prox", prox=prox))
+    assert den.calls and not any(den.calls)  # forward only, every call
+    x = x0.clone()
+    for i in range(len(sigmas) - 1):
+        x = G.prox_step(GaussianDenoiser(mu), x, float(sigmas[i]), float(sigmas[i + 1]), ctx, 0.5, prox)["x"]
+    assert torch.equal(got, x)
+    assert P.Guide(mode="prox").prox == G.Prox()  # its defaults
+    with pytest.raises(SettingsError, match="guidance must be one of"):
+        P.Guide(mode="daps")
+
+
+def test_dora_reconstruct_with_the_proximal_guidance_writes_maps_and_says_so(tiny_capture_dir, tmp_path):
+    import json
+
+    from dora_face.core.cli import main as cli_main
+
+    out = tmp_path / "out"
+    assert cli_main(["reconstruct", str(tiny_capture_dir), "--out", str(out), "--resolution", "64", "--steps", "3",
+                     "--views", "4", "--guidance", "prox", "--prox-iters", "1", "--refine", "0"]) == 0
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["settings"]["guidance"] == "prox" and rep["settings"]["prox_iters"] == 1
+    assert (out / "diffuse_albedo.png").is_file()
+    assert cli_main(["reconstruct", str(tiny_capture_dir), "--out", str(tmp_path / "o2"), "--guidance", "prox",
+                     "--prox-eta", "2"]) == 2  # bad settings: one line, exit 2

@@ -287,7 +287,12 @@ def _run_dps(cfg, prior, px, lights, resolution, roughness, noise, *, emit, cloc
     ctx = P.build_context(px, lights, resolution, p, pad, roughness=roughness, blend=cfg.blend,
                           no_overlap=cfg.no_overlap, batch=batch, bf16=bf16, device=device,
                           layout=layout, space=space)
-    guide = P.Guide(zeta=cfg.zeta, mode=cfg.guidance, taper_sigma=cfg.zeta_taper)
+    prox = None
+    if cfg.guidance == "prox":
+        from ..guidance import Prox
+
+        prox = Prox(iters=cfg.prox_iters, r=cfg.prox_r, eta=cfg.prox_eta, seed=cfg.seed)
+    guide = P.Guide(zeta=cfg.zeta, mode=cfg.guidance, taper_sigma=cfg.zeta_taper, prox=prox)
     noise_var = noise["sigma"] ** 2
     confidence = C.confidence_map(px, resolution).to(device)
     samples = max(1, cfg.posterior_samples)
