@@ -13,16 +13,21 @@ core: online from PyPI (the CPU build of torch from the PyTorch index unless
 nvidia-smi finds a CUDA GPU), or offline from a folder of wheels (`pip
 --no-index --find-links FOLDER`).
 
-How: pip in a subprocess (`sys.executable -m pip install --target ...`) on a
-worker thread; its output lines go to a log the preferences show, and a rough
-progress fraction follows pip's phases. Never on the UI thread; online only when
-Blender's "Allow Online Access" is on (bpy.app.online_access; the caller
-checks). Cancel terminates pip's whole process group. A failure for lack of
-network says so (pip itself then blames "no matching distribution").
+How: pip in a subprocess (`sys.executable -m pip install --target ...`) as the
+exclusive dora_addon/jobs.Job "Install Dependencies" (`InstallJob`): the
+one runner's worker reads pip's output into a log the preferences show and
+reports pip's phases as core Progress (a rough fraction), on the job's bar.
+Never on the UI thread; online only when Blender's "Allow Online Access" is on
+(bpy.app.online_access; the caller checks). Cancel terminates pip's whole
+process group (SIGKILL if it is still there 5 s later) and the job ends
+"cancelled". A failure for lack of network says so (pip itself then blames "no
+matching distribution").
 
 Status: package versions come from importlib.metadata and find_spec, which read
 metadata and never import the package (importing torch takes seconds); CUDA
-availability is probed in a subprocess on a thread (`probe_cuda`).
+availability is probed by a light jobs.Job beside whatever runs (`probe_cuda`:
+a subprocess that imports torch, killed on cancel), its answer applied on the
+main thread.
 """
 
 from __future__ import annotations
@@ -36,11 +41,14 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from . import ROOT_PACKAGE
+from ..core.errors import Cancelled, DoraError
+from ..core.results import Progress
+from . import ROOT_PACKAGE, jobs
 
 # (distribution name, import name, required for reconstruction)
 PACKAGES: list[tuple[str, str, bool]] = [
@@ -180,7 +188,11 @@ def torch_available() -> bool:
 # ----------------------------------------------------------------------------- CUDA probe
 
 _cuda: dict = {"state": "unknown", "detail": ""}  # unknown | probing | yes | no
-_cuda_lock = threading.Lock()
+_probe: jobs.Job | None = None
+PROBE_TIMEOUT = 120.0  # seconds for the subprocess to import torch and ask it
+PROBE_CODE = ("import sys; sys.path.extend(sys.argv[1:]); import torch; "
+              "ok = torch.cuda.is_available(); print('yes' if ok else 'no'); "
+              "print(torch.cuda.get_device_name(0) if ok else 'torch ' + torch.__version__ + ' sees no CUDA device')")
 
 
 def cuda_state() -> tuple[str, str]:
@@ -188,47 +200,101 @@ def cuda_state() -> tuple[str, str]:
 
     Never touches torch: this is called from the preferences' draw and the
     operator's execute, on the UI thread, where even torch.cuda.is_available()
-    on a loaded torch can take seconds (CUDA driver initialisation).
+    on a loaded torch can take seconds (CUDA driver initialisation). Called
+    there, it first drains the probe's job (a queue read, no waiting): headless
+    no timer does, and its answer is applied on this thread.
     """
+    job = _probe
+    if job is not None and not job.finished and threading.get_ident() == job.main_thread_id:
+        job.drain()
     return _cuda["state"], _cuda["detail"]
 
 
-def probe_cuda(on_done=None, force: bool = False) -> None:
-    """Start the one background probe (a thread; a subprocess when torch is not loaded here) unless known."""
-    with _cuda_lock:
-        if _cuda["state"] == "probing" or (_cuda["state"] in ("yes", "no") and not force):
-            return
-        _cuda["state"] = "probing"
+def probe_cuda(on_done: Callable[[], None] | None = None, force: bool = False) -> jobs.Job | None:
+    """Start the CUDA probe, a light jobs.Job beside whatever runs, unless the answer is known (or being found).
 
-    def run():
+    Its worker asks torch when torch is loaded here already (a job ran), else a
+    subprocess that imports it (seconds; killed on cancel). The answer is
+    applied on the main thread (the job's on_done), then `on_done()` runs
+    there. Returns the probe's job (the running one when a probe is under
+    way), or None when the answer is known; headless, a caller may wait() on
+    it (cuda_state() drains it too).
+    """
+    global _probe
+    if _probe is not None and not _probe.finished:
+        return _probe
+    if _cuda["state"] in ("yes", "no") and not force:
+        return None
+    _cuda["state"] = "probing"
+    _probe = jobs.start(_probe_job(on_done), exclusive=False)
+    return _probe
+
+
+def _probe_job(on_done: Callable[[], None] | None) -> jobs.Job:
+    """The probe as a job: its work returns (state, detail); cancel kills its subprocess at once."""
+    running: dict = {}  # the worker's subprocess, for on_cancel
+
+    def ask(cancel) -> tuple[str, str]:
         torch = sys.modules.get("torch")
-        if torch is not None:  # loaded already (a job ran): ask it, on this thread
+        if torch is not None:  # loaded already: ask it, on the worker
             try:
                 ok = bool(torch.cuda.is_available())
-                _cuda.update(state="yes" if ok else "no",
-                             detail=torch.cuda.get_device_name(0) if ok else "torch sees no CUDA device")
+                return ("yes", torch.cuda.get_device_name(0)) if ok else ("no", "torch sees no CUDA device")
             except Exception as e:  # a broken CUDA install
-                _cuda.update(state="no", detail=f"{type(e).__name__}: {e}")
-            if on_done is not None:
-                on_done()
-            return
-        code = ("import sys; sys.path.extend(sys.argv[1:]); import torch; "
-                "ok = torch.cuda.is_available(); print('yes' if ok else 'no'); "
-                "print(torch.cuda.get_device_name(0) if ok else 'torch ' + torch.__version__ + ' sees no CUDA device')")
+                return "no", f"{type(e).__name__}: {e}"
         extra = [p for p in [_added_path] if p]
+        proc = subprocess.Popen([sys.executable, "-c", PROBE_CODE, *extra], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+        running["proc"] = proc
+        if cancel.is_set():  # cancelled while it started: stop() found no process yet
+            proc.kill()
         try:
-            r = subprocess.run([sys.executable, "-c", code, *extra], capture_output=True, text=True, timeout=120)
-            lines = r.stdout.strip().splitlines()
-            if r.returncode == 0 and lines and lines[0] in ("yes", "no"):
-                _cuda.update(state=lines[0], detail=lines[1] if len(lines) > 1 else "")
-            else:
-                _cuda.update(state="no", detail=(r.stderr.strip().splitlines() or ["torch is not importable"])[-1])
-        except Exception as e:
-            _cuda.update(state="no", detail=f"{type(e).__name__}: {e}")
+            out, err = proc.communicate(timeout=PROBE_TIMEOUT)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()
+            return "no", f"importing torch took over {PROBE_TIMEOUT:.0f} s"
+        lines = out.strip().splitlines()
+        if proc.returncode == 0 and lines and lines[0] in ("yes", "no"):
+            return lines[0], lines[1] if len(lines) > 1 else ""
+        return "no", (err.strip().splitlines() or ["torch is not importable"])[-1]
+
+    def work(progress, cancel) -> tuple[str, str]:
+        answer = ask(cancel)
+        if cancel.is_set():  # killed (the subprocess) or asked too late (a loaded torch): no answer
+            raise Cancelled("cancelled")
+        return answer
+
+    def stop(job) -> None:
+        proc = running.get("proc")
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+
+    def done(job, answer) -> None:
+        job.message = f"CUDA {answer[0]}: {answer[1]}"
+        if job is _probe:  # not a probe forget_cuda() replaced
+            _cuda.update(state=answer[0], detail=answer[1])
+
+    def finish(job) -> None:
+        if job is not _probe:
+            return
+        if job.state == "cancelled":  # no answer: the next draw asks again
+            _cuda.update(state="unknown", detail="")
+        elif job.state == "failed":
+            _cuda.update(state="no", detail=job.message)
         if on_done is not None:
             on_done()
 
-    threading.Thread(target=run, name="dora-cuda-probe", daemon=True).start()
+    return jobs.Job("CUDA probe", work, on_done=done, on_finish=finish, on_cancel=stop)
+
+
+def forget_cuda() -> None:
+    """The cached answer is stale (pip changed torch): cancel a running probe; the next draw probes again."""
+    global _probe
+    if _probe is not None and not _probe.finished:
+        _probe.cancel()
+    _probe = None
+    _cuda.update(state="unknown", detail="")
 
 
 # ----------------------------------------------------------------------------- install
@@ -368,133 +434,217 @@ def failure_message(log: list[str], returncode: int | None, cmd: list[str]) -> s
     return last or f"pip exited with code {returncode}"
 
 
-class InstallJob:
-    """pip in a subprocess, watched by a thread; the UI polls `progress`, `log` and `state`."""
+TERM_GRACE = 5.0  # seconds between SIGTERM and SIGKILL for a pip that does not stop
+INSTALL_JOB = "Install Dependencies"
+
+
+class InstallJob(jobs.Job):
+    """pip in a subprocess as the exclusive jobs.Job "Install Dependencies" (so nothing else runs meanwhile).
+
+    Its worker starts pip in a process group of its own and reads pip's output:
+    every line goes to `log` (the preferences show its tail), pip's phases to a
+    core Progress (stage "pip", step/total a rough percentage, message the
+    phase) that the job's bar and the preferences show (`progress`,
+    `message`). Cancel (on_cancel, main thread) sends pip's group SIGTERM at
+    once; the worker sends SIGKILL when pip is still there TERM_GRACE seconds
+    later, then ends "cancelled". A failed pip ends it "failed" with
+    failure_message(). Headless, wait() on it.
+    """
 
     def __init__(self, cmd: list[str] | Callable[[], tuple[list[str], str]]):
+        super().__init__(INSTALL_JOB, self._work, on_done=self._done, on_finish=self._finish,
+                         on_progress=self._progressed, on_cancel=self._terminate)
         # A callable makes the command on the worker thread (it may probe nvidia-smi) and says why.
         self._make_cmd = cmd if callable(cmd) else None
         self.cmd: list[str] = [] if callable(cmd) else cmd
+        # Written by the worker (deque appends are atomic), read by the preferences' draw.
         self.log: collections.deque[str] = collections.deque(maxlen=400)
-        self.state = "pending"  # running | done | failed | cancelled
-        self.progress = 0.0
-        self.message = ""
         self.returncode: int | None = None
         self._proc: subprocess.Popen | None = None
-        self._cancel = threading.Event()
-        self.thread = threading.Thread(target=self._run, name="dora-pip", daemon=True)
+        self._term_at: float | None = None  # when SIGTERM went to pip's group
+        self.file_bound = False  # pip goes on when another .blend file is opened
 
-    def start(self) -> "InstallJob":
-        self.state = "running"
-        self.message = "starting pip"
-        self.thread.start()
-        return self
-
-    def cancel(self) -> None:
-        """Stop pip (and anything it started: build backends) now; the job ends as "cancelled"."""
-        self._cancel.set()
-        proc = self._proc
-        if proc is not None and proc.poll() is None:
-            try:
-                if os.name == "posix":
-                    os.killpg(proc.pid, signal.SIGTERM)
-                else:
-                    proc.terminate()
-            except (ProcessLookupError, PermissionError):
-                pass
-            # A pip that ignores SIGTERM is killed 5 s later.
-            killer = threading.Timer(5.0, self._kill, args=(proc,))
-            killer.daemon = True
-            killer.start()
-
-    @staticmethod
-    def _kill(proc: subprocess.Popen) -> None:
-        if proc.poll() is None:
-            try:
-                if os.name == "posix":
-                    os.killpg(proc.pid, signal.SIGKILL)
-                else:
-                    proc.kill()
-            except (ProcessLookupError, PermissionError):
-                pass
+    # ------------------------------------------------------------------ what the preferences read (main thread)
+    @property
+    def progress(self) -> float:
+        """pip's rough progress in [0, 1], from the last Progress drained."""
+        return self.last_progress.fraction if self.last_progress is not None else 0.0
 
     @property
     def pid(self) -> int | None:
+        """pip's process id (also its process group's on POSIX) once it started."""
         return self._proc.pid if self._proc is not None else None
 
-    @property
-    def finished(self) -> bool:
-        return self.state in ("done", "failed", "cancelled")
+    def _progressed(self, job, p: Progress) -> None:
+        self.message = p.message
 
-    def _run(self) -> None:
-        n_collected = 0
+    def _done(self, job, returncode) -> None:
+        self.message = "dependencies installed"
+
+    def _finish(self, job) -> None:
+        importlib.invalidate_caches()
+        _status_cache["rows"] = None  # show what pip installed
+        if self.state == "done":
+            forget_cuda()  # the cached "no torch" answer is stale now
+
+    # ------------------------------------------------------------------ worker
+    def _work(self, progress, cancel) -> int:
+        def report(fraction: float, message: str) -> None:
+            if not cancel.is_set():  # cancelled: pip is being stopped, the job ends "cancelled" below
+                progress(Progress(stage="pip", step=round(100 * fraction), total=100, message=message))
+
+        report(0.0, "starting pip")
         try:
             if self._make_cmd is not None:
-                self.message = "checking for a CUDA GPU"
+                report(0.0, "checking for a CUDA GPU")
                 self.cmd, why = self._make_cmd()
                 self.log.append(why)
             self.log.append("$ " + " ".join(self.cmd))
-            if self._cancel.is_set():
-                raise InterruptedError("cancelled before pip started")
-            env = dict(os.environ, PYTHONNOUSERSITE="1", PIP_NO_INPUT="1")
-            # Its own process group, so Cancel stops pip's children too.
-            self._proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                          bufsize=1, env=env, start_new_session=(os.name == "posix"))
-            if self._cancel.is_set():  # cancelled while pip was starting
-                self.cancel()
-            for line in self._proc.stdout:
-                line = line.rstrip()
-                if not line:
-                    continue
+            if cancel.is_set():
+                raise Cancelled("cancelled")
+            env = dict(os.environ, PYTHONNOUSERSITE="1", PIP_NO_INPUT="1", PYTHONIOENCODING="utf-8")
+            # Its own process group, so Cancel stops pip's children (build backends) too.
+            self._proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env,
+                                          start_new_session=(os.name == "posix"))
+        except Cancelled:
+            raise Cancelled("cancelled") from None
+        except Exception as e:  # no pip to run (no pip wheel, a command that does not exist): in the log too
+            self.log.append(f"{type(e).__name__}: {e}")
+            self.returncode = -1
+            raise DoraError(failure_message(list(self.log), self.returncode, self.cmd)) from None
+        proc = self._proc
+        try:
+            if cancel.is_set():  # cancelled while pip was starting: on_cancel found no process
+                self._terminate()
+            n_collected, fraction = 0, 0.0
+            for line in _output_lines(proc, lambda: self._escalate(cancel)):
                 self.log.append(line)
                 if line.startswith("Collecting") or line.startswith("Processing"):
                     n_collected += 1
-                    self.progress = min(0.6, 0.05 + 0.03 * n_collected)
-                    self.message = line[:80]
+                    fraction = min(0.6, 0.05 + 0.03 * n_collected)
+                    report(fraction, line[:80])
                 elif line.startswith("Downloading"):
-                    self.message = line[:80]
+                    report(fraction, line[:80])
                 elif line.startswith("Installing collected packages"):
-                    self.progress = 0.8
-                    self.message = "installing"
+                    fraction = 0.8
+                    report(fraction, "installing")
                 elif line.startswith("Successfully installed"):
-                    self.progress = 1.0
-            self.returncode = self._proc.wait()
-            if self._cancel.is_set() and os.name == "posix":
-                try:  # pip's children, if any outlived it
-                    os.killpg(self._proc.pid, signal.SIGKILL)
-                except (ProcessLookupError, PermissionError):
-                    pass
-        except Exception as e:
-            self.log.append(f"{type(e).__name__}: {e}")
-            self.returncode = -1
-        importlib.invalidate_caches()
-        _status_cache["rows"] = None  # show what pip installed
-        if self._cancel.is_set():
-            self.state, self.message = "cancelled", "cancelled"
-        elif self.returncode == 0:
-            self.state, self.progress, self.message = "done", 1.0, "dependencies installed"
-        else:
-            self.state = "failed"
-            self.message = failure_message(list(self.log), self.returncode, self.cmd)
+                    fraction = 1.0
+                    report(fraction, "installed")
+        except Cancelled:  # the progress callback saw the cancel: stop reading, pip is being stopped
+            pass
+        finally:
+            self.returncode = self._reap(proc, cancel)
+        if cancel.is_set():
+            raise Cancelled("cancelled")
+        if self.returncode != 0:
+            raise DoraError(failure_message(list(self.log), self.returncode, self.cmd))
+        return self.returncode
+
+    def _terminate(self, job=None) -> None:
+        """on_cancel (main thread): SIGTERM to pip's process group now (Windows: terminate pip)."""
+        proc = self._proc
+        if proc is None or proc.poll() is not None:
+            return
+        self._term_at = time.monotonic()
+        _signal_group(proc, hard=False)
+
+    def _escalate(self, cancel: threading.Event) -> bool:
+        """(worker, while pip is quiet) SIGKILL a pip that outlived SIGTERM by TERM_GRACE s; True: stop reading."""
+        proc = self._proc
+        if self._term_at is not None and proc.poll() is None and time.monotonic() - self._term_at > TERM_GRACE:
+            _signal_group(proc, hard=True)
+        # Cancelled and pip gone: a child that escaped may hold the pipe open; stop waiting for its end.
+        return cancel.is_set() and proc.poll() is not None
+
+    def _reap(self, proc: subprocess.Popen, cancel: threading.Event) -> int:
+        """(worker) Wait for pip; cancelled, also SIGKILL its group (after the grace) and whatever outlived it."""
+        if proc.poll() is None and not cancel.is_set():  # an error in the loop above: stop pip like a cancel
+            self._terminate()
+        if proc.poll() is None:
+            grace = TERM_GRACE - (time.monotonic() - (self._term_at or time.monotonic()))
+            try:
+                proc.wait(timeout=max(grace, 0.0))
+            except subprocess.TimeoutExpired:
+                _signal_group(proc, hard=True)
+        returncode = proc.wait()
+        if cancel.is_set():
+            _signal_group(proc, hard=True, even_if_exited=True)  # pip's children, if any outlived it
+        if proc.stdout is not None:
+            proc.stdout.close()
+        return returncode
+
+
+def _signal_group(proc: subprocess.Popen, hard: bool, even_if_exited: bool = False) -> None:
+    """SIGTERM (hard: SIGKILL) to pip's process group on POSIX; on Windows terminate pip itself (final there).
+
+    even_if_exited: signal the group although pip has exited (children that outlived it)."""
+    if proc.poll() is not None and not even_if_exited:
+        return
+    try:
+        if os.name == "posix":
+            os.killpg(proc.pid, signal.SIGKILL if hard else signal.SIGTERM)
+        elif proc.poll() is None:
+            proc.terminate()
+    except OSError:  # ProcessLookupError: the group is gone already; PermissionError
+        pass
+
+
+def _output_lines(proc: subprocess.Popen, idle: Callable[[], bool], poll: float = 0.2):
+    """pip's output, line by line, until the pipe ends; `idle()` runs every `poll` s it stays quiet (True: stop).
+
+    POSIX: select() on the pipe, so a cancelled pip that stops writing is still
+    watched (its SIGKILL is due). Windows (no select on pipes): a blocking read;
+    terminate there is final already.
+    """
+    if os.name != "posix":
+        for raw in proc.stdout:
+            line = raw.decode("utf-8", errors="replace").rstrip()
+            if line:
+                yield line
+        return
+    import select
+
+    fd, buf = proc.stdout.fileno(), b""
+    while True:
+        ready, _, _ = select.select([fd], [], [], poll)
+        if not ready:
+            if idle():
+                break
+            continue
+        chunk = os.read(fd, 65536)
+        if not chunk:
+            break
+        buf += chunk
+        *lines, buf = buf.split(b"\n")
+        for raw in lines:
+            line = raw.decode("utf-8", errors="replace").rstrip()
+            if line:
+                yield line
+    line = buf.decode("utf-8", errors="replace").rstrip()
+    if line:
+        yield line
 
 
 _install: InstallJob | None = None
 
 
 def current_install() -> InstallJob | None:
+    """The last install started (running or ended): what the preferences show."""
     return _install
 
 
 def start_install(requirements: list[str] | None = None, torch_cpu_only: bool | None = None,
                   cmd: list[str] | None = None, find_links: Path | None = None,
-                  torch_build: str = "auto") -> InstallJob:
-    """Start an install (one at a time). Online (find_links None) the caller checks bpy.app.online_access first.
+                  torch_build: str = "auto", interactive: bool | None = None) -> InstallJob:
+    """Start an install as the exclusive job (jobs.start raises DoraError while another job runs). Online
+    (find_links None) the caller checks bpy.app.online_access first. Headless, wait() on the job returned.
 
     torch_cpu_only None: decided by torch_build ("auto": CPU unless nvidia-smi finds a GPU, on the worker thread).
     """
     global _install
-    if _install is not None and not _install.finished:
-        raise RuntimeError("an installation is already running")
+    if jobs.is_running():
+        raise DoraError(f"'{jobs.current().name}' is still running: cancel it or wait for it to finish.")
     if cmd is None:
         target = site_packages_dir(create=True)
         if target is None:
@@ -516,14 +666,21 @@ def start_install(requirements: list[str] | None = None, torch_cpu_only: bool | 
                 return pip_command(target, reqs, cpu), why
 
             cmd = make
-    _install = InstallJob(cmd).start()
+    _install = jobs.start(InstallJob(cmd), interactive=interactive)
     return _install
 
 
 def shutdown() -> None:
-    """Stop a running install (unregister): terminate pip and forget the job."""
-    global _install
-    if _install is not None and not _install.finished:
-        _install.cancel()
-        _install.thread.join(timeout=5)
-    _install = None
+    """Unregister: stop a running install (pip's group) and the CUDA probe (its subprocess), forget both.
+
+    jobs.shutdown() has cancelled them already when the add-on unregisters;
+    this also leaves no "probing" answer behind for the next register.
+    """
+    global _install, _probe
+    for job in (_install, _probe):
+        if job is not None and not job.finished:
+            job.cancel()
+            job.thread.join(timeout=TERM_GRACE + 5)
+    if _cuda["state"] == "probing":
+        _cuda.update(state="unknown", detail="")
+    _install = _probe = None

@@ -18,9 +18,19 @@ the main thread drains that queue, either
 
 Cancel sets the event; the worker stops at its next step (the core checks the
 event; the progress callback raises Cancelled too) and the job ends as
-"cancelled", not "failed". A DoraError ends it as "failed" with the core's
-message; any other exception as "failed" with its type and the traceback kept.
-One job at a time.
+"cancelled", not "failed". A job whose worker waits on something that checks no
+event (a subprocess: pip, the CUDA probe) passes `on_cancel`, which cancel()
+calls once on the main thread to stop it at once. A DoraError ends it as
+"failed" with the core's message; any other exception as "failed" with its
+type and the traceback kept.
+
+One exclusive job at a time (reconstruct, capture, register, the dependency
+install ...): `current()`, shown on the panel's bar, cancelled by the Cancel
+button. Beside it, light jobs started with `start(job, exclusive=False)` (the
+CUDA probe): they neither wait for the exclusive one nor block it, never touch
+the panel's bar, and the same timer drains them; headless their caller
+wait()s on them. This module is the Blender side's one runner: the only place
+that creates a thread.
 """
 
 from __future__ import annotations
@@ -44,6 +54,7 @@ class Job:
                  on_done: Callable[["Job", Any], None] | None = None,
                  on_finish: Callable[["Job"], None] | None = None,
                  on_progress: Callable[["Job", Any], None] | None = None,
+                 on_cancel: Callable[["Job"], None] | None = None,
                  translate: Callable[[str], str] | None = None):
         self.name = name
         self.translate = translate  # the core's message as the front end words it (messages.for_blender)
@@ -51,6 +62,9 @@ class Job:
         self.on_done = on_done  # main thread: apply the result (build the material, ...)
         self.on_finish = on_finish  # main thread: after done/cancelled/failed (reports)
         self.on_progress = on_progress
+        self.on_cancel = on_cancel  # main thread, from cancel(): stop what the worker waits on (a subprocess) now
+        self.exclusive = True  # start() sets it: False for a light job beside the exclusive one (no panel bar)
+        self.file_bound = True  # its result belongs to the open .blend: opening another cancels it (interrupt)
         self.cancel_event = threading.Event()
         self.queue: queue.Queue = queue.Queue()
         self.state = "pending"  # running | done | cancelled | failed
@@ -93,7 +107,14 @@ class Job:
         return self.state in ("done", "cancelled", "failed")
 
     def cancel(self) -> None:
+        """Ask the worker to stop; the first call also runs `on_cancel` (main thread) while the job runs."""
+        first = not self.cancel_event.is_set()
         self.cancel_event.set()
+        if first and self.on_cancel is not None and not self.finished:
+            try:
+                self.on_cancel(self)
+            except Exception:  # noqa: BLE001 - the event is set: the worker still stops at its next check
+                traceback.print_exc()
 
     def drain(self) -> bool:
         """Handle everything queued so far; True when the job has finished."""
@@ -148,32 +169,49 @@ class Job:
             self.on_finish(self)
 
 
-# ============================================================================ one job at a time
+# ============================================================================ one exclusive job at a time
 
 _current: Job | None = None
+_side: list[Job] = []  # light jobs beside it (start(..., exclusive=False)), drained by the same tick
 
 
 def current() -> Job | None:
+    """The exclusive job (running or the last one to end): what the panel's bar and Cancel follow."""
     return _current
 
 
 def is_running() -> bool:
+    """Whether the exclusive job runs (a light job beside it does not count)."""
     return _current is not None and not _current.finished
 
 
-def start(job: Job, interactive: bool | None = None) -> Job:
-    """Start the job's worker; interactively also the timer that drains it."""
+def side_jobs() -> list[Job]:
+    """The light jobs still running beside the exclusive one."""
+    return [j for j in _side if not j.finished]
+
+
+def start(job: Job, interactive: bool | None = None, exclusive: bool = True) -> Job:
+    """Start the job's worker; interactively also the timer that drains it.
+
+    exclusive: the one job at a time (refused with a DoraError while another
+    runs), shown on the panel's bar. False: a light job that runs beside it
+    whatever runs (the CUDA probe); it leaves the bar alone.
+    """
     global _current
     import bpy
 
-    if is_running():
+    if exclusive and is_running():
         raise DoraError(f"'{_current.name}' is still running: cancel it or wait for it to finish.")
     if interactive is None:
         interactive = not bpy.app.background
-    _current = job
+    job.exclusive = exclusive
     job.state = "running"
     job.started = time.monotonic()
-    _reset_state(job)
+    if exclusive:
+        _current = job
+        _reset_state(job)
+    else:
+        _side[:] = [*side_jobs(), job]
     job.thread.start()
     if interactive and not bpy.app.timers.is_registered(_tick):
         bpy.app.timers.register(_tick, first_interval=TICK_SECONDS)
@@ -181,6 +219,7 @@ def start(job: Job, interactive: bool | None = None) -> Job:
 
 
 def cancel() -> bool:
+    """Cancel the exclusive job (the panel's Cancel); light jobs are cancelled by whoever started them."""
     if is_running():
         _current.cancel()
         return True
@@ -188,19 +227,18 @@ def cancel() -> bool:
 
 
 def _tick() -> float | None:
-    job = _current
-    if job is None:
-        return None
-    try:
-        done = job.drain()
-    except Exception as e:  # a timer that raises is dropped by Blender: end the job as failed instead
-        traceback.print_exc()
-        job.cancel()
-        job.state, job.message, job.traceback = "failed", f"{type(e).__name__}: {e}", traceback.format_exc()
-        _show_final(job)
-        done = True
+    """The timer: drain the exclusive job and the light ones; it stops once none of them runs."""
+    for job in [j for j in (_current, *_side) if j is not None and not j.finished]:
+        try:
+            job.drain()
+        except Exception as e:  # a timer that raises is dropped by Blender: end the job as failed instead
+            traceback.print_exc()
+            job.cancel()
+            job.state, job.message, job.traceback = "failed", f"{type(e).__name__}: {e}", traceback.format_exc()
+            _show_final(job)
+    _side[:] = side_jobs()  # an on_done above may have started another: it keeps the timer going
     _redraw()
-    return None if done else TICK_SECONDS
+    return TICK_SECONDS if is_running() or _side else None
 
 
 def interrupt(reason: str, timeout: float = 10.0) -> Job | None:
@@ -208,10 +246,11 @@ def interrupt(reason: str, timeout: float = 10.0) -> Job | None:
 
     The worker stops at its next step and leaves no map behind; the result
     (applied to the old file's objects) is dropped. Returns the job, or None
-    when none was running.
+    when none was running, or when the running job belongs to no file
+    (file_bound False: the dependency install) and goes on, as light jobs do.
     """
     job = _current
-    if job is None or job.finished:
+    if job is None or job.finished or not job.file_bound:
         return None
     job.cancel()
     job.thread.join(timeout=timeout)
@@ -223,17 +262,19 @@ def interrupt(reason: str, timeout: float = 10.0) -> Job | None:
 
 
 def shutdown() -> None:
-    """Unregister: cancel a running job, wait briefly for its worker, remove the timer."""
+    """Unregister: cancel the running jobs (light ones too), wait briefly for their workers, remove the timer."""
     global _current
     import bpy
 
-    job = _current
-    if job is not None and not job.finished:
+    running = [j for j in (_current, *_side) if j is not None and not j.finished]
+    for job in running:
         job.cancel()
+    for job in running:
         job.thread.join(timeout=10)
     if bpy.app.timers.is_registered(_tick):
         bpy.app.timers.unregister(_tick)
     _current = None
+    _side.clear()
 
 
 # ============================================================================ showing it (main thread)
@@ -256,9 +297,13 @@ def _reset_state(job: Job) -> None:
 
 # Counted stages whose count is not the bar's (core/reconstruct/pipeline.py: the refinement after sampling).
 OWN_COUNT_STAGES = ("refine",)
+# Stages whose steps are not evenly timed (pip's phases as a percentage, dora_addon/deps.py): no ETA from them.
+NO_ETA_STAGES = ("pip",)
 
 
 def _show_progress(job: Job, p: Any) -> None:
+    if not job.exclusive:  # a light job beside the exclusive one leaves the panel's bar to it
+        return
     preview = getattr(p, "preview", None)
     if preview is not None:
         update_preview_image(preview)
@@ -269,7 +314,7 @@ def _show_progress(job: Job, p: Any) -> None:
     step, total = int(getattr(p, "step", 0) or 0), int(getattr(p, "total", 0) or 0)
     elapsed = float(getattr(p, "elapsed", 0.0) or (time.monotonic() - job.started))
     eta = getattr(p, "eta", None)
-    if eta is None and total and step:
+    if eta is None and total and step and str(getattr(p, "stage", "")) not in NO_ETA_STAGES:
         eta = elapsed / step * (total - step)
     st.stage = str(getattr(p, "stage", ""))
     # stages without steps ("write", "done") keep the sampling's count, and so does the short data-consistency
@@ -287,6 +332,8 @@ def _show_progress(job: Job, p: Any) -> None:
 
 
 def _show_final(job: Job) -> None:
+    if not job.exclusive:
+        return
     st = _wm_state()
     if st is None:
         return

@@ -1,25 +1,14 @@
 """Install Dependencies (online), Install from Folder (offline wheels), Cancel Install, Copy Download Command:
-pip in a subprocess on a thread, into the extension's user site-packages."""
+pip in a subprocess as the exclusive dora_addon/jobs.Job "Install Dependencies" (dora_addon/deps.InstallJob), into
+the extension's user site-packages. The jobs' timer drains it and redraws the preferences; headless the operator
+waits for it."""
 
 from __future__ import annotations
 
 import bpy
 
-from ..dora_addon import deps, preferences
-
-
-def install_tick() -> float | None:
-    """Timer: redraw the preferences while pip runs."""
-    job = deps.current_install()
-    wm = bpy.context.window_manager
-    if wm is not None:
-        for win in wm.windows:
-            for area in win.screen.areas:
-                if area.type == "PREFERENCES":
-                    area.tag_redraw()
-    if job is not None and job.state == "done":
-        deps.probe_cuda(force=True)  # the cached "no torch" answer is stale now
-    return None if job is None or job.finished else 0.5
+from ..core.errors import DoraError
+from ..dora_addon import deps, jobs, preferences
 
 
 class DORA_OT_install_dependencies(bpy.types.Operator):
@@ -30,9 +19,10 @@ class DORA_OT_install_dependencies(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        job = deps.current_install()
-        if job is not None and not job.finished:
-            cls.poll_message_set("pip is already running")
+        job = jobs.current()
+        if jobs.is_running():
+            cls.poll_message_set("pip is already running" if job is deps.current_install()
+                                 else f"'{job.name}' is running")
             return False
         return True
 
@@ -46,18 +36,17 @@ class DORA_OT_install_dependencies(bpy.types.Operator):
 
 
 def _start(op, kwargs) -> set:
+    """Start the install job; headless wait for it and report how it ended, in the UI return at once."""
     try:
         job = deps.start_install(**kwargs)
-    except RuntimeError as e:
+    except (RuntimeError, DoraError) as e:
         op.report({"ERROR"}, str(e))
         return {"CANCELLED"}
     if bpy.app.background:
-        job.thread.join()
-        level = "INFO" if job.state == "done" else ("WARNING" if job.state == "cancelled" else "ERROR")
-        op.report({level}, f"pip {job.state}: {job.message}")
-        return {"FINISHED"} if job.state == "done" else {"CANCELLED"}
-    if not bpy.app.timers.is_registered(install_tick):
-        bpy.app.timers.register(install_tick, first_interval=0.5)
+        state = job.wait()
+        level = "INFO" if state == "done" else ("WARNING" if state == "cancelled" else "ERROR")
+        op.report({level}, f"pip {state}: {job.message}")
+        return {"FINISHED"} if state == "done" else {"CANCELLED"}
     op.report({"INFO"}, "Installing dependencies in the background (see the log in the preferences)")
     return {"FINISHED"}
 
@@ -96,11 +85,11 @@ class DORA_OT_cancel_install(bpy.types.Operator):
     @classmethod
     def poll(cls, context):
         job = deps.current_install()
-        return job is not None and not job.finished
+        return job is not None and job.running
 
     def execute(self, context):
         job = deps.current_install()
-        job.cancel()
+        job.cancel()  # its on_cancel stops pip's process group at once
         self.report({"WARNING"}, "Cancelling the install (pip is stopped)")
         return {"FINISHED"}
 
@@ -122,4 +111,4 @@ class DORA_OT_copy_download_command(bpy.types.Operator):
 
 CLASSES = (DORA_OT_install_dependencies, DORA_OT_install_from_folder, DORA_OT_cancel_install,
            DORA_OT_copy_download_command)
-TIMERS = (install_tick,)
+TIMERS = ()  # the install is drained by jobs._tick (which redraws the preferences too)

@@ -1,8 +1,9 @@
 """Dependencies and the ICT template in real bpy 4.5: the zip bundles the manifest's wheels and Blender installs
-them; torch & co. install offline from a folder of wheels (a real pip --no-index run); a pip failure for lack of
-network says so; Cancel stops the pip subprocess; the CPU build of torch unless nvidia-smi finds a GPU; the
-installed extension imports a capture without the ICT template, names one meaningful folder when the prior needs
-it, prepares it from an ICT-FaceKit download and makes the demo capture."""
+them; torch & co. install offline from a folder of wheels (a real pip --no-index run, the install a jobs.Job); a
+pip failure for lack of network says so; Cancel stops the pip subprocess (its whole process group, SIGKILL when it
+ignores SIGTERM); the CPU build of torch unless nvidia-smi finds a GPU; the installed extension imports a capture
+without the ICT template, names one meaningful folder when the prior needs it, prepares it from an ICT-FaceKit
+download and makes the demo capture."""
 
 from __future__ import annotations
 
@@ -107,7 +108,7 @@ def child_offline_install(folder: str, empty: str) -> dict:
         target = deps.site_packages_dir()
         r["before"] = deps.package_status("dora-tiny", "dora_tiny").found
         job = deps.start_install(requirements=["dora-tiny"], find_links=Path(folder))
-        job.thread.join(timeout=180)
+        job.wait(timeout=180)
         r["cmd"], r["state"], r["message"] = job.cmd, job.state, job.message
         st = deps.package_status("dora-tiny", "dora_tiny")
         r["after"] = [st.found, st.version, str(target) in st.location]
@@ -148,7 +149,7 @@ def child_network_failure(port: int) -> dict:
         # Nothing listens on the port: a connection refused, as without network (the index cannot be reached).
         os.environ.update(PIP_INDEX_URL=f"http://127.0.0.1:{port}/simple", PIP_RETRIES="0", PIP_TIMEOUT="5")
         job = deps.start_install(requirements=["dora-no-such-thing"], torch_cpu_only=False)
-        job.thread.join(timeout=120)
+        job.wait(timeout=120)
         pip_said = next((ln for ln in job.log if "No matching distribution" in ln), "")
         return {"state": job.state, "message": job.message, "pip_said": pip_said}
     finally:
@@ -169,13 +170,45 @@ def test_pip_failing_for_lack_of_network_says_so(tmp_path):
     assert "Install from Folder" in r["message"] and "no matching distribution" not in r["message"].lower()
 
 
+def _group_alive(pgid: int, grace: float = 3.0) -> bool:
+    """Whether a process of the group `pgid` is left `grace` s on (pip leads its own group; a killed child
+    orphaned by pip stays a zombie, which a signal still reaches, until init reaps it)."""
+    import time
+
+    deadline = time.monotonic() + grace
+    while True:
+        try:
+            os.killpg(pgid, 0)
+        except ProcessLookupError:
+            return False
+        if time.monotonic() > deadline:
+            return True
+        time.sleep(0.05)
+
+
+def _pid_alive(pid: int, grace: float = 3.0) -> bool:
+    """Whether process `pid` is there (not a zombie) `grace` s on."""
+    import time
+
+    deadline = time.monotonic() + grace
+    while True:
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        except (FileNotFoundError, ProcessLookupError):
+            return False
+        if state == "Z" or time.monotonic() > deadline:
+            return state != "Z"
+        time.sleep(0.05)
+
+
 def child_cancel() -> dict:
+    import threading
     import time
 
     import bpy
 
     import dora_face
-    from dora_face.dora_addon import deps
+    from dora_face.dora_addon import deps, jobs
 
     dora_face.register()
     srv = socket.socket()
@@ -187,20 +220,25 @@ def child_cancel() -> dict:
         job = deps.start_install(requirements=["dora-slow"], torch_cpu_only=False)
         t0 = time.monotonic()
         while job.pid is None and time.monotonic() - t0 < 30:
+            job.drain()
             time.sleep(0.05)
         time.sleep(3.0)  # pip is up and waiting for the index
-        r = {"running_before": job._proc.poll() is None, "poll": bpy.ops.dora.cancel_install.poll()}
+        r = {"running_before": job._proc.poll() is None, "poll": bpy.ops.dora.cancel_install.poll(),
+             "is_the_job": jobs.current() is job}
         t1 = time.monotonic()
         bpy.ops.dora.cancel_install()
-        job.thread.join(timeout=30)
+        r["final"] = job.wait(timeout=30)
         r["seconds_to_stop"] = time.monotonic() - t1
         r["state"], r["message"], r["returncode"] = job.state, job.message, job.returncode
+        r["bar"] = bpy.context.window_manager.dora_job.state
         try:
             os.kill(job.pid, 0)
             r["pid_alive"] = True
         except ProcessLookupError:
             r["pid_alive"] = False
+        r["group_alive"] = _group_alive(job.pid)
         r["poll_after"] = bpy.ops.dora.cancel_install.poll()
+        r["threads_left"] = [t.name for t in threading.enumerate() if t.name.startswith("dora-")]
         return r
     finally:
         srv.close()
@@ -209,11 +247,59 @@ def child_cancel() -> dict:
 
 def test_cancel_stops_the_pip_subprocess(tmp_path):
     r = bs.run_child(__file__, "child_cancel", tmp_path, timeout=200)
-    assert r["running_before"] and r["poll"]
-    assert r["state"] == "cancelled" and r["message"] == "cancelled"
-    assert r["returncode"] not in (0, None) and r["pid_alive"] is False
+    assert r["running_before"] and r["poll"] and r["is_the_job"]
+    assert r["final"] == "cancelled" and r["state"] == "cancelled" and r["message"] == "cancelled"
+    assert r["bar"] == "CANCELLED"
+    assert r["returncode"] not in (0, None) and r["pid_alive"] is False and r["group_alive"] is False
     assert r["seconds_to_stop"] < 10  # not pip's 120 s timeout
-    assert r["poll_after"] is False
+    assert r["poll_after"] is False and r["threads_left"] == []
+
+
+# A "pip" that ignores SIGTERM and has a child that ignores it too: Cancel must SIGKILL the group 5 s later.
+STUBBORN = ("import signal, subprocess, sys, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); "
+            "child = subprocess.Popen([sys.executable, '-c', 'import signal, time; "
+            "signal.signal(signal.SIGTERM, signal.SIG_IGN); time.sleep(600)']); "
+            "print('Collecting stubborn', flush=True); print('CHILD', child.pid, flush=True); time.sleep(600)")
+
+
+def child_cancel_stubborn() -> dict:
+    import time
+
+    import dora_face
+    from dora_face.dora_addon import deps
+
+    dora_face.register()
+    try:
+        job = deps.start_install(cmd=[sys.executable, "-c", STUBBORN])
+        t0 = time.monotonic()
+        while not any(line.startswith("CHILD") for line in job.log) and time.monotonic() - t0 < 60:
+            job.drain()
+            time.sleep(0.05)
+        job.drain()
+        child = int(next(line for line in job.log if line.startswith("CHILD")).split()[1])
+        r = {"message_before": job.message, "progress_before": job.progress}
+        t1 = time.monotonic()
+        job.cancel()
+        time.sleep(1.0)
+        r["alive_after_sigterm"] = [job._proc.poll() is None, _pid_alive(child, grace=0)]
+        r["final"] = job.wait(timeout=30)
+        r["seconds_to_stop"] = time.monotonic() - t1
+        r["message"] = job.message
+        r["group_alive"] = _group_alive(job.pid)
+        r["child_alive"] = _pid_alive(child)
+        return r
+    finally:
+        dora_face.unregister()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="process groups, SIGTERM and /proc: Linux")
+def test_cancel_kills_a_pip_that_ignores_sigterm_and_its_children(tmp_path):
+    r = bs.run_child(__file__, "child_cancel_stubborn", tmp_path, timeout=200)
+    assert r["message_before"] == "Collecting stubborn" and r["progress_before"] == 0.08  # its phase, on the bar
+    assert r["alive_after_sigterm"] == [True, True]  # SIGTERM ignored: still there 1 s later
+    assert r["final"] == "cancelled" and r["message"] == "cancelled"
+    assert 4.5 <= r["seconds_to_stop"] < 10, r["seconds_to_stop"]  # SIGKILL after the 5 s grace
+    assert r["group_alive"] is False and r["child_alive"] is False
 
 
 def child_torch_build(bin_dir: str) -> dict:

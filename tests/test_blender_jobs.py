@@ -1,6 +1,7 @@
 """The background job in real bpy 4.5: the operators end to end on a tiny synthetic capture (the core's
 `optimize` method, seconds), torch only on the worker thread, live progress and preview, cancel, one job at a
-time, the interactive timer path, and bad input reported clearly with nothing half-written."""
+time, the interactive timer path, a light job beside the exclusive one (its on_cancel hook), and bad input
+reported clearly with nothing half-written."""
 
 from __future__ import annotations
 
@@ -250,6 +251,95 @@ def test_interactive_path_drains_through_the_timer_and_shows_progress(tmp_path):
     assert r["wm"] == ["DONE", 5, 5, 1.0] and r["text"].startswith("sample 5/5")
     assert abs(r["preview_value"] - 200 / 255) < 1e-3  # the latest preview (step 5) is shown
     assert r["fail"] == ["failed", "ValueError: boom", True]
+    assert r["timer_after_unregister"] is False
+
+
+# ============================================================================ a light job beside the exclusive one
+
+
+def child_side_job() -> dict:
+    import time
+
+    import bpy
+
+    import dora_face
+    from dora_face.core.api import Progress
+    from dora_face.core.errors import Cancelled, DoraError
+    from dora_face.dora_addon import jobs
+
+    dora_face.register()
+    r = {}
+    main = threading.get_ident()
+    try:
+        def slow(progress, cancel):
+            for k in range(6000):
+                if cancel.is_set():
+                    raise Cancelled("cancelled")
+                progress(Progress(stage="sample", step=k + 1, total=6000, message="the exclusive job"))
+                time.sleep(0.01)
+
+        release = threading.Event()
+        applied, hooks = [], []
+
+        def light(progress, cancel):
+            progress(Progress(stage="probe", step=1, total=2, message="the light job"))
+            release.wait(30)
+            return 7
+
+        exclusive = jobs.start(jobs.Job("Reconstruct", slow, on_cancel=lambda j: hooks.append(("x", j.name))),
+                               interactive=True)
+        side = jobs.start(jobs.Job("side", light, on_done=lambda j, res: applied.append([res, threading.get_ident()
+                                                                                        == main])),
+                          interactive=True, exclusive=False)
+        try:
+            jobs.start(jobs.Job("second", lambda p, c: None), interactive=False)
+            r["second"] = "started"
+        except DoraError as e:
+            r["second"] = str(e)
+        r["lists"] = [jobs.current() is exclusive, jobs.side_jobs() == [side], jobs.is_running()]
+        returns = [jobs._tick()]
+        release.set()
+        while not side.finished and len(returns) < 500:  # what Blender's event loop does with the timer
+            time.sleep(0.02)
+            returns.append(jobs._tick())
+        st = bpy.context.window_manager.dora_job
+        r["side"] = [side.state, applied, jobs.side_jobs(), returns[-1] == jobs.TICK_SECONDS]
+        r["bar"] = [st.state, st.stage, st.message]  # the exclusive job's, never the light one's
+        r["cancel_returns"] = jobs.cancel()
+        exclusive.cancel()  # a second cancel: on_cancel ran once
+        while returns[-1] is not None and len(returns) < 1000:
+            time.sleep(0.02)
+            returns.append(jobs._tick())
+        r["exclusive"] = [exclusive.state, list(hooks), st.state, returns[-1]]
+        # A light job's on_cancel runs on cancel (the probe kills its subprocess there); jobs.cancel() leaves it.
+        gate = threading.Event()
+
+        def waits(progress, cancel):
+            gate.wait(30)
+            if cancel.is_set():
+                raise Cancelled("cancelled")
+
+        side2 = jobs.start(jobs.Job("side2", waits, on_cancel=lambda j: (hooks.append(("s", j.name)), gate.set())),
+                           interactive=False, exclusive=False)
+        r["jobs_cancel_leaves_side"] = [jobs.cancel(), side2.running]
+        side2.cancel()
+        r["side2"] = [side2.wait(timeout=10), hooks[-1]]
+    finally:
+        dora_face.unregister()
+    r["timer_after_unregister"] = bpy.app.timers.is_registered(jobs._tick)
+    return r
+
+
+def test_a_light_job_runs_beside_the_exclusive_one_on_the_same_tick(tmp_path):
+    r = bs.run_child(__file__, "child_side_job", tmp_path, clean_exit=True)
+    assert "'Reconstruct' is still running" in r["second"]  # still one exclusive job at a time
+    assert r["lists"] == [True, True, True]
+    assert r["side"] == ["done", [[7, True]], [], True]  # on_done on the main thread; the tick goes on for the other
+    assert r["bar"] == ["RUNNING", "sample", "the exclusive job"]
+    assert r["cancel_returns"] is True
+    assert r["exclusive"] == ["cancelled", [["x", "Reconstruct"]], "CANCELLED", None]
+    assert r["jobs_cancel_leaves_side"] == [False, True]
+    assert r["side2"] == ["cancelled", ["s", "side2"]]
     assert r["timer_after_unregister"] is False
 
 

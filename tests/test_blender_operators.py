@@ -93,10 +93,13 @@ def test_build_material_and_preview_under_hdri_operators(capture, tmp_path):
 
 
 def child_install(pkg_dir: str) -> dict:
+    import threading
+
     import bpy
 
     import dora_face
-    from dora_face.dora_addon import deps, preferences
+    from dora_face.core.errors import DoraError
+    from dora_face.dora_addon import deps, jobs, preferences
 
     dora_face.register()
     r = {}
@@ -113,17 +116,31 @@ def child_install(pkg_dir: str) -> dict:
         local = [sys.executable, "-m", "pip", "install", "--target", str(target), "--no-index",
                  "--no-build-isolation", "--disable-pip-version-check", "--progress-bar", "off", pkg_dir]
         job = deps.start_install(cmd=local)
+        seen = []  # every Progress the job's queue brought to this (main) thread
+        job.on_progress = lambda j, p: (seen.append([p.stage, p.step, p.total, p.message]), j._progressed(j, p))
         r["poll_while_running"] = bpy.ops.dora.install_dependencies.poll()
-        job.thread.join(timeout=180)
+        r["is_the_job"] = [jobs.current() is job, jobs.is_running(), bpy.ops.dora.reconstruct_appearance.poll()]
+        r["interrupt"] = jobs.interrupt("another .blend file was opened")  # pip belongs to no file: it goes on
+        try:
+            jobs.start(jobs.Job("second", lambda p, c: None))
+            r["second"] = "started"
+        except DoraError as e:
+            r["second"] = str(e)
+        r["final"] = job.wait(timeout=180)
         r["state"], r["progress"], r["message"] = job.state, job.progress, job.message
+        r["seen"] = seen
+        st_bar = bpy.context.window_manager.dora_job
+        r["bar"] = [st_bar.state, st_bar.stage, st_bar.step, st_bar.total, st_bar.factor, st_bar.eta]
+        r["worker_is_main"] = job.worker_thread_id == threading.get_ident()
+        r["threads_left"] = [t.name for t in threading.enumerate() if t.name.startswith("dora-")]
         r["log_has_success"] = any(line.startswith("Successfully installed") for line in job.log)
         st = deps.package_status("dora-test-pkg", "dora_test_pkg")
         r["after"] = [st.found, st.version, str(target) in st.location]
         r["rows"] = [row[0] for row in preferences.status_rows()]
         bad = deps.start_install(cmd=[sys.executable, "-m", "pip", "install", "--no-index", "--target", str(target),
                                       "no-such-package-dora"])
-        bad.thread.join(timeout=120)
-        r["bad"] = [bad.state, bad.message]
+        bad.wait(timeout=120)
+        r["bad"] = [bad.state, bad.message, bpy.context.window_manager.dora_job.state]
     finally:
         dora_face.unregister()
     r["on_path_after"] = any(p.endswith("site-packages") and "_dev" in p for p in sys.path)
@@ -144,9 +161,18 @@ def test_install_dependencies_runs_pip_off_the_main_thread_into_the_extension_fo
     assert "torch>=2.4" in cmd and f"numpy=={r['numpy']}" in cmd  # Blender's numpy stays the one in use
     assert "https://download.pytorch.org/whl/cpu" in cmd
     assert r["poll_while_running"] is False
-    assert r["state"] == "done" and r["progress"] == 1.0 and r["log_has_success"], r["message"]
+    # The install is the exclusive jobs.Job: nothing else starts while pip runs.
+    assert r["is_the_job"] == [True, True, False] and "'Install Dependencies' is still running" in r["second"]
+    assert r["interrupt"] is None and r["final"] == "done" and r["state"] == "done", r["message"]
+    assert r["progress"] == 1.0 and r["log_has_success"] and r["message"] == "dependencies installed"
+    # pip's phases came as core Progress through the job's queue, in order, to the panel's bar (no ETA guessed).
+    seen = r["seen"]
+    assert seen[0] == ["pip", 0, 100, "starting pip"] and seen[-1][:3] == ["pip", 100, 100], seen
+    assert any(m.startswith("Processing") for _, _, _, m in seen) and [s[1] for s in seen] == sorted(s[1] for s in seen)
+    assert r["bar"] == ["DONE", "pip", 100, 100, 1.0, -1.0]
+    assert not r["worker_is_main"] and r["threads_left"] == []
     assert r["after"] == [True, "1.2.3", True]
     assert r["rows"] == ["torch", "numpy", "trimesh", "OpenEXR", "xatlas", "safetensors", "pypng", "tqdm", "pillow",
                          "numba"]
-    assert r["bad"][0] == "failed" and "no-such-package-dora" in r["bad"][1]
+    assert r["bad"][0] == "failed" and "no-such-package-dora" in r["bad"][1] and r["bad"][2] == "FAILED"
     assert r["on_path_after"] is False
