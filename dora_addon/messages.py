@@ -38,7 +38,8 @@ FIELD_LABELS: dict[str, tuple[str, str]] = {
 NOT_IN_BLENDER = {"holdout", "no_overlap", "blend", "preview_every", "cache_dir",  # cache: the extension folder
                   # the fidelity levers (docs/reconstruction.md): the panel keeps their defaults
                   "zeta_taper", "warm_start", "posterior_samples", "refine", "refine_coarse",
-                  "refine_coarse_specular", "refine_tilt", "fill_below", "normal_band"}
+                  "refine_coarse_specular", "refine_tilt", "fill_below", "normal_band",
+                  "prox_iters", "prox_r", "prox_eta"}  # --guidance prox: its own defaults in the panel
 # CLI flag (without "--") -> field, and the choices of the fields that have some: read from core/settings.py,
 # which generates the CLI's options from the same fields.
 FLAG_FIELDS = {(f.metadata.get("flag") or "--" + f.name.replace("_", "-"))[2:]: f.name

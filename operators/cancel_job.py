@@ -18,8 +18,9 @@ class DORA_OT_cancel_job(bpy.types.Operator):
         return jobs.is_running()
 
     def execute(self, context):
+        job = jobs.current()
         jobs.cancel()
-        self.report({"INFO"}, "Cancelling the reconstruction after the current step")
+        self.report({"INFO"}, f"Cancelling {job.name if job is not None else 'the job'} after the current step")
         return {"FINISHED"}
 
 
