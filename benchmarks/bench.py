@@ -1,12 +1,13 @@
 """Benchmarks that print numbers (never asserted in tests): `dora bench render`, `dora bench reconstruct`,
-`dora bench fidelity` (benchmarks/fidelity.py: the out-of-distribution fidelity table), `dora bench ui`
+`dora bench fidelity` (benchmarks/fidelity.py: the out-of-distribution fidelity table), `dora bench memory`
+(benchmarks/memory.py: the up-front memory estimate against measured peaks), `dora bench ui`
 (benchmarks/ui_latency.py: the Blender side's draw-time calls).
 
 Source checkouts only: benchmarks/ is outside the extension zip. core/cli.py finds `add_commands` here through
 the `dora_face.commands` entry point group (pyproject.toml), so core never imports benchmarks/.
 
 Each case runs in its own spawned process (benchmarks/cases.py) so that its peak resident memory
-(ru_maxrss) is its own.
+(VmHWM, core.resources.peak_rss_bytes) is its own.
 """
 
 from __future__ import annotations
@@ -455,6 +456,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from .fidelity import run as run_fidelity
 
         res = run_fidelity(args)
+    elif args.what == "memory":
+        from .memory import bench_memory
+
+        res = bench_memory(args.work if args.work != Path("runs/fidelity") else Path("runs/memory"))
     elif args.what == "ui":
         from .ui_latency import bench_ui
 
@@ -471,7 +476,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 def add_commands(sub) -> None:
     p = sub.add_parser("bench", help="print speed and memory numbers for this machine",
                        description="Benchmarks (numbers, not pass/fail).")
-    p.add_argument("what", choices=["render", "reconstruct", "fidelity", "ui"])
+    p.add_argument("what", choices=["render", "reconstruct", "fidelity", "memory", "ui"])
     p.add_argument("--views", type=int, default=20)
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--quick", action="store_true", help="skip the largest cases")
@@ -486,11 +491,15 @@ def add_commands(sub) -> None:
     p.add_argument("--pad", type=int, default=None)
     # fidelity's own options
     p.add_argument("--work", type=Path, default=Path("runs/fidelity"),
-                   help="fidelity: folder for the subjects, reconstructions, pictures and JSON (all cached)")
+                   help="fidelity: folder for the subjects, reconstructions, pictures and JSON (all cached); "
+                        "memory: its captures and runs (default runs/memory)")
     p.add_argument("--subjects", default=None,
                    help="fidelity: comma-separated subset of demo,ood-light,ood-medium,ood-dark,ood-cycles")
     p.add_argument("--map-resolution", type=int, default=1024,
                    help="fidelity: resolution of the subjects' truth maps (the subjects are made once per value)")
     p.add_argument("--no-optimize", action="store_true", help="fidelity: skip the prior-free --method optimize rows")
     p.add_argument("--rerun", action="store_true", help="fidelity: redo cached reconstructions")
+    p.add_argument("--guidance", default="dps",
+                   help="fidelity: comma-separated guidances of the DPS rows (dps, x0, prox), each a row")
+    p.add_argument("--seeds", default="0", help="fidelity: comma-separated seeds of the DPS rows, each a row")
     p.set_defaults(func=_cmd_bench)

@@ -58,12 +58,13 @@ from .settings import (DEFAULT_DPS_STEPS, DEFAULT_OPTIMIZE_STEPS, DEMO_PRIOR, MA
 
 GB = 1024**3
 
-# ---- the memory model's coefficients (bytes), fitted to the measured peaks of docs/reconstruction.md
-BASE = 1.00 * GB
-PER_PIXEL = 700.0  # per face pixel of the training views
-PER_TEXEL = 400.0  # per texel of the N x N maps
-PER_WINDOW_PIXEL = 2000.0  # per pixel of one denoiser batch (batch x window^2), demo prior
-OPTIMIZE_PER_PIXEL = 600.0  # --method optimize: the full-map renderer and its Adam, no windows
+# ---- the memory model's coefficients (bytes), fitted to the peaks `dora bench memory` measured (VmHWM of fresh
+# processes: 64^2 to 2048^2 maps, 1.9 to 4.6 M face pixels; docs/reconstruction.md, "Memory known up front")
+BASE = 0.635e9  # the process: python, torch, numba's kernel, the capture's mesh and cameras
+PER_PIXEL = 930.0  # per face pixel of the training views
+PER_TEXEL = 350.0  # per texel of the N x N maps
+PER_WINDOW_PIXEL = 3200.0  # per pixel of one denoiser batch (batch x window^2), demo prior
+OPTIMIZE_PER_PIXEL = 665.0  # --method optimize: the full-map renderer and its Adam, no windows
 # the rasterizer finds this share of the mesh's projected front-facing area (self-occlusion; 0.96 measured)
 RASTER_SHARE = 0.96
 

@@ -608,17 +608,21 @@ def test_more_memory_than_the_machine_has_is_refused_saying_what_fits(cap, tmp_p
     assert (out / "report.json").is_file()
 
 
-def test_the_estimate_grows_with_the_work_and_matches_the_documented_1k_peak():
+def test_the_estimate_grows_with_the_work_and_matches_the_measured_peaks():
     from dora_face.core import resources
     from dora_face.core.resources import Job
 
-    # the demo's 1K default run: 20 views of 960x720, 4.4 M face pixels, 16 windows of 320^2 in batches of 2
-    demo = Job(pixels=4_415_000, views=20, frame_pixels=20 * 960 * 720, resolution=1024, method="dps", window=320,
+    # `dora bench memory` (docs/reconstruction.md, "Memory known up front"): 20 views of 960x720 (4.62 M face
+    # pixels) at 1K and 2K, 20 views of 640x480 (2.05 M) at 1K; the peaks each fresh process measured (VmHWM)
+    demo = Job(pixels=4_621_560, views=20, frame_pixels=20 * 960 * 720, resolution=1024, method="dps", window=320,
                windows=16, batch=2, prior_width=1.0, steps=50, refine=30, device="cpu", threads=2)
+    small_frames = Job(**(vars(demo) | {"pixels": 2_054_021, "frame_pixels": 20 * 640 * 480}))
+    two_k = Job(**(vars(demo) | {"resolution": 2048, "windows": 64}))
+    for job, measured in ((demo, 5.55), (small_frames, 3.31), (two_k, 6.57)):
+        est = resources.estimate(job, available=None).peak_bytes / resources.GB
+        assert abs(est / measured - 1) <= 0.15, (est, measured)
     est = resources.estimate(demo, available=None)
-    for measured in (5.10, 5.31, 5.5, 5.74, 5.8):  # GB, docs/reconstruction.md and README (report.json's peak)
-        assert abs(est.peak_bytes / resources.GB / measured - 1) <= 0.15, (est.peak_bytes / resources.GB, measured)
-    more_views = resources.estimate(Job(**(vars(demo) | {"views": 40, "pixels": 8_830_000})), available=None)
+    more_views = resources.estimate(Job(**(vars(demo) | {"views": 40, "pixels": 9_243_120})), available=None)
     four_k = resources.estimate(Job(**(vars(demo) | {"resolution": 4096, "windows": 256})), available=None)
     assert more_views.peak_bytes > est.peak_bytes and four_k.peak_bytes > est.peak_bytes
     assert four_k.time_s > 5 * est.time_s
