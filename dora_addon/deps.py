@@ -48,7 +48,8 @@ from typing import Callable
 
 from ..core.errors import Cancelled, DoraError
 from ..core.results import Progress
-from . import ROOT_PACKAGE, jobs
+from . import ROOT_PACKAGE, gpu, jobs
+from .gpu import cuda_state, forget_cuda, nvidia_gpu, torch_build_choice  # noqa: F401 (the callers' names)
 
 # (distribution name, import name, required for reconstruction)
 PACKAGES: list[tuple[str, str, bool]] = [
@@ -185,150 +186,15 @@ def torch_available() -> bool:
         return False
 
 
-# ----------------------------------------------------------------------------- CUDA probe
-
-_cuda: dict = {"state": "unknown", "detail": ""}  # unknown | probing | yes | no
-_probe: jobs.Job | None = None
-PROBE_TIMEOUT = 120.0  # seconds for the subprocess to import torch and ask it
-PROBE_CODE = ("import sys; sys.path.extend(sys.argv[1:]); import torch; "
-              "ok = torch.cuda.is_available(); print('yes' if ok else 'no'); "
-              "print(torch.cuda.get_device_name(0) if ok else 'torch ' + torch.__version__ + ' sees no CUDA device')")
-
-
-def cuda_state() -> tuple[str, str]:
-    """("unknown" | "probing" | "yes" | "no", detail): the cached answer of probe_cuda.
-
-    Never touches torch: this is called from the preferences' draw and the
-    operator's execute, on the UI thread, where even torch.cuda.is_available()
-    on a loaded torch can take seconds (CUDA driver initialisation). Called
-    there, it first drains the probe's job (a queue read, no waiting): headless
-    no timer does, and its answer is applied on this thread.
-    """
-    job = _probe
-    if job is not None and not job.finished and threading.get_ident() == job.main_thread_id:
-        job.drain()
-    return _cuda["state"], _cuda["detail"]
+# ----------------------------------------------------------------------------- the GPU (dora_addon/gpu.py)
 
 
 def probe_cuda(on_done: Callable[[], None] | None = None, force: bool = False) -> jobs.Job | None:
-    """Start the CUDA probe, a light jobs.Job beside whatever runs, unless the answer is known (or being found).
-
-    Its worker asks torch when torch is loaded here already (a job ran), else a
-    subprocess that imports it (seconds; killed on cancel). The answer is
-    applied on the main thread (the job's on_done), then `on_done()` runs
-    there. Returns the probe's job (the running one when a probe is under
-    way), or None when the answer is known; headless, a caller may wait() on
-    it (cuda_state() drains it too).
-    """
-    global _probe
-    if _probe is not None and not _probe.finished:
-        return _probe
-    if _cuda["state"] in ("yes", "no") and not force:
-        return None
-    _cuda["state"] = "probing"
-    _probe = jobs.start(_probe_job(on_done), exclusive=False)
-    return _probe
-
-
-def _probe_job(on_done: Callable[[], None] | None) -> jobs.Job:
-    """The probe as a job: its work returns (state, detail); cancel kills its subprocess at once."""
-    running: dict = {}  # the worker's subprocess, for on_cancel
-
-    def ask(cancel) -> tuple[str, str]:
-        torch = sys.modules.get("torch")
-        if torch is not None:  # loaded already: ask it, on the worker
-            try:
-                ok = bool(torch.cuda.is_available())
-                return ("yes", torch.cuda.get_device_name(0)) if ok else ("no", "torch sees no CUDA device")
-            except Exception as e:  # a broken CUDA install
-                return "no", f"{type(e).__name__}: {e}"
-        extra = [p for p in [_added_path] if p]
-        proc = subprocess.Popen([sys.executable, "-c", PROBE_CODE, *extra], stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE, text=True)
-        running["proc"] = proc
-        if cancel.is_set():  # cancelled while it started: stop() found no process yet
-            proc.kill()
-        try:
-            out, err = proc.communicate(timeout=PROBE_TIMEOUT)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.communicate()
-            return "no", f"importing torch took over {PROBE_TIMEOUT:.0f} s"
-        lines = out.strip().splitlines()
-        if proc.returncode == 0 and lines and lines[0] in ("yes", "no"):
-            return lines[0], lines[1] if len(lines) > 1 else ""
-        return "no", (err.strip().splitlines() or ["torch is not importable"])[-1]
-
-    def work(progress, cancel) -> tuple[str, str]:
-        answer = ask(cancel)
-        if cancel.is_set():  # killed (the subprocess) or asked too late (a loaded torch): no answer
-            raise Cancelled("cancelled")
-        return answer
-
-    def stop(job) -> None:
-        proc = running.get("proc")
-        if proc is not None and proc.poll() is None:
-            proc.kill()
-
-    def done(job, answer) -> None:
-        job.message = f"CUDA {answer[0]}: {answer[1]}"
-        if job is _probe:  # not a probe forget_cuda() replaced
-            _cuda.update(state=answer[0], detail=answer[1])
-
-    def finish(job) -> None:
-        if job is not _probe:
-            return
-        if job.state == "cancelled":  # no answer: the next draw asks again
-            _cuda.update(state="unknown", detail="")
-        elif job.state == "failed":
-            _cuda.update(state="no", detail=job.message)
-        if on_done is not None:
-            on_done()
-
-    return jobs.Job("CUDA probe", work, on_done=done, on_finish=finish, on_cancel=stop)
-
-
-def forget_cuda() -> None:
-    """The cached answer is stale (pip changed torch): cancel a running probe; the next draw probes again."""
-    global _probe
-    if _probe is not None and not _probe.finished:
-        _probe.cancel()
-    _probe = None
-    _cuda.update(state="unknown", detail="")
+    """gpu.probe_cuda with this folder on the probe's sys.path (where pip put torch)."""
+    return gpu.probe_cuda(on_done, force, [p for p in [_added_path] if p])
 
 
 # ----------------------------------------------------------------------------- install
-
-
-def nvidia_gpu(timeout: float = 10.0) -> tuple[bool, str]:
-    """(found, why): a CUDA GPU is there when nvidia-smi exists and lists one. Runs a subprocess: not on the UI
-    thread."""
-    import shutil
-
-    exe = shutil.which("nvidia-smi")
-    if exe is None:
-        return False, "nvidia-smi not found"
-    try:
-        r = subprocess.run([exe, "-L"], capture_output=True, text=True, timeout=timeout)
-    except (OSError, subprocess.TimeoutExpired) as e:
-        return False, f"nvidia-smi failed ({type(e).__name__})"
-    gpus = [ln.strip() for ln in r.stdout.splitlines() if ln.strip().startswith("GPU ")]
-    if r.returncode != 0 or not gpus:
-        last = (r.stderr.strip() or r.stdout.strip()).splitlines()[-1:] or [f"exit code {r.returncode}"]
-        return False, f"nvidia-smi lists no GPU ({last[0][:80]})"
-    return True, gpus[0][:80]
-
-
-def torch_build_choice(choice: str) -> tuple[bool, str]:
-    """(cpu_only, why) for the preference "auto" | "cpu" | "cuda"; auto: CPU unless nvidia-smi finds a GPU."""
-    if choice == "cpu":
-        return True, "CPU build of torch (chosen in the preferences)"
-    if choice == "cuda":
-        return False, "CUDA build of torch (chosen in the preferences)"
-    found, why = nvidia_gpu()
-    if found:
-        return False, f"CUDA GPU found ({why}): the CUDA build of torch"
-    return True, f"no CUDA GPU ({why}): the CPU build of torch (about 200 MB instead of several GB)"
 
 
 def pip_command(target: Path, requirements: list[str], torch_cpu_only: bool = False,
@@ -676,11 +542,9 @@ def shutdown() -> None:
     jobs.shutdown() has cancelled them already when the add-on unregisters;
     this also leaves no "probing" answer behind for the next register.
     """
-    global _install, _probe
-    for job in (_install, _probe):
-        if job is not None and not job.finished:
-            job.cancel()
-            job.thread.join(timeout=TERM_GRACE + 5)
-    if _cuda["state"] == "probing":
-        _cuda.update(state="unknown", detail="")
-    _install = _probe = None
+    global _install
+    if _install is not None and not _install.finished:
+        _install.cancel()
+        _install.thread.join(timeout=TERM_GRACE + 5)
+    _install = None
+    gpu.shutdown()

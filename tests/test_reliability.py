@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dora_face.core import outdir
+from dora_face.core import outdir, outlock
 from dora_face.core.cli import main as cli_main
 from dora_face.core.errors import DoraError, WriteError
 from dora_face.core.settings import OUTPUT_FILES
@@ -154,7 +154,7 @@ def test_a_folder_that_did_not_exist_is_locked_from_its_creation(tmp_path):
 def test_the_lock_message_is_translated_for_blender():
     from dora_face.dora_addon.messages import for_blender
 
-    msg = outdir._busy_message(Path("/x/out"), {"pid": 7, "command": "dora reconstruct c --out o", "since": time.time()})
+    msg = outlock._busy_message(Path("/x/out"), {"pid": 7, "command": "dora reconstruct c --out o", "since": time.time()})
     assert "choose another 'Output'" in for_blender(msg)
 
 
