@@ -43,7 +43,9 @@ LAYOUT = {
         "specular": "linear * 2 - 1",
         "normal": "tangent-space unit xyz (MikkTSpace, OpenGL)",
     },
+    "diffuse_encoding": "srgb",  # DIFFUSE_ENCODINGS: what the code reads ("scaling" is for people)
 }
+DIFFUSE_ENCODINGS = ("srgb", "linear")
 N_CHANNELS = 7
 
 # Every layout keeps the channel order above; they differ only in how diffuse is encoded. WildCap's prior
@@ -55,6 +57,7 @@ LAYOUTS = {
         "id": "wildcap-7ch-v1",
         "channels": LAYOUT["channels"],
         "scaling": {**LAYOUT["scaling"], "diffuse": "linear * 2 - 1"},
+        "diffuse_encoding": "linear",
     },
 }
 
@@ -71,8 +74,15 @@ def get_layout(layout: str | dict | None = None) -> dict:
     return LAYOUTS[layout]
 
 
-def _linear_diffuse(layout: dict) -> bool:
-    return layout["scaling"]["diffuse"].startswith("linear")
+def diffuse_is_linear(layout: str | dict | None = None) -> bool:
+    """Whether the layout's diffuse channels hold linear albedo (else sRGB-encoded), from its
+    `diffuse_encoding` (one of DIFFUSE_ENCODINGS)."""
+    enc = get_layout(layout).get("diffuse_encoding")
+    if enc not in DIFFUSE_ENCODINGS:
+        raise DoraError(f"channel layout {get_layout(layout).get('id')!r}: diffuse_encoding {enc!r} is not one of "
+                        f"{', '.join(DIFFUSE_ENCODINGS)}. Fix: use a prior written by this version of DoRA Face "
+                        "Capture.")
+    return enc == "linear"
 
 
 
@@ -153,7 +163,7 @@ class ModelSpace:
 def maps_to_model(maps: Maps, layout: str | dict | None = None, space: ModelSpace | None = None) -> torch.Tensor:
     """[7, N, N] in [-1, 1]: the prior's data channels (LAYOUT, or the given layout), then the prior's own
     `space` if given."""
-    lin = _linear_diffuse(get_layout(layout))
+    lin = diffuse_is_linear(layout)
     d = (maps.diffuse.clamp(0, 1) if lin else linear_to_srgb(maps.diffuse)) * 2 - 1
     s = maps.specular.clamp(0, 1) * 2 - 1
     x = torch.cat([d, s, maps.normal], dim=0)
@@ -170,7 +180,7 @@ def model_to_maps(x: torch.Tensor, roughness: torch.Tensor | float = DEFAULT_ROU
     if space is not None:
         x = space.to_standard(x)
     d = ((x[..., 0:3, :, :] + 1) * 0.5).clamp(0, 1)
-    if not _linear_diffuse(get_layout(layout)):
+    if not diffuse_is_linear(layout):
         d = srgb_to_linear(d)
     s = ((x[..., 3:4, :, :] + 1) * 0.5).clamp(0, 1)
     n = F.normalize(x[..., 4:7, :, :], dim=-3, eps=1e-6)

@@ -147,3 +147,20 @@ def test_shipped_demo_prior_loads_and_is_small():
     assert DEMO_PRIOR.stat().st_size <= 25 * 2**20
     c = p.config
     assert (c.map_resolution, c.patch_size, c.cond, c.layout) == (1024, 64, "posenc", LAYOUT["id"])
+
+
+def test_each_layout_names_its_diffuse_encoding_and_the_code_reads_that_field():
+    import pytest
+
+    from dora_face.core.errors import DoraError
+    from dora_face.core.maps import LAYOUTS, Maps, diffuse_is_linear, maps_to_model, model_to_maps
+
+    assert {k: diffuse_is_linear(k) for k in LAYOUTS} == {"dora-7ch-v1": False, "wildcap-7ch-v1": True}
+    m = Maps.constant(8)
+    for k in LAYOUTS:
+        back = model_to_maps(maps_to_model(m, k), 0.4, k)
+        assert torch.allclose(back.diffuse, m.diffuse, atol=1e-5)  # each encoding undone by its own decoding
+    srgb, lin = maps_to_model(m, "dora-7ch-v1")[:3], maps_to_model(m, "wildcap-7ch-v1")[:3]
+    assert (srgb > lin).all()  # sRGB encodes a mid grey brighter than linear
+    with pytest.raises(DoraError, match="diffuse_encoding"):
+        diffuse_is_linear({**LAYOUTS["dora-7ch-v1"], "diffuse_encoding": "gamma 2.2"})

@@ -9,7 +9,7 @@ import torch
 
 from ..capture import Capture, Lighting
 from ..fileio import linear_to_srgb, write_image_8bit
-from ..maps import Maps
+from ..maps import Maps, diffuse_is_linear
 from ..raster import default_cache_dir, rasterize_views
 from ..render import Lights, MapRenderer, PixelSet
 
@@ -17,7 +17,7 @@ from ..render import Lights, MapRenderer, PixelSet
 def _diffuse_preview(x0: torch.Tensor, layout: dict | None = None, size: int = 256) -> np.ndarray:
     """uint8 [h, w, 3] sRGB preview of the diffuse channels of a model-space map (in `layout`, default ours)."""
     d = ((x0[0:3].float().cpu() + 1) * 0.5).clamp(0, 1)
-    if layout is not None and layout["scaling"]["diffuse"].startswith("linear"):
+    if layout is not None and diffuse_is_linear(layout):
         d = linear_to_srgb(d)
     if d.shape[-1] > size:
         d = torch.nn.functional.interpolate(d[None], size=(size, size), mode="area")[0]
