@@ -1,4 +1,4 @@
-"""A guidance without the denoiser's Jacobian (`--guidance prox`; issue 31): per step, a proximal data step on the
+"""A guidance without the denoiser's Jacobian (`--guidance prox`): per step, a proximal data step on the
 denoised estimate, then a re-noising to the next noise level, after DiffPIR (Zhu et al., CVPR 2023) with DAPS'
 anchor width r_t proportional to sigma_t (Zhang et al., CVPR 2025).
 
@@ -36,6 +36,7 @@ import torch
 
 from .errors import SettingsError, check_cancel
 from .sampling import ddim_step
+from .tiling import Blender, split_patches
 
 
 @dataclass
@@ -111,8 +112,6 @@ def prox_step(denoiser: Callable, x: torch.Tensor, sigma: float, sigma_next: flo
     """One step of the proximal guidance on the full map [C, N, N] (the module docstring), patch batch by patch
     batch through `ctx` (core/posterior.py's PatchContext), blended as `dps_step` blends. Returns dps_step's dict:
     {"x", "loss" (sum of L_pho(x0_hat) over patches), "denoised" (blended x0_hat or None), "timings"}."""
-    from .posterior import Blender, split_patches
-
     extra_args = extra_args or {}
     r_t = prox.r * sigma if prox.r > 0 else 0.0
     xp_all = split_patches(x, ctx.patches)

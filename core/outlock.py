@@ -18,12 +18,8 @@ import socket
 import sys
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from .errors import DoraError, WriteError, os_reason
-
-if TYPE_CHECKING:
-    from .outdir import Staging
 
 LOCK = ".dora_lock"
 
@@ -235,7 +231,7 @@ class Writer:
     def __init__(self, out: str | Path, command: str | None = None):
         self.out = Path(out)
         self.command = command
-        self.staging: "Staging | None" = None
+        self.staging = None  # core.outdir.Staging, set by outdir.prepare()
         self.need: int | None = None
         self.writing = False  # prepare() has begun: OSErrors from here on are failed writes into OUT
         self.lock = lock(self.out, command) if self.out.is_dir() else None
