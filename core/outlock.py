@@ -163,7 +163,7 @@ def _busy_message(out: Path, info: dict) -> str:
     host = info.get("host")
     where = f" on {host}" if host and host != socket.gethostname() else ""
     return (f"{out}: another run is writing a result there: process {info.get('pid', '?')}{where} "
-            f"({info.get('command') or 'unknown command'}), {when}. Fix: wait for it to finish (or stop it), "
+            f"(`{info.get('command') or 'unknown command'}`), {when}. Fix: wait for it to finish (or stop it), "
             "or choose another --out.")
 
 

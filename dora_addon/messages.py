@@ -65,7 +65,13 @@ def _label(flag: str) -> tuple[str, str] | None:
 
 
 def for_blender(message: str) -> str:
-    """Replace every CLI flag the panel or the preferences has with that field's name."""
+    """Replace every CLI flag the panel or the preferences has with that field's name. Text in `backticks` (a
+    command line quoted verbatim, e.g. the run that holds an output folder) is left as it is."""
+    parts = re.split(r"(`[^`]*`)", message)
+    return "".join(p if p.startswith("`") and p.endswith("`") and len(p) > 1 else _translate(p) for p in parts)
+
+
+def _translate(message: str) -> str:
 
     def set_value(m):
         found = _label(m.group(2))
@@ -82,7 +88,7 @@ def for_blender(message: str) -> str:
         found = _label(m.group(1))
         return m.group(0) if found is None else found[0] + found[1]
 
-    message = re.sub(r"\bpass --force\b", "turn on 'Overwrite'", message)
+    message = re.sub(r"\bpass --force(?![\w-])", "turn on 'Overwrite'", message)  # not --force-memory
     message = re.sub(r"\b([Uu]se|[Pp]ass)(?: e\.g\.)? --([a-z][a-z-]*) " + _VALUE, set_value, message)
     for flag, choices in ENUM_FLAGS.items():  # "--device cuda was asked for": a flag and its choice
         message = re.sub(rf"(?<![\w-])--({flag}) ({'|'.join(choices)})\b", with_choice, message)

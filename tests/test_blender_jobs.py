@@ -410,3 +410,50 @@ def child_bad_input_after_import(capture: str, out: str, prior: str) -> dict:
         return _try_reconstruct(out) | {"new_materials": len(bpy.data.materials) - n_mat}
     finally:
         dora_face.unregister()
+
+
+# ============================================================================ before the job: the lock, the memory
+
+
+def child_before_the_job(capture: str, out: str) -> dict:
+    """Reconstruct Appearance with OUT locked by another writer, then with too little memory, then normally: what
+    the operator says and what the panel's state holds, before any job starts."""
+    import os
+
+    import bpy
+
+    import dora_face
+    from dora_face.core import outdir
+
+    s = _setup(capture, out, steps=2)
+    st = bpy.context.window_manager.dora_job
+    r = {}
+    try:
+        Path(out).mkdir(parents=True, exist_ok=True)
+        held = outdir.lock(out, command="dora reconstruct cap --out maps")  # a batch job writing there
+        r["busy"] = _try_reconstruct(out)
+        held.release()
+        os.environ["DORA_MEMORY_AVAILABLE"] = "200M"
+        r["small"] = _try_reconstruct(out) | {"estimate": st.estimate, "refused": st.memory_refused}
+        del os.environ["DORA_MEMORY_AVAILABLE"]
+        r["ok"] = _try_reconstruct(out) | {"estimate": st.estimate, "refused": st.memory_refused}
+        job = dora_face.dora_addon.jobs.current()
+        r["ok"]["final"] = job.wait(timeout=300) if job is not None else None
+        return r
+    finally:
+        dora_face.unregister()
+
+
+def test_reconstruct_says_who_holds_the_output_and_shows_the_memory_estimate_before_it_starts(capture, tmp_path):
+    out = tmp_path / "maps"
+    r = bs.run_child(__file__, "child_before_the_job", tmp_path, capture=str(capture), out=str(out))
+    busy = r["busy"]
+    assert busy["error"] and "another run is writing a result there" in busy["error"], busy
+    assert "(`dora reconstruct cap --out maps`)" in busy["error"] and "'Output'" in busy["error"], busy["error"]
+    assert busy["state"] == "IDLE" and busy["files"] == [".dora_lock"]  # refused before any job: only the holder's lock
+    small = r["small"]
+    assert small["refused"] and small["estimate"].startswith("estimate: peak memory"), small
+    assert small["error"] and "Ignore Memory Estimate" in small["error"] and small["state"] == "IDLE", small
+    ok = r["ok"]
+    assert ok["error"] is None and not ok["refused"] and "200M" not in ok["estimate"], ok
+    assert ok["estimate"].startswith("estimate: peak memory") and ok["final"] == "done", ok

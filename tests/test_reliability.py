@@ -118,7 +118,7 @@ def test_the_lock_is_one_holder_even_in_one_process_and_a_dead_holders_file_is_t
     with pytest.raises(outdir.OutputBusy) as e:
         outdir.lock(out)
     msg = str(e.value)
-    assert f"process {os.getpid()}" in msg and "(dora reconstruct cap --out out)" in msg and "since" in msg
+    assert f"process {os.getpid()}" in msg and "(`dora reconstruct cap --out out`)" in msg and "since" in msg
     assert "\n" not in msg and outdir.busy(out) == msg
     held.release()
     assert not (out / ".dora_lock").exists() and outdir.busy(out) is None
