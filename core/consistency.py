@@ -82,6 +82,7 @@ class Refine:
     smooth: float = 1.0
     coarse: int = 64  # cells per side of the free diffuse + normal field (0: none); 16 texels at 1K
     coarse_specular: int = 8  # cells per side of the free specular field (0: none); 128 texels at 1K
+    coarse_normal: int = -1  # cells per side of a free normal field of its own (0: none; -1: the diffuse's field)
     # Adam's step on the fields, in model units (0.015 specular albedo): a level moves ~0.1 in 30 iterations
     coarse_lr: float = 0.03
     coarse_smooth: float = 1e-3  # weight of the squared difference between neighbouring cells
@@ -117,8 +118,10 @@ def refine_maps(x_dps: torch.Tensor, px: PixelSet, lights: Lights, roughness: fl
     x = anchor.clone().requires_grad_(True)
     groups = [{"params": [x], "lr": settings.lr}]
     # the free fields: (cells, the model channels they add to), a cell never finer than 4 texels
-    fields = [(min(c, n // 4), chans) for c, chans in ((settings.coarse, (DIFFUSE, NORMAL)),
-                                                       (settings.coarse_specular, (SPECULAR,)))]
+    own_normal = settings.coarse_normal >= 0
+    spec = [(settings.coarse, (DIFFUSE, NORMAL))] if not own_normal else \
+        [(settings.coarse, (DIFFUSE,)), (settings.coarse_normal, (NORMAL,))]
+    fields = [(min(c, n // 4), chans) for c, chans in spec + [(settings.coarse_specular, (SPECULAR,))]]
     fields = [(torch.zeros(sum(ch.stop - ch.start for ch in chans), c, c, device=dev, dtype=x.dtype,
                            requires_grad=True), chans) for c, chans in fields if c > 0]
     for g, _ in fields:
@@ -142,7 +145,8 @@ def refine_maps(x_dps: torch.Tensor, px: PixelSet, lights: Lights, roughness: fl
                 k += ch.stop - ch.start
         return x + add
 
-    tilt_cell = n // min(settings.coarse or 64, n // 4)  # the diffuse + normal field's cell
+    # the normal field's cell
+    tilt_cell = n // min((settings.coarse_normal if own_normal else settings.coarse) or 64, n // 4)
     best, best_chi2 = anchor, float("inf")
     for it in range(settings.iters):
         check_cancel(cancel)

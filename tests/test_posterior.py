@@ -352,6 +352,32 @@ def test_coarse_field_removes_a_low_frequency_normal_tilt_the_texel_anchor_holds
     assert chi2(free) < chi2(anchored)
 
 
+def test_a_normal_field_of_its_own_or_none(tiny):
+    """coarse_normal: the normals' free field apart from the diffuse's (-1, the default: one field for both).
+    With none (0) the texel anchor alone holds the start's tilt; with a field of its own it is removed as the
+    shared field removes it; and a diffuse level off is taken out by the diffuse's field in every case."""
+    c, px, lights, gt, mu = tiny
+    truth = maps_to_model(gt)
+    rough = float(gt.roughness.mean())
+    nv = C.residual_stats(truth, px, lights, rough)["residual_ms"]
+    conf = C.confidence_map(px, 64)
+    seen = conf > 0.5
+    unit = lambda t: t[4:7] / t[4:7].norm(dim=0, keepdim=True)
+    tilt = lambda t: float(torch.rad2deg(torch.acos((unit(t) * unit(truth)).sum(0).clamp(-1, 1)))[seen].mean())
+    level = lambda t: float((t[0:3] - truth[0:3])[:, seen].mean())
+    run = lambda start, **kw: C.refine_maps(start, px, lights, rough, C.Refine(
+        iters=30, coarse=8, coarse_specular=0, tilt=0.0, **kw), nv, conf)
+    ramp = _with_ramp(truth, 4.0)
+    shared, none, own = run(ramp), run(ramp, coarse_normal=0), run(ramp, coarse_normal=8)
+    assert tilt(none) > 0.5 * tilt(ramp)  # the anchor keeps most of the ramp
+    assert tilt(own) < 0.5 * tilt(none) and tilt(shared) < 0.5 * tilt(none)
+    assert tilt(own) == pytest.approx(tilt(shared), rel=0.25)
+    off = truth.clone()
+    off[0:3] += 0.1
+    for kw in ({}, {"coarse_normal": 0}, {"coarse_normal": 8}):
+        assert abs(level(run(off, **kw))) < 0.5 * abs(level(off))
+
+
 def _cell_tilt(t: torch.Tensor, cell: int) -> torch.Tensor:
     """[2, N/cell, N/cell]: each cell's mean tangent (x, y) of model maps t (what Refine.tilt holds near flat)."""
     return torch.nn.functional.avg_pool2d(torch.nn.functional.normalize(t[4:7], dim=0)[None, :2], cell)[0]
