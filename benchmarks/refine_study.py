@@ -41,7 +41,8 @@ VARIANTS: dict[str, tuple[dict, str | None, str]] = {
     "nfield16": ({"coarse_normal": 16}, None, "a free normal field of 16 cells (64 texels)"),
     "hp-nofield": ({"coarse_normal": 0}, "highpass_normals", "the prior's normal tilt at 16 texels removed, no normal field"),
     "flat-nofield": ({"coarse_normal": 0}, "flat_normals", "flat normals, no normal field: the texels move within tau"),
-    "tilt2": ({"tilt": 0.002}, None, "a 2.5x tighter tilt prior"),
+    "tilt5": ({"tilt": 0.005}, None, "the tilt prior before 0.002 became the default"),
+    "tilt2": ({"tilt": 0.002}, None, "a 2.5x tighter tilt prior than 0.005 (the default since)"),
     "tilt05": ({"tilt": 0.0005}, None, "a 10x tighter tilt prior"),
     "tilt1-ntau": ({"tilt": 0.001, "tau": (0.02, 0.02, 0.01)}, None, "tilt 0.001 and the normals' texels half as free"),
     "tilt1-spec16": ({"tilt": 0.001, "coarse_specular": 16}, None, "tilt 0.001 and a 64-texel specular field"),
@@ -173,18 +174,50 @@ def _line(r: dict) -> str:
             f"{r['phase_s']:.0f} s")
 
 
+def format_table(rows: list[dict]) -> str:
+    """A markdown table of the rows (the last one per subject and variant), each subject's references first."""
+    last: dict = {}
+    for r in rows:
+        last[(r["subject"], r["variant"])] = r
+    refs = {r["subject"]: r["references"] for r in rows if "references" in r}
+    out = ["| subject | variant | held-out, noise-free (noisy) | chi^2 train / held-out | diffuse sRGB | specular "
+           "(mean) | normals (flat) | relit |", "| " + " | ".join(["---"] * 8) + " |"]
+    for subject in dict.fromkeys(s for s, _ in last):
+        q = refs.get(subject)
+        if q:
+            th, st = q["references"]["truth_half"], q["specular_stats_truth"]
+            out.append(f"| {subject} | truth at N/2 (16x16 blocks; const.) | {q['heldout_truth_half']['clean']:.2f} dB | "
+                       f"{q['chi2_train_truth']:.2f} (truth) | {th['diffuse_srgb']:.2f} dB | "
+                       f"{th['specular']:.2f} ({q['references']['specular_block16']:.2f}; "
+                       f"{q['references']['specular_constant_at_true_mean']:.2f}) dB (truth {st['mean']:.3f}) | "
+                       f"{th['normal_deg']:.2f} deg | {q['relit']['truth_half']:.2f} dB |")
+        for (s, v), r in last.items():
+            if s != subject:
+                continue
+            m, sp = r["maps"], r["specular_stats"]
+            out.append(f"| {s} | {v} | {r['heldout']['clean']:.2f} ({r['heldout']['noisy']:.2f}) dB | "
+                       f"{r['chi2_train']:.2f} / {r['chi2_heldout']:.2f} | {m['diffuse_srgb']:.2f} dB | "
+                       f"{m['specular']:.2f} dB ({sp['mean']:.3f}) | {m['normal_deg']:.2f} deg "
+                       f"({r['flat_normal_deg']:.2f}) | {r['relit']:.2f} dB |")
+    return "\n".join(out)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--subjects", required=True, help="comma-separated: dev subjects to choose on, bench to report")
+    ap.add_argument("--subjects", default="", help="comma-separated: dev subjects to choose on, bench to report")
     ap.add_argument("--variants", default="none,default", help=f"comma-separated, of: {', '.join(VARIANTS)}")
     ap.add_argument("--work", type=Path, default=Path("runs/fidelity"))
     ap.add_argument("--json", type=Path, default=None, help="append the rows here (default work/refine_study.json)")
+    ap.add_argument("--table", action="store_true", help="print the table of the JSON's rows and stop")
     a = ap.parse_args(argv)
+    out = a.json or a.work / "refine_study.json"
+    if a.table:
+        print(format_table(json.loads(out.read_text())["rows"]))
+        return 0
     variants = [v.strip() for v in a.variants.split(",")]
     for v in variants:
         if v not in VARIANTS:
             ap.error(f"unknown variant {v!r}; choose from {', '.join(VARIANTS)}")
-    out = a.json or a.work / "refine_study.json"
     old = json.loads(out.read_text())["rows"] if out.is_file() else []
     for s in a.subjects.split(","):
         rows = study(s.strip(), a.work, variants)

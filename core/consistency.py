@@ -71,8 +71,9 @@ class Refine:
     diffuse shading weak (dark skin), tilting the normals fits the frames better than the truth does. Skin's
     tangent-space normals carry little low-frequency tilt (the mesh has the shape), so `tilt` puts a Gaussian
     prior on each field cell's mean tangent (x, y), around flat: sum |cell mean|^2 / tilt^2, in the data term's
-    units. The frames still move a cell as far as they can tell (tested); 0.005 (0.29 deg) was chosen on dev
-    subjects (docs/reconstruction.md, "A prior on the normals' tilt")."""
+    units. The frames still move a cell as far as they can tell (tested). The default (core/settings.py
+    DEFAULT_REFINE_TILT) is 0.002 (0.11 deg), chosen on the dev subjects of two skin families
+    (docs/reconstruction.md, "The frames first: the normals' tilt")."""
 
     iters: int = 0  # 0: off
     # 0.01 overshot on the demo subject at 256^2 (chi^2 6.7 -> 2.27 at iteration 9, then back up to 2.9 while
@@ -88,7 +89,7 @@ class Refine:
     coarse_smooth: float = 1e-3  # weight of the squared difference between neighbouring cells
     # a prior on the normals' low-frequency tilt: each diffuse/normal cell's mean tangent-space (x, y) is
     # Gaussian around flat (the mesh carries the shape) with this std, tangent units (0.005 ~ 0.3 deg); 0: none
-    tilt: float = 0.005
+    tilt: float = 0.002
 
 
 DIFFUSE, SPECULAR, NORMAL = slice(0, 3), slice(3, 4), slice(4, 7)  # the model channels of each map

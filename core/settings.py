@@ -57,8 +57,11 @@ DEFAULT_FILL_BELOW = 0.2
 DEFAULT_REFINE_COARSE = 64
 DEFAULT_REFINE_COARSE_SPECULAR = 8
 # The data-consistency phase's prior on the normals' low-frequency tilt: std of each coarse cell's mean tangent
-# (x, y) around flat (core/posterior.py Refine.tilt; docs/reconstruction.md, "A prior on the normals' tilt").
-DEFAULT_REFINE_TILT = 0.005
+# (x, y) around flat (core/consistency.py Refine.tilt; docs/reconstruction.md, "A prior on the normals' tilt").
+# 0.002 (0.11 deg), chosen on the dev subjects of the biophysical and measured families: the free field fitted
+# tilts of its own at 0.005 (normals worse than a flat map on faint skin); 0.001 cost strong relief 0.4 dB
+# held-out (docs/reconstruction.md, "The frames first: the normals' tilt").
+DEFAULT_REFINE_TILT = 0.002
 # The normal map low-passed below the frames' resolution: Gaussian std = this x the median pixel footprint in
 # texels (core/posterior.py band_limit_normals).
 DEFAULT_NORMAL_BAND = 0.5
@@ -215,7 +218,7 @@ class ReconstructConfig:
     refine_coarse_specular: int = _opt(DEFAULT_REFINE_COARSE_SPECULAR, "cells per side of its free coarse "
                                                                        "specular field (0: none)")
     refine_tilt: float = _opt(DEFAULT_REFINE_TILT, "std of the normal map's mean tangent tilt per coarse cell, "
-                                                   "around flat (0.005 ~ 0.3 deg; 0: no tilt prior)")
+                                                   "around flat (0.002 ~ 0.11 deg; 0: no tilt prior)")
     normal_band: float = _opt(DEFAULT_NORMAL_BAND, "low-pass the normal map's detail finer than the frames "
                                                    "resolve: Gaussian std = this x the pixel footprint in texels "
                                                    "(0: keep the prior's detail)")
