@@ -68,11 +68,15 @@ OPTIMIZE_PER_PIXEL = 665.0  # --method optimize: the full-map renderer and its A
 # the rasterizer finds this share of the mesh's projected front-facing area (self-occlusion; 0.96 measured)
 RASTER_SHARE = 0.96
 
-# ---- time (seconds on one thread of the reference machine; divided by the threads' speed-up)
-T_SETUP = 8.0
-T_PER_WINDOW_PIXEL = 2.0e-5  # denoiser forward + input gradient, per window pixel, per step
-T_PER_PIXEL_STEP = 1.0e-6  # rendering forward and backward, per window pixel of the frames, per step
-T_PER_PIXEL_ITER = 6.0e-7  # the full-map render forward and backward, per pixel, per iteration
+# ---- time (seconds on one thread of the reference machine; divided by the threads' speed-up). Fitted to `dora
+# demo` (1K, 20 views of 960x720, 50 steps of 16 windows of 320^2, 30 refine iterations) on a quiet 2-core AMD EPYC
+# (AVX2, fp32): report.json's per-step denoise + backward 4.95 s, render + blend 0.71 s, refine 30.9 s, the rest
+# 14.5 s; the whole run 336 s, estimated 330 s. A CPU with AMX runs the denoiser about 2x faster (bf16), a busy
+# one slower.
+T_SETUP = 14.0
+T_PER_WINDOW_PIXEL = 5.3e-6  # denoiser forward + input gradient, per window pixel, per step
+T_PER_PIXEL_STEP = 1.75e-7  # rendering forward and backward, per window pixel of the frames, per step
+T_PER_PIXEL_ITER = 4.0e-7  # the full-map render forward and backward, per pixel, per iteration
 THREAD_EXPONENT = 0.8  # speed-up = threads ** this (memory-bound work does not scale linearly)
 
 AVAILABLE_ENV = "DORA_MEMORY_AVAILABLE"  # tests and what-ifs: pretend the machine has this much (e.g. 4G)
