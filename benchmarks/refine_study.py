@@ -10,8 +10,10 @@ samples, followed by the pipeline's own fill and normal band limit. Every varian
 figures (benchmarks/ood_metrics.py): maps, held-out views against the noise-free frames, chi^2, relit.
 
 The samples are the sampler's, unchanged: a variant differs from the default only in what follows them, so one
-sampler run (about 15 min at 1K on 2 cores) serves every variant (1-3 min each). Choose on dev subjects only
-(families.protocol()); report on the bench subjects of the family left out.
+sampler run (about 6 min at 1K on 2 quiet cores) serves every variant (about 1 min each, with its figures).
+Choose on dev subjects only (families.protocol()); report on the bench subjects of the family left out.
+`--table` prints the JSON's rows as markdown. scripts/replay_refine.py is the older replay: from a result folder's
+PNG maps (one sample, band-limited once already), with the frames' oracle bounds (--oracle).
 """
 
 from __future__ import annotations
