@@ -49,7 +49,8 @@ class Refine:
 
     started from and anchored to the sampler's estimate x_dps (the prior's answer). The anchor lets the data
     move a texel only as far as they can tell (tau: per channel group, diffuse / specular / normal, model units;
-    0.02 for all three). The smooth term (squared gradient, weighted by 1 - confidence) acts on texels the
+    0.02 for all three here; the pipeline's default, core/settings.py DEFAULT_REFINE_TAU, lets the specular
+    texels move 0.06). The smooth term (squared gradient, weighted by 1 - confidence) acts on texels the
     frames hardly see, so what the prior guessed there cannot turn into speckle.
 
     The anchor is right for detail, wrong for level: one texel's specular barely moves its pixels, but a

@@ -48,6 +48,10 @@ DEFAULT_OPTIMIZE_STEPS = 300
 # docs/reconstruction.md). 30: each iteration renders every training pixel forward and backward, about a third
 # of a DPS step at 1K, so 30 add about 10 steps' time.
 DEFAULT_REFINE = 30
+# The data-consistency phase's texel anchors (diffuse, specular, normal; model units; core/consistency.py Refine.tau).
+# The specular's 0.06 (0.02 before) was chosen on the dev subjects of the biophysical and measured families: held-out
+# +0.05 to +0.49 dB, every map within 0.08 dB (docs/reconstruction.md, "The frames first: the normals' tilt").
+DEFAULT_REFINE_TAU = (0.02, 0.06, 0.02)
 # Texels whose confidence is below this get the low-passed prior fill (no speckle, no saturated blobs where no
 # frame sees the skin); 0.2 is about a fifth of one full-on observation per texel.
 DEFAULT_FILL_BELOW = 0.2

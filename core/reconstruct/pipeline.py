@@ -31,7 +31,7 @@ from ..mesh import ICT_TEMPLATE_ID
 from ..raster import default_cache_dir, rasterize_views
 from ..render import Lights, MapRenderer, PixelSet, observed_texels
 from ..results import Progress, ProgressFn, ReconstructResult
-from ..settings import (DEFAULT_DPS_STEPS, DEFAULT_OPTIMIZE_STEPS, OUTPUT_FILES, ReconstructConfig, denoiser_batch,
+from ..settings import (DEFAULT_DPS_STEPS, DEFAULT_OPTIMIZE_STEPS, DEFAULT_REFINE_TAU, OUTPUT_FILES, ReconstructConfig, denoiser_batch,
                         resolve_tiling)
 from .baseline import LR, SMOOTHNESS, optimize_maps, quick_fit
 from .. import resources
@@ -297,7 +297,7 @@ def _run_dps(cfg, prior, px, lights, resolution, roughness, noise, *, emit, cloc
     confidence = C.confidence_map(px, resolution).to(device)
     samples = max(1, cfg.posterior_samples)
     refine = C.Refine(iters=cfg.refine, coarse=cfg.refine_coarse, coarse_specular=cfg.refine_coarse_specular,
-                      tilt=cfg.refine_tilt)
+                      tilt=cfg.refine_tilt, tau=DEFAULT_REFINE_TAU)
     total = samples * steps
     losses: list[float] = []
     step_times: list[dict] = []
