@@ -330,6 +330,12 @@ def _with_ramp(t: torch.Tensor, deg: float) -> torch.Tensor:
     return out
 
 
+def _mean_angle_deg(t: torch.Tensor, ref: torch.Tensor, where: torch.Tensor) -> float:
+    """Mean angle (deg) between the normals of model maps t and ref, over the texels `where`."""
+    unit = lambda m: m[4:7] / m[4:7].norm(dim=0, keepdim=True)
+    return float(torch.rad2deg(torch.acos((unit(t) * unit(ref)).sum(0).clamp(-1, 1)))[where].mean())
+
+
 def test_coarse_field_removes_a_low_frequency_normal_tilt_the_texel_anchor_holds(tiny):
     """The prior's normals tilted by a smooth 4-deg ramp that the truth does not have (what the sampler left on
     faces unlike its training data): the texel anchor alone keeps most of the tilt; the free diffuse + normal
@@ -341,8 +347,7 @@ def test_coarse_field_removes_a_low_frequency_normal_tilt_the_texel_anchor_holds
     nv = C.residual_stats(truth, px, lights, rough)["residual_ms"]
     conf = C.confidence_map(px, 64)
     seen = conf > 0.5
-    unit = lambda t: t[4:7] / t[4:7].norm(dim=0, keepdim=True)
-    tilt = lambda t: float(torch.rad2deg(torch.acos((unit(t) * unit(truth)).sum(0).clamp(-1, 1)))[seen].mean())
+    tilt = lambda t: _mean_angle_deg(t, truth, seen)
     anchored = C.refine_maps(start, px, lights, rough, C.Refine(iters=30, **NO_FIELDS), nv, conf)
     free = C.refine_maps(start, px, lights, rough, C.Refine(iters=30, coarse=8, coarse_specular=0), nv, conf)
     assert tilt(start) > 1.5
@@ -362,8 +367,7 @@ def test_a_normal_field_of_its_own_or_none(tiny):
     nv = C.residual_stats(truth, px, lights, rough)["residual_ms"]
     conf = C.confidence_map(px, 64)
     seen = conf > 0.5
-    unit = lambda t: t[4:7] / t[4:7].norm(dim=0, keepdim=True)
-    tilt = lambda t: float(torch.rad2deg(torch.acos((unit(t) * unit(truth)).sum(0).clamp(-1, 1)))[seen].mean())
+    tilt = lambda t: _mean_angle_deg(t, truth, seen)
     level = lambda t: float((t[0:3] - truth[0:3])[:, seen].mean())
     run = lambda start, **kw: C.refine_maps(start, px, lights, rough, C.Refine(
         iters=30, coarse=8, coarse_specular=0, tilt=0.0, **kw), nv, conf)
