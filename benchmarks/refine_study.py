@@ -34,6 +34,7 @@ VARIANTS: dict[str, tuple[dict, str | None, str]] = {
     "long": ({"iters": 120}, None, "4x the iterations: is the phase stopped short of the frames?"),
     "spec16": ({"coarse_specular": 16}, None, "a finer free specular field (64 texels)"),
     "spec-tau": ({"tau": (0.02, 0.06, 0.02)}, None, "a looser specular anchor (the default since)"),
+    "first": ({"tilt": 0.005, "tau": (0.02, 0.02, 0.02)}, None, "the phase before both changes of issue 30"),
     "tau2": ({"tau": (0.02, 0.02, 0.02)}, None, "every texel anchor 0.02, before the specular's became 0.06"),
     "flat-anchor": ({}, "flat_normals", "the normals' anchor flat: the prior's normal detail dropped"),
     "ntau": ({"tau": (0.02, 0.02, 0.005)}, None, "a tighter anchor on the normals' texels"),
@@ -87,7 +88,13 @@ def _figures(capture, maps, lighting, gt, train, held, obs) -> dict:
     from ..core.evaluate import chi2_of_maps
     from .ood_metrics import heldout_figures, map_figures, relit_figures, specular_stats
 
+    from ..core.evaluate import ssim
+    from ..core.reconstruct import render_views
+
+    ss = [ssim(r, capture.load_image(i), capture.load_mask(i)) for i, r in zip(held, render_views(maps, capture, held,
+                                                                                                  lighting))]
     return {"maps": map_figures(maps, gt, obs), "specular_stats": specular_stats(maps.specular, obs),
+            "heldout_ssim": float(np.mean(ss)),
             "heldout": heldout_figures(capture, maps, lighting, held),
             "chi2_train": chi2_of_maps(capture, maps, lighting, train)["chi2"],
             "chi2_heldout": chi2_of_maps(capture, maps, lighting, held)["chi2"],
@@ -171,7 +178,7 @@ def study(subject: str, work: Path, variants: list[str], views: int = 20, holdou
 def _line(r: dict) -> str:
     m, s = r["maps"], r["specular_stats"]
     return (f"{r['subject']:>20} {r['variant']:>12}: held-out clean {r['heldout']['clean']:.2f} (noisy "
-            f"{r['heldout']['noisy']:.2f}) dB, chi2 {r['chi2_train']:.2f}/{r['chi2_heldout']:.2f}, diffuse "
+            f"{r['heldout']['noisy']:.2f}) dB, SSIM {r.get('heldout_ssim', float('nan')):.4f}, chi2 {r['chi2_train']:.2f}/{r['chi2_heldout']:.2f}, diffuse "
             f"{m['diffuse_srgb']:.2f}, specular {m['specular']:.2f} (mean {s['mean']:.3f}), normals "
             f"{m['normal_deg']:.2f} deg (flat {r['flat_normal_deg']:.2f}), relit {r['relit']:.2f} dB, "
             f"{r['phase_s']:.0f} s")
